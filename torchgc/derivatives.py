@@ -1,0 +1,52 @@
+"""Per-row derivatives of batched, row-independent functions, by forward-mode ``torch.func.jvp``.
+
+For f: (B, d) -> (B, *S) whose row b depends only on x[b], the derivative along the j-th coordinate for
+all rows at once is one jvp with the tangent e_j in every row. Nesting gives higher orders. This needs no
+vmap, so it also works through code that vmap rejects (pytorch-kinematics writes in place).
+
+    jet(f, x, 2) -> [f(x): (B, *S), Df: (B, *S, d), D2f: (B, *S, d, d)]
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Callable
+
+import torch
+from torch import Tensor
+from torch.func import jvp
+
+__all__ = ["jet"]
+
+
+def _partial(f: Callable[[Tensor], Tensor], j: int) -> Callable[[Tensor], Tensor]:
+    def df(x: Tensor) -> Tensor:
+        tangent = torch.zeros_like(x)
+        tangent[:, j] = 1.0
+        return jvp(f, (x,), (tangent,))[1]
+
+    return df
+
+
+def jet(f: Callable[[Tensor], Tensor], x: Tensor, order: int) -> list[Tensor]:
+    """Values and per-row derivatives of ``f`` at ``x`` up to ``order`` (0..3).
+
+    Returns a list whose entry n has shape ``f(x).shape + (d,) * n``. Mixed partials are computed once
+    per sorted multi-index and mirrored, since they are symmetric for smooth f.
+    """
+    if not 0 <= order <= 3:
+        raise ValueError(f"jet: order must be 0..3, got {order}")
+    d = x.shape[1]
+    value = f(x)
+    out = [value]
+    for n in range(1, order + 1):
+        dn = value.new_empty(value.shape + (d,) * n)
+        for idx in itertools.combinations_with_replacement(range(d), n):
+            g = f
+            for j in idx:
+                g = _partial(g, j)
+            v = g(x)
+            for perm in set(itertools.permutations(idx)):
+                dn[(...,) + perm] = v
+        out.append(dn)
+    return out

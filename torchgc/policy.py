@@ -1,0 +1,133 @@
+"""Time-indexed feedback policies u = q^{-1} b(x)' p_n(x) (eq. 7), saving and loading.
+
+Notation: t: (B,), x: (B, d), u: (B, m); N steps of length dt, weights for n = 0..N.
+
+Time maps to a step index as n = clamp(floor(t / dt + 1e-6), 0, N): t in [t_n, t_{n+1}) uses p_n, and the
+tolerance keeps a t_n computed in floating point on its own step. Everything is tensor arithmetic, so the
+same mapping survives ``torch.export``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from .basis import MixtureBasis
+
+__all__ = ["FeedbackPolicy", "GradientPolicy", "load_policy"]
+
+_FORMAT = "torchgc.policy/1"
+
+
+class FeedbackPolicy(nn.Module):
+    """Base class: a value-gradient estimate per time step and the control law of eq. 7.
+
+    Subclasses implement ``value_gradient(t, x) -> (B, d)``. ``control_matrix`` is the problem's b(x);
+    it must be plain tensor code so that the policy exports.
+    """
+
+    def __init__(self, control_matrix: Callable[[Tensor], Tensor], control_cost: Tensor, dt: float, n_steps: int):
+        super().__init__()
+        self.control_matrix = control_matrix
+        self.dt = float(dt)
+        self.n_steps = int(n_steps)
+        self.register_buffer("control_cost", control_cost)
+        self.register_buffer("control_cost_inv", torch.linalg.inv(control_cost))
+
+    @property
+    def horizon(self) -> float:
+        return self.dt * self.n_steps
+
+    def step_index(self, t: Tensor) -> Tensor:
+        """(B,) long tensor of step indices for times t: (B,)."""
+        return torch.clamp(torch.floor(t / self.dt + 1e-6), 0, self.n_steps).long()
+
+    def value_gradient(self, t: Tensor, x: Tensor) -> Tensor:
+        raise NotImplementedError
+
+    def forward(self, t: Tensor, x: Tensor) -> Tensor:
+        """u = q^{-1} b(x)' p(t, x): (B, m)."""
+        p = self.value_gradient(t, x)
+        bp = (self.control_matrix(x).mT @ p.unsqueeze(-1)).squeeze(-1)
+        return bp @ self.control_cost_inv  # q^{-1} is symmetric
+
+
+class GradientPolicy(FeedbackPolicy):
+    """The gradient-collocation policy: p_n(x) = Phi(x) @ weights[n].
+
+    Args:
+        basis: the mixture basis (degree 1).
+        weights: (N + 1, K, d), one fit per time step t_n = n dt.
+        control_matrix, control_cost, dt: as for FeedbackPolicy.
+        system: optional ``{"name": ..., "config": {...}}`` naming the system in the registry, stored on
+            save so that ``load_policy`` can rebuild b(x) without the caller passing it.
+    """
+
+    def __init__(
+        self,
+        basis: MixtureBasis,
+        weights: Tensor,
+        control_matrix: Callable[[Tensor], Tensor],
+        control_cost: Tensor,
+        dt: float,
+        system: dict[str, Any] | None = None,
+    ):
+        if weights.ndim != 3 or weights.shape[1:] != (basis.n_features, basis.dim):
+            raise ValueError(
+                f"GradientPolicy: weights must have shape (N+1, {basis.n_features}, {basis.dim}), "
+                f"got {tuple(weights.shape)}"
+            )
+        super().__init__(control_matrix, control_cost, dt, weights.shape[0] - 1)
+        self.basis = basis
+        self.system = system
+        self.register_buffer("weights", weights)
+
+    def value_gradient(self, t: Tensor, x: Tensor) -> Tensor:
+        """p(t, x): (B, d)."""
+        w = self.weights[self.step_index(t)]  # (B, K, d)
+        return torch.einsum("bk,bkd->bd", self.basis.features(x), w)
+
+    def save(self, path: str | Path) -> None:
+        """Write tensors and metadata; reload with ``load_policy``."""
+        torch.save(
+            {
+                "format": _FORMAT,
+                "centres": self.basis.centres,
+                "precision": self.basis.precision,
+                "degree": self.basis.degree,
+                "weights": self.weights,
+                "control_cost": self.control_cost,
+                "dt": self.dt,
+                "system": self.system,
+            },
+            path,
+        )
+
+
+def load_policy(
+    path: str | Path, control_matrix: Callable[[Tensor], Tensor] | None = None, map_location: Any = None
+) -> GradientPolicy:
+    """Rebuild a GradientPolicy saved by ``GradientPolicy.save``.
+
+    ``control_matrix`` defaults to the saved system's, rebuilt from the system registry.
+    """
+    state = torch.load(path, map_location=map_location, weights_only=True)
+    if not isinstance(state, dict) or state.get("format") != _FORMAT:
+        raise ValueError(f"load_policy: {path} is not a torchgc policy file (expected format {_FORMAT!r})")
+    if control_matrix is None:
+        if state["system"] is None:
+            raise ValueError(
+                f"load_policy: {path} names no system, so pass control_matrix= (the problem's b(x)) explicitly"
+            )
+        from .systems import build_problem
+
+        control_matrix = build_problem(
+            state["system"]["name"], state["system"]["config"], dtype=state["weights"].dtype,
+            device=state["weights"].device,
+        ).control_matrix
+    basis = MixtureBasis(state["centres"], state["precision"], state["degree"])
+    return GradientPolicy(basis, state["weights"], control_matrix, state["control_cost"], state["dt"], state["system"])

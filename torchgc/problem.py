@@ -1,0 +1,174 @@
+"""The control-affine stochastic optimal control problem (paper eqs. 1-6) and its shape contract.
+
+Notation, used throughout torchgc:
+
+    B      batch size (any number of states evaluated at once)
+    d      state dimension            x: (B, d)
+    m      control dimension          u: (B, m)
+    k      noise dimension
+    t      time, a (B,) tensor (one time per row), in [0, horizon]
+
+    dx = a(x) dt + b(x) u dt + c(x) dB
+    r_t(x, u) = g_t(x) - 1/2 u' q u
+    maximise  E[ sum_n e^{-t_n/tau} r(x_n, u_n) dt + e^{-T/tau} g_T(x_N) ]
+
+    drift           a(x):    (B, d)    -> (B, d)
+    control_matrix  b(x):    (B, d)    -> (B, d, m)
+    diffusion       c(x):    (B, d)    -> (B, d, k)   (optional)
+    state_reward    g_t(x):  (B,),(B,d)-> (B,)
+    terminal_reward g_T(x):  (B, d)    -> (B,)
+    control_cost    q:       (m, m) symmetric positive definite
+
+Every callable is batched over rows and row-independent: row b of the output depends on row b of the input
+only. That is what lets torchgc take per-row derivatives of them with forward-mode ``torch.func.jvp``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+__all__ = ["Problem", "ProblemShapeError"]
+
+
+class ProblemShapeError(ValueError):
+    """A problem callable returned a tensor of the wrong shape, dtype or device."""
+
+
+@dataclass(frozen=True)
+class Problem:
+    """A finite-horizon, control-affine diffusion with quadratic control cost.
+
+    Args:
+        state_dim: d.
+        drift: a(x), ``(B, d) -> (B, d)``.
+        control_matrix: b(x), ``(B, d) -> (B, d, m)``.
+        control_cost: q, an ``(m, m)`` SPD tensor; its dtype and device are the problem's.
+        state_reward: g_t(x), ``(t: (B,), x: (B, d)) -> (B,)``.
+        terminal_reward: g_T(x), ``(B, d) -> (B,)``.
+        horizon: T in seconds.
+        dt: the time step; ``horizon / dt`` must be an integer.
+        diffusion: c(x), ``(B, d) -> (B, d, k)``, or None for a deterministic system.
+        discount: the discount time constant tau, or None for no discounting.
+        reward_depends_on_time: True when g_t changes with t (moving obstacles). When False the solver
+            evaluates g once; ``check`` verifies the claim.
+        name: for messages and logs.
+    """
+
+    state_dim: int
+    drift: Callable[[Tensor], Tensor]
+    control_matrix: Callable[[Tensor], Tensor]
+    control_cost: Tensor
+    state_reward: Callable[[Tensor, Tensor], Tensor]
+    terminal_reward: Callable[[Tensor], Tensor]
+    horizon: float
+    dt: float
+    diffusion: Callable[[Tensor], Tensor] | None = None
+    discount: float | None = None
+    reward_depends_on_time: bool = False
+    name: str = "problem"
+
+    def __post_init__(self) -> None:
+        q = self.control_cost
+        if q.ndim != 2 or q.shape[0] != q.shape[1]:
+            raise ProblemShapeError(f"{self.name}: control_cost q must be a square (m, m) tensor, got {tuple(q.shape)}")
+        if not torch.allclose(q, q.mT):
+            raise ProblemShapeError(f"{self.name}: control_cost q must be symmetric")
+        if torch.linalg.eigvalsh(q).min() <= 0:
+            raise ProblemShapeError(f"{self.name}: control_cost q must be positive definite")
+        if self.horizon <= 0 or self.dt <= 0:
+            raise ValueError(f"{self.name}: horizon and dt must be positive, got {self.horizon}, {self.dt}")
+        n = self.horizon / self.dt
+        if abs(n - round(n)) > 1e-6 * max(1.0, n):
+            raise ValueError(f"{self.name}: horizon / dt must be an integer, got {self.horizon} / {self.dt} = {n}")
+        if self.discount is not None and self.discount <= 0:
+            raise ValueError(f"{self.name}: discount tau must be positive or None, got {self.discount}")
+
+    @property
+    def control_dim(self) -> int:
+        return self.control_cost.shape[0]
+
+    @property
+    def n_steps(self) -> int:
+        return round(self.horizon / self.dt)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.control_cost.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.control_cost.device
+
+    @property
+    def stochastic(self) -> bool:
+        return self.diffusion is not None
+
+    def discount_factor(self, t: Tensor) -> Tensor:
+        """e^{-t/tau}, or ones without discounting."""
+        if self.discount is None:
+            return torch.ones_like(t)
+        return torch.exp(-t / self.discount)
+
+    def control(self, x: Tensor, value_gradient: Tensor) -> Tensor:
+        """The optimal control of eq. 7, u = q^{-1} b(x)' p, for x, p of shape (B, d); returns (B, m)."""
+        bp = (self.control_matrix(x).mT @ value_gradient.unsqueeze(-1)).squeeze(-1)
+        return bp @ torch.linalg.inv(self.control_cost)  # q is symmetric, so q^{-1} bp = bp q^{-1}
+
+    def reward_rate(self, t: Tensor, x: Tensor, u: Tensor) -> Tensor:
+        """r_t(x, u) = g_t(x) - 1/2 u' q u, shape (B,)."""
+        return self.state_reward(t, x) - 0.5 * ((u @ self.control_cost) * u).sum(-1)
+
+    def check(self, x: Tensor) -> None:
+        """Evaluate every callable on the batch ``x`` and raise ProblemShapeError naming the first callable
+        whose output has the wrong shape, dtype or device, or is not finite."""
+        if x.ndim != 2 or x.shape[1] != self.state_dim:
+            raise ProblemShapeError(f"{self.name}: states must have shape (B, {self.state_dim}), got {tuple(x.shape)}")
+        if x.dtype != self.dtype or x.device != self.device:
+            raise ProblemShapeError(
+                f"{self.name}: states are {x.dtype} on {x.device} but control_cost q is {self.dtype} on "
+                f"{self.device}; build the problem and the grid with the same dtype and device"
+            )
+        B, d, m = x.shape[0], self.state_dim, self.control_dim
+        t0 = torch.zeros(B, dtype=x.dtype, device=x.device)
+        outputs = {
+            "drift": (self.drift(x), (B, d)),
+            "control_matrix": (self.control_matrix(x), (B, d, m)),
+            "state_reward": (self.state_reward(t0, x), (B,)),
+            "terminal_reward": (self.terminal_reward(x), (B,)),
+        }
+        if self.diffusion is not None:
+            c = self.diffusion(x)
+            k = c.shape[-1] if c.ndim == 3 else -1
+            outputs["diffusion"] = (c, (B, d, k))
+        for fn, (out, shape) in outputs.items():
+            if not isinstance(out, Tensor):
+                raise ProblemShapeError(f"{self.name}: {fn} must return a tensor, got {type(out).__name__}")
+            if tuple(out.shape) != shape:
+                raise ProblemShapeError(
+                    f"{self.name}: {fn} returned shape {tuple(out.shape)} for states of shape {tuple(x.shape)}; "
+                    f"expected {shape} (d={d}, m={m})"
+                )
+            if out.dtype != x.dtype or out.device != x.device:
+                raise ProblemShapeError(
+                    f"{self.name}: {fn} returned {out.dtype} on {out.device} for {x.dtype} states on {x.device}; "
+                    "dtype and device must follow the input"
+                )
+            if not torch.isfinite(out).all():
+                raise ProblemShapeError(f"{self.name}: {fn} returned non-finite values on the given states")
+        if not self.reward_depends_on_time:
+            tT = torch.full_like(t0, self.horizon)
+            for t in (tT, 0.5 * tT):
+                if not torch.allclose(self.state_reward(t, x), outputs["state_reward"][0], rtol=1e-12, atol=0.0):
+                    raise ProblemShapeError(
+                        f"{self.name}: state_reward changes with t but reward_depends_on_time is False; "
+                        "set reward_depends_on_time=True"
+                    )
+
+
+def time_grid(problem: Problem) -> Tensor:
+    """t_n = n dt for n = 0..N, shape (N+1,)."""
+    return torch.arange(problem.n_steps + 1, dtype=problem.dtype, device=problem.device) * problem.dt

@@ -1,0 +1,117 @@
+"""Obstacle and goal rewards (paper eq. 11, SPEC section 4), batched and differentiable by torch.func.
+
+Notation:
+
+    n      obstacles, in a w-dimensional world (w = 2 for the plane)
+    z      world points per state (psi_j(x), e.g. segment centres along an arm): points (B, z, w)
+    bump   exp(-(p - mu)' Sigma^{-1} (p - mu))                      (no factor 1/2)
+    g(t, x)   = - sum_i alpha_i mean_j bump_i(psi_j(x))               obstacle reward, (B,)
+    g_T(x)    = - (psi(x) - x*)' Lambda (psi(x) - x*)                  goal reward, (B,)
+
+Obstacle centres may move: mu_i(t) = mu_i + v_i t.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+__all__ = ["GaussianObstacles", "QuadraticGoal", "BoundaryPenalty", "bump_line"]
+
+
+def bump_line(start: Sequence[float], end: Sequence[float] | None, spacing: float) -> list[list[float]]:
+    """Centres from ``start`` to ``end`` (both included) every ``spacing``; just ``start`` without ``end``."""
+    start_t = torch.as_tensor(start, dtype=torch.float64)
+    if end is None:
+        return [start_t.tolist()]
+    end_t = torch.as_tensor(end, dtype=torch.float64)
+    length = float((end_t - start_t).norm())
+    if spacing <= 0:
+        raise ValueError(f"bump_line: spacing must be positive, got {spacing}")
+    count = round(length / spacing)
+    if abs(count * spacing - length) > 1e-9 * max(1.0, length):
+        raise ValueError(f"bump_line: the distance {length:g} from start to end is not a multiple of spacing {spacing:g}")
+    s = torch.linspace(0.0, 1.0, count + 1, dtype=torch.float64)[:, None]
+    return (start_t + s * (end_t - start_t)).tolist()
+
+
+class GaussianObstacles:
+    """Gaussian-bump obstacles in world coordinates.
+
+    Args:
+        centres: (n, w) centres at t = 0.
+        alphas: (n,) positive penalties.
+        covariances: (n, w, w) SPD Sigma_i.
+        velocities: (n, w) constant velocities, or None for static obstacles.
+    """
+
+    def __init__(self, centres: Tensor, alphas: Tensor, covariances: Tensor, velocities: Tensor | None = None):
+        n, w = centres.shape
+        if alphas.shape != (n,) or covariances.shape != (n, w, w):
+            raise ValueError(
+                f"GaussianObstacles: expected alphas ({n},) and covariances ({n}, {w}, {w}), "
+                f"got {tuple(alphas.shape)} and {tuple(covariances.shape)}"
+            )
+        if (alphas <= 0).any():
+            raise ValueError("GaussianObstacles: every alpha must be positive (it is a penalty)")
+        if velocities is not None and velocities.shape != (n, w):
+            raise ValueError(f"GaussianObstacles: velocities must be ({n}, {w}), got {tuple(velocities.shape)}")
+        self.centres = centres
+        self.alphas = alphas
+        self.precisions = torch.linalg.inv(covariances)
+        self.velocities = velocities
+
+    @property
+    def moving(self) -> bool:
+        return self.velocities is not None and bool((self.velocities != 0).any())
+
+    def centres_at(self, t: Tensor) -> Tensor:
+        """Centres at times t: (B,) -> (B, n, w)."""
+        c = self.centres.expand(t.shape[0], *self.centres.shape)
+        if self.velocities is None:
+            return c
+        return c + t[:, None, None] * self.velocities
+
+    def bumps(self, t: Tensor, points: Tensor) -> Tensor:
+        """bump_i(p_j) for points (B, z, w): (B, z, n)."""
+        diff = points[:, :, None, :] - self.centres_at(t)[:, None, :, :]
+        return torch.exp(-torch.einsum("bzni,nij,bznj->bzn", diff, self.precisions, diff))
+
+    def __call__(self, t: Tensor, points: Tensor) -> Tensor:
+        """g = -sum_i alpha_i mean_j bump_i(p_j): (B,)."""
+        return -(self.bumps(t, points).mean(dim=1) * self.alphas).sum(-1)
+
+
+class QuadraticGoal:
+    """g_T = -(p - target)' Lambda (p - target) for end points p: (B, w) -> (B,)."""
+
+    def __init__(self, target: Tensor, weight: Tensor):
+        w = target.shape[0]
+        if weight.shape != (w, w):
+            raise ValueError(f"QuadraticGoal: weight Lambda must be ({w}, {w}), got {tuple(weight.shape)}")
+        self.target = target
+        self.weight = weight
+
+    def __call__(self, points: Tensor) -> Tensor:
+        e = points - self.target
+        return -((e @ self.weight) * e).sum(-1)
+
+
+class BoundaryPenalty:
+    """Virtual obstacles just outside a box [low, high] on state coordinates (joint limits):
+
+        -weight * sum_i [exp(-((x_i - low_i + offset) / width)^2) + exp(-((x_i - high_i - offset) / width)^2)]
+    """
+
+    def __init__(self, low: Tensor, high: Tensor, offset: float, width: float, weight: float):
+        if width <= 0 or weight < 0:
+            raise ValueError(f"BoundaryPenalty: width must be positive and weight non-negative, got {width}, {weight}")
+        self.low, self.high = low, high
+        self.offset, self.width, self.weight = offset, width, weight
+
+    def __call__(self, x: Tensor) -> Tensor:
+        lo = torch.exp(-(((x - self.low + self.offset) / self.width) ** 2))
+        hi = torch.exp(-(((x - self.high - self.offset) / self.width) ** 2))
+        return -self.weight * (lo + hi).sum(-1)

@@ -1,0 +1,124 @@
+"""Euler / Euler-Maruyama simulation of any feedback controller, and the average-reward metric (SPEC section 5).
+
+A controller is any callable ``(t: (B,), x: (B, d)) -> u: (B, m)``: a policy module, a baseline, a lambda.
+
+    x_{n+1} = x_n + dt (a(x_n) + b(x_n) u_n) [+ c(x_n) sqrt(dt) xi_n],   xi_n ~ N(0, I_k)
+    return  = sum_{n<N} e^{-t_n/tau} dt (g(t_n, x_n) - 1/2 u_n' q u_n) + e^{-T/tau} g_T(x_N)
+    average reward = mean over starts of the (Monte-Carlo mean) return
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from .problem import Problem
+
+__all__ = ["Trajectories", "Evaluation", "rollout", "evaluate"]
+
+Controller = Callable[[Tensor, Tensor], Tensor]
+
+
+@dataclass
+class Trajectories:
+    """states: (N+1, B, d); controls: (N, B, m); returns: (B,)."""
+
+    states: Tensor
+    controls: Tensor
+    returns: Tensor
+
+
+@dataclass
+class Evaluation:
+    """The metric over a grid of starts.
+
+    ``returns`` is (S, B) for S Monte-Carlo draws (S = 1 when deterministic) and B starts; trajectories are
+    ordered draw-major, so the draw s of start b is column ``s * B + b``.
+    """
+
+    avg_reward: float
+    stderr: float
+    returns: Tensor
+    trajectories: Trajectories
+    seconds: float
+
+    @property
+    def final_states(self) -> Tensor:
+        return self.trajectories.states[-1]
+
+
+def rollout(
+    problem: Problem,
+    controller: Controller,
+    starts: Tensor,
+    generator: torch.Generator | None = None,
+) -> Trajectories:
+    """Simulate ``controller`` from each row of ``starts`` (B, d) over the problem's horizon.
+
+    With a stochastic problem, ``generator`` seeds the Brownian increments (required, so runs repeat).
+    """
+    if starts.ndim != 2 or starts.shape[1] != problem.state_dim:
+        raise ValueError(f"rollout: starts must have shape (B, {problem.state_dim}), got {tuple(starts.shape)}")
+    if problem.stochastic and generator is None:
+        raise ValueError("rollout: the problem is stochastic; pass a seeded torch.Generator")
+    N, dt = problem.n_steps, problem.dt
+    B = starts.shape[0]
+    states = starts.new_empty(N + 1, B, problem.state_dim)
+    controls = starts.new_empty(N, B, problem.control_dim)
+    total = starts.new_zeros(B)
+    x = states[0] = starts
+    sqrt_dt = math.sqrt(dt)
+    for n in range(N):
+        t = starts.new_full((B,), n * dt)
+        u = controller(t, x)
+        if u.shape != (B, problem.control_dim):
+            raise ValueError(
+                f"rollout: the controller returned shape {tuple(u.shape)}, expected ({B}, {problem.control_dim})"
+            )
+        total = total + problem.discount_factor(t) * dt * problem.reward_rate(t, x, u)
+        dx = problem.drift(x) + (problem.control_matrix(x) @ u.unsqueeze(-1)).squeeze(-1)
+        x = x + dt * dx
+        if problem.stochastic:
+            c = problem.diffusion(states[n])
+            xi = torch.randn(B, c.shape[-1], 1, generator=generator, dtype=x.dtype, device=x.device)
+            x = x + sqrt_dt * (c @ xi).squeeze(-1)
+        states[n + 1] = x
+        controls[n] = u
+    tT = starts.new_full((B,), problem.horizon)
+    total = total + problem.discount_factor(tT) * problem.terminal_reward(x)
+    return Trajectories(states=states, controls=controls, returns=total)
+
+
+@torch.no_grad()
+def evaluate(
+    problem: Problem,
+    controller: Controller,
+    starts: Tensor,
+    samples: int = 1,
+    seed: int = 0,
+) -> Evaluation:
+    """The average reward of ``controller`` over ``starts`` (B, d), with ``samples`` seeded Monte-Carlo draws
+    per start for a stochastic problem (ignored, 1, for a deterministic one).
+
+    ``stderr`` is the standard error of the average over the draws (0 for a deterministic problem).
+    """
+    S = samples if problem.stochastic else 1
+    if S < 1:
+        raise ValueError(f"evaluate: samples must be >= 1, got {samples}")
+    begin = time.perf_counter()
+    generator = None
+    if problem.stochastic:
+        generator = torch.Generator(device=starts.device).manual_seed(seed)
+    traj = rollout(problem, controller, starts.repeat(S, 1), generator)
+    returns = traj.returns.reshape(S, starts.shape[0])
+    avg = float(returns.mean())
+    stderr = 0.0
+    if S > 1:
+        # The starts are fixed; the draws are the only randomness: var of the mean of per-start means.
+        stderr = float(torch.sqrt(returns.var(dim=0, unbiased=True).mean() / (S * starts.shape[0])))
+    return Evaluation(avg, stderr, returns, traj, time.perf_counter() - begin)

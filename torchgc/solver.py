@@ -1,0 +1,297 @@
+"""Gradient collocation (paper eqs. 14-19): the backward pass that fits p_t = grad_x v_t step by step.
+
+Notation (problem.py for the problem's):
+
+    m      collocation points X: (m, d)      K   basis size (basis.py)
+    W_n    weights at t_n: (K, d)            p_n(x) = Phi(x) @ W_n
+    P0     p at X: (m, a)                    P1[m, a, j] = d_j p_a      P2[m, a, j, l]   P3[m, a, j, l, r]
+    M      b q^{-1} b': (m, a, b) and its derivatives M1 (.., j), M2 (.., j, l)
+    A0     drift a(X): (m, a), A1 (.., j), A2 (.., j, l);   D = c c' (m, a, b) and D1, D2
+    g1, g2 gradient and Hessian of the state reward at X
+
+Step (s = t + dt, p_s known), SPEC section 2:
+
+    F(x)   = (1 - dt/tau) p_s(x) + dt grad_x h(x)
+    h(x)   = g_s(x) + 1/2 p_s' M p_s + a' p_s + 1/2 Tr[D J_ps]
+    fit    p_t(X) ~ F(X),   J_pt(X) ~ J_F(X),   and  w_c * d2 p_t(X) ~ 0   (curvature rows)
+
+The design matrix [Phi; w_j dPhi; w_c d2Phi] at the fixed points is the same at every step, so it is
+factored once (a ridge-regularised eigendecomposition of its normal matrix) and each step is a handful of
+einsums and one matrix product.
+
+Stabilisation (SPEC section 7): the fitted field's curvature is penalised (curvature_weight) and the
+eigenvalues of the symmetrised target Jacobian, the value Hessian, are clamped from above
+(hessian_clamp). Both leave linear-quadratic problems exact: their p is linear and their value Hessian
+negative definite.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Literal
+
+import torch
+from torch import Tensor
+
+from .basis import MixtureBasis
+from .derivatives import jet
+from .policy import GradientPolicy
+from .problem import Problem, ProblemShapeError
+
+__all__ = ["SolverSettings", "Solution", "DivergenceError", "solve"]
+
+
+class DivergenceError(RuntimeError):
+    """The backward pass diverged or the fit failed; ``step`` is the time index n of the failed fit."""
+
+    def __init__(self, step: int, time: float, cause: str):
+        super().__init__(f"gradient collocation failed at step {step} (t = {time:.4g}): {cause}")
+        self.step = step
+        self.time = time
+        self.cause = cause
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    """Settings of the backward pass.
+
+    Args:
+        ridge: Tikhonov regularisation, relative to the largest eigenvalue of the normal matrix.
+        jacobian_weight: weight of the Jacobian rows against the value rows.
+        curvature_weight: weight of the rows that pull the fitted field's second derivatives to zero;
+            0 disables them.
+        hessian_clamp: upper bound on the eigenvalues of the symmetrised target Jacobian (the value
+            Hessian), or None for the paper's unclamped scheme.
+        max_growth: divergence when the weight norm exceeds this multiple of the largest norm of the
+            first two fits.
+        max_residual: a failed fit when the relative residual of the value and Jacobian rows exceeds it.
+        factorization: "cached" factors the design once; "lstsq" solves each step with
+            ``torch.linalg.lstsq`` (driver gelsd), for collocation points that change between steps.
+    """
+
+    ridge: float = 1e-12
+    jacobian_weight: float = 0.5
+    curvature_weight: float = 0.2
+    hessian_clamp: float | None = 1.0
+    max_growth: float = 1e6
+    max_residual: float = 0.9
+    factorization: Literal["cached", "lstsq"] = "cached"
+
+    def __post_init__(self) -> None:
+        if self.ridge < 0 or self.jacobian_weight <= 0 or self.curvature_weight < 0:
+            raise ValueError("SolverSettings: ridge and curvature_weight must be >= 0, jacobian_weight > 0")
+        if self.factorization not in ("cached", "lstsq"):
+            raise ValueError(f"SolverSettings: factorization must be 'cached' or 'lstsq', got {self.factorization!r}")
+        if self.max_growth <= 1 or not 0 < self.max_residual:
+            raise ValueError("SolverSettings: max_growth must be > 1 and max_residual > 0")
+
+
+@dataclass
+class Solution:
+    """The result of ``solve``: the policy and the per-step diagnostics of its fit.
+
+    ``diagnostics`` holds (N+1,) tensors indexed by step n: ``residual`` (relative residual of the value
+    and Jacobian rows), ``weight_norm``, ``max_hessian_eigenvalue`` (before the clamp) and
+    ``clamped_fraction`` (share of collocation points whose target Hessian was clamped).
+    """
+
+    policy: GradientPolicy
+    diagnostics: dict[str, Tensor]
+    condition_number: float
+    effective_rank: int
+    n_parameters: int
+    solve_seconds: float
+    setup_seconds: float = 0.0
+    settings: SolverSettings = field(default_factory=SolverSettings)
+
+
+class _Design:
+    """The stacked design matrix at fixed collocation points and its ridge-regularised solve."""
+
+    def __init__(self, blocks: list[Tensor], settings: SolverSettings):
+        self.A = torch.cat(blocks, dim=0)  # (R, K)
+        self.settings = settings
+        normal = self.A.mT @ self.A
+        evals, evecs = torch.linalg.eigh(normal)
+        top = evals[-1]
+        rho = settings.ridge * top
+        self.condition_number = float(torch.sqrt(top / evals[0].clamp_min(torch.finfo(top.dtype).tiny)))
+        self.effective_rank = int((evals > max(float(rho), float(top) * torch.finfo(top.dtype).eps)).sum())
+        if settings.factorization == "cached":
+            self.solve_matrix = (evecs / (evals + rho)) @ (evecs.mT @ self.A.mT)  # (K, R)
+        else:
+            eye = torch.eye(self.A.shape[1], dtype=self.A.dtype, device=self.A.device)
+            self.A_ridge = torch.cat([self.A, torch.sqrt(rho) * eye])
+
+    def solve(self, Y: Tensor) -> Tensor:
+        if self.settings.factorization == "cached":
+            return self.solve_matrix @ Y
+        Y_ridge = torch.cat([Y, Y.new_zeros(self.A.shape[1], Y.shape[1])])
+        return torch.linalg.lstsq(self.A_ridge, Y_ridge, driver="gelsd" if Y.device.type == "cpu" else None).solution
+
+
+def solve(
+    problem: Problem,
+    basis: MixtureBasis,
+    collocation_points: Tensor | None = None,
+    settings: SolverSettings | None = None,
+    callback: Callable[[int, dict[str, float]], None] | None = None,
+) -> Solution:
+    """Run the gradient-collocation backward pass and return the policy.
+
+    Args:
+        problem: the control problem; its dtype and device must match the basis and points.
+        basis: a degree-1 MixtureBasis (the gradient model).
+        collocation_points: (m, d); defaults to the basis centres.
+        settings: SolverSettings; defaults to SolverSettings().
+        callback: called after each fit as ``callback(n, diagnostics)`` with n from N down to 0 and plain
+            float diagnostics, for progress bars and logging.
+
+    Raises:
+        ProblemShapeError: a problem callable breaks the shape contract (problem.py).
+        DivergenceError: the pass diverged or a fit failed; no policy is returned.
+    """
+    settings = settings or SolverSettings()
+    start = time.perf_counter()
+    X = basis.centres if collocation_points is None else collocation_points
+    if basis.degree != 1:
+        raise ValueError("solve: gradient collocation needs a degree-1 basis (local linear features)")
+    if X.ndim != 2 or X.shape[1] != problem.state_dim or basis.dim != problem.state_dim:
+        raise ProblemShapeError(
+            f"solve: collocation points must be (m, {problem.state_dim}) and the basis {problem.state_dim}-D, "
+            f"got points {tuple(X.shape)} and basis dimension {basis.dim}"
+        )
+    problem.check(X)
+    if basis.centres.dtype != X.dtype or basis.centres.device != X.device:
+        raise ProblemShapeError("solve: basis and collocation points must share dtype and device")
+
+    m, d = X.shape
+    N, dt = problem.n_steps, problem.dt
+    stochastic = problem.stochastic
+    decay = 1.0 if problem.discount is None else 1.0 - dt / problem.discount
+
+    # Constants at the fixed points: basis derivatives and time-invariant problem terms.
+    Phi = basis.features_jet(X, 3 if stochastic else 2)
+    rows, cols = torch.triu_indices(d, d, device=X.device)
+    blocks = [Phi[0], settings.jacobian_weight * Phi[1].reshape(m * d, -1)]
+    if settings.curvature_weight > 0:
+        blocks.append(settings.curvature_weight * Phi[2][:, rows, cols].reshape(m * len(rows), -1))
+    design = _Design(blocks, settings)
+    n_target_rows = m * (1 + d)
+    zeros_curv = X.new_zeros(design.A.shape[0] - n_target_rows, d)
+
+    q_inv = torch.linalg.inv(problem.control_cost)
+    A0, A1, A2 = jet(problem.drift, X, 2)
+    M0, M1, M2 = jet(lambda x: problem.control_matrix(x) @ q_inv @ problem.control_matrix(x).mT, X, 2)
+    if stochastic:
+        D0, D1, D2 = jet(lambda x: problem.diffusion(x) @ problem.diffusion(x).mT, X, 2)
+
+    def reward_jet(s: float) -> list[Tensor]:
+        ts = torch.full((m,), s, dtype=X.dtype, device=X.device)
+        return jet(lambda x: problem.state_reward(ts, x), X, 2)[1:]
+
+    if not problem.reward_depends_on_time:
+        g_const = reward_jet(0.0)
+
+    def targets(W: Tensor, s: float) -> tuple[Tensor, Tensor]:
+        P0 = Phi[0] @ W
+        P1 = torch.einsum("mjK,Ka->maj", Phi[1], W)
+        P2 = torch.einsum("mjlK,Ka->majl", Phi[2], W)
+        g1, g2 = g_const if not problem.reward_depends_on_time else reward_jet(s)
+        MP1 = torch.einsum("mab,mbj->maj", M0, P1)
+        pM1 = torch.einsum("ma,mabj->mbj", P0, M1)
+        grad_h = (
+            g1
+            + torch.einsum("ma,maj->mj", P0, MP1)
+            + 0.5 * torch.einsum("mbj,mb->mj", pM1, P0)
+            + torch.einsum("maj,ma->mj", A1, P0)
+            + torch.einsum("ma,maj->mj", A0, P1)
+        )
+        H = (
+            g2
+            + torch.einsum("mal,maj->mjl", P1, MP1)
+            + torch.einsum("mbl,mbj->mjl", pM1, P1)
+            + torch.einsum("ma,mab,mbjl->mjl", P0, M0, P2)
+            + torch.einsum("mbj,mbl->mjl", pM1, P1)
+            + 0.5 * torch.einsum("ma,mabjl,mb->mjl", P0, M2, P0)
+            + torch.einsum("majl,ma->mjl", A2, P0)
+            + torch.einsum("maj,mal->mjl", A1, P1)
+            + torch.einsum("mal,maj->mjl", A1, P1)
+            + torch.einsum("ma,majl->mjl", A0, P2)
+        )
+        if stochastic:
+            P3 = torch.einsum("mjlrK,Ka->majlr", Phi[3], W)
+            grad_h = grad_h + 0.5 * (
+                torch.einsum("mabj,mab->mj", D1, P1) + torch.einsum("mab,mabj->mj", D0, P2)
+            )
+            D1P2 = torch.einsum("mabj,mabl->mjl", D1, P2)
+            H = H + 0.5 * (
+                torch.einsum("mabjl,mab->mjl", D2, P1) + D1P2 + D1P2.mT + torch.einsum("mab,mabjl->mjl", D0, P3)
+            )
+        return decay * P0 + dt * grad_h, decay * P1 + dt * H
+
+    def fit(n: int, F: Tensor, JF: Tensor) -> tuple[Tensor, dict[str, float]]:
+        t_n = n * dt
+        if not (torch.isfinite(F).all() and torch.isfinite(JF).all()):
+            raise DivergenceError(n, t_n, "non-finite targets: the dynamics, rewards or the previous fit gave NaN/inf")
+        Js = 0.5 * (JF + JF.mT)
+        evals, evecs = torch.linalg.eigh(Js)
+        top = evals[:, -1]
+        info = {"max_hessian_eigenvalue": float(top.max()), "clamped_fraction": 0.0}
+        if settings.hessian_clamp is not None:
+            over = top > settings.hessian_clamp
+            info["clamped_fraction"] = float(over.to(X.dtype).mean())
+            Js = (evecs * evals.clamp_max(settings.hessian_clamp)[:, None, :]) @ evecs.mT
+        Y = torch.cat([F, settings.jacobian_weight * Js.permute(0, 2, 1).reshape(m * d, d), zeros_curv])
+        W = design.solve(Y)
+        fitted = design.A[:n_target_rows] @ W
+        residual = float((fitted - Y[:n_target_rows]).norm() / Y[:n_target_rows].norm().clamp_min(1e-300))
+        info["residual"] = residual
+        info["weight_norm"] = float(W.norm())
+        if not torch.isfinite(W).all():
+            raise DivergenceError(n, t_n, "the least-squares fit returned non-finite weights")
+        if residual > settings.max_residual:
+            raise DivergenceError(
+                n, t_n, f"the fit explains too little of its targets (relative residual {residual:.3g} > "
+                f"max_residual {settings.max_residual}); the design is singular or the targets are not representable"
+            )
+        return W, info
+
+    setup_seconds = time.perf_counter() - start
+    weights = X.new_empty(N + 1, basis.n_features, d)
+    diag = {key: torch.zeros(N + 1, dtype=torch.float64)
+            for key in ("residual", "weight_norm", "max_hessian_eigenvalue", "clamped_fraction")}
+    g_T = jet(problem.terminal_reward, X, 2)
+    W, info = fit(N, g_T[1], g_T[2])
+    reference_norm = info["weight_norm"]
+    for n in range(N, -1, -1):
+        if n < N:
+            W, info = fit(n, *targets(weights[n + 1], (n + 1) * dt))
+            if n == N - 1:
+                reference_norm = max(reference_norm, info["weight_norm"])
+            elif info["weight_norm"] > settings.max_growth * max(reference_norm, torch.finfo(X.dtype).tiny):
+                raise DivergenceError(
+                    n, n * dt, f"the weights grew by a factor {info['weight_norm'] / reference_norm:.3g} "
+                    f"(max_growth {settings.max_growth:g}); the largest target Hessian eigenvalue was "
+                    f"{info['max_hessian_eigenvalue']:.3g}; enable or lower solver.hessian_clamp, raise "
+                    "solver.curvature_weight, or use a smaller dt"
+                )
+        weights[n] = W
+        for key, value in info.items():
+            diag[key][n] = value
+        if callback is not None:
+            callback(n, info)
+
+    policy = GradientPolicy(basis, weights, problem.control_matrix, problem.control_cost, dt)
+    return Solution(
+        policy=policy,
+        diagnostics=diag,
+        condition_number=design.condition_number,
+        effective_rank=design.effective_rank,
+        n_parameters=basis.n_features * d,
+        solve_seconds=time.perf_counter() - start,
+        setup_seconds=setup_seconds,
+        settings=settings,
+    )

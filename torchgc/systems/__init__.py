@@ -1,0 +1,61 @@
+"""Ready-made problems, found by name: a config's ``problem.system`` key maps to one entry of SYSTEMS.
+
+Each entry is a module with ``Config`` (a dataclass: the keys of the config's ``problem`` block) and
+``build(config, dtype, device) -> Problem``.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import asdict
+from typing import Any
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from ..problem import Problem
+
+__all__ = ["SYSTEMS", "system_module", "system_config", "build_problem", "config_dict"]
+
+# name -> module; modules are imported on first use so that, e.g., pytorch-kinematics loads only for the arm.
+SYSTEMS: dict[str, str] = {
+    "linear": "torchgc.systems.linear",
+    "point_mass": "torchgc.systems.point_mass",
+}
+
+
+def system_module(name: str):
+    """The module implementing system ``name``; an unknown name lists the known ones."""
+    if name not in SYSTEMS:
+        raise KeyError(f"unknown system {name!r}; known systems: {', '.join(sorted(SYSTEMS))}")
+    return importlib.import_module(SYSTEMS[name])
+
+
+def build_problem(name: str, config: Any, dtype: torch.dtype = torch.float64, device: Any = "cpu") -> Problem:
+    """Build system ``name`` from ``config`` (its Config dataclass, or a mapping of its fields)."""
+    return system_module(name).build(system_config(name, config), dtype=dtype, device=torch.device(device))
+
+
+def system_config(name: str, config: Any) -> Any:
+    """Validate ``config`` (a mapping, or the system's Config) against system ``name``'s Config schema.
+
+    A typo or a wrong type raises an error naming the key, e.g. ``problem.gaol``.
+    """
+    module = system_module(name)
+    if isinstance(config, module.Config):
+        return config
+    fields = OmegaConf.to_container(config) if isinstance(config, DictConfig) else dict(config)
+    fields.pop("system", None)
+    try:
+        merged = OmegaConf.merge(OmegaConf.structured(module.Config), fields)
+        return OmegaConf.to_object(merged)
+    except OmegaConfBaseException as e:
+        key = getattr(e, "full_key", None)
+        where = f"problem.{key}" if key else "problem"
+        raise ValueError(f"{where}: {e.msg if hasattr(e, 'msg') else e} (system {name!r})") from None
+
+
+def config_dict(config: Any) -> dict[str, Any]:
+    """A plain dict of a system Config, for saving alongside a policy."""
+    return asdict(config)
