@@ -126,7 +126,9 @@ def load_policy(
         from .systems import build_problem
 
         control_matrix = build_problem(
-            state["system"]["name"], state["system"]["config"], dtype=state["weights"].dtype,
+            state["system"]["name"],
+            state["system"]["config"],
+            dtype=state["weights"].dtype,
             device=state["weights"].device,
         ).control_matrix
     basis = MixtureBasis(state["centres"], state["precision"], state["degree"])

@@ -32,7 +32,9 @@ def bump_line(start: Sequence[float], end: Sequence[float] | None, spacing: floa
         raise ValueError(f"bump_line: spacing must be positive, got {spacing}")
     count = round(length / spacing)
     if abs(count * spacing - length) > 1e-9 * max(1.0, length):
-        raise ValueError(f"bump_line: the distance {length:g} from start to end is not a multiple of spacing {spacing:g}")
+        raise ValueError(
+            f"bump_line: the distance {length:g} from start to end is not a multiple of spacing {spacing:g}"
+        )
     s = torch.linspace(0.0, 1.0, count + 1, dtype=torch.float64)[:, None]
     return (start_t + s * (end_t - start_t)).tolist()
 
@@ -102,7 +104,7 @@ class QuadraticGoal:
 class BoundaryPenalty:
     """Virtual obstacles just outside a box [low, high] on state coordinates (joint limits):
 
-        -weight * sum_i [exp(-((x_i - low_i + offset) / width)^2) + exp(-((x_i - high_i - offset) / width)^2)]
+    -weight * sum_i [exp(-((x_i - low_i + offset) / width)^2) + exp(-((x_i - high_i - offset) / width)^2)]
     """
 
     def __init__(self, low: Tensor, high: Tensor, offset: float, width: float, weight: float):

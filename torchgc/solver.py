@@ -223,9 +223,7 @@ def solve(
         )
         if stochastic:
             P3 = torch.einsum("mjlrK,Ka->majlr", Phi[3], W)
-            grad_h = grad_h + 0.5 * (
-                torch.einsum("mabj,mab->mj", D1, P1) + torch.einsum("mab,mabj->mj", D0, P2)
-            )
+            grad_h = grad_h + 0.5 * (torch.einsum("mabj,mab->mj", D1, P1) + torch.einsum("mab,mabj->mj", D0, P2))
             D1P2 = torch.einsum("mabj,mabl->mjl", D1, P2)
             H = H + 0.5 * (
                 torch.einsum("mabjl,mab->mjl", D2, P1) + D1P2 + D1P2.mT + torch.einsum("mab,mabjl->mjl", D0, P3)
@@ -254,15 +252,19 @@ def solve(
             raise DivergenceError(n, t_n, "the least-squares fit returned non-finite weights")
         if residual > settings.max_residual:
             raise DivergenceError(
-                n, t_n, f"the fit explains too little of its targets (relative residual {residual:.3g} > "
-                f"max_residual {settings.max_residual}); the design is singular or the targets are not representable"
+                n,
+                t_n,
+                f"the fit explains too little of its targets (relative residual {residual:.3g} > "
+                f"max_residual {settings.max_residual}); the design is singular or the targets are not representable",
             )
         return W, info
 
     setup_seconds = time.perf_counter() - start
     weights = X.new_empty(N + 1, basis.n_features, d)
-    diag = {key: torch.zeros(N + 1, dtype=torch.float64)
-            for key in ("residual", "weight_norm", "max_hessian_eigenvalue", "clamped_fraction")}
+    diag = {
+        key: torch.zeros(N + 1, dtype=torch.float64)
+        for key in ("residual", "weight_norm", "max_hessian_eigenvalue", "clamped_fraction")
+    }
     g_T = jet(problem.terminal_reward, X, 2)
     W, info = fit(N, g_T[1], g_T[2])
     reference_norm = info["weight_norm"]
@@ -273,10 +275,12 @@ def solve(
                 reference_norm = max(reference_norm, info["weight_norm"])
             elif info["weight_norm"] > settings.max_growth * max(reference_norm, torch.finfo(X.dtype).tiny):
                 raise DivergenceError(
-                    n, n * dt, f"the weights grew by a factor {info['weight_norm'] / reference_norm:.3g} "
+                    n,
+                    n * dt,
+                    f"the weights grew by a factor {info['weight_norm'] / reference_norm:.3g} "
                     f"(max_growth {settings.max_growth:g}); the largest target Hessian eigenvalue was "
                     f"{info['max_hessian_eigenvalue']:.3g}; enable or lower solver.hessian_clamp, raise "
-                    "solver.curvature_weight, or use a smaller dt"
+                    "solver.curvature_weight, or use a smaller dt",
                 )
         weights[n] = W
         for key, value in info.items():

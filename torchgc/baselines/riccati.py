@@ -17,8 +17,9 @@ from ..policy import FeedbackPolicy
 from ..problem import Problem
 
 
-def riccati_matrices(A: Tensor, B: Tensor, Q: Tensor, R: Tensor, Qf: Tensor, dt: float, n_steps: int,
-                     discount: float | None = None) -> Tensor:
+def riccati_matrices(
+    A: Tensor, B: Tensor, Q: Tensor, R: Tensor, Qf: Tensor, dt: float, n_steps: int, discount: float | None = None
+) -> Tensor:
     """P_n for n = 0..N: (N+1, d, d)."""
     decay = 1.0 if discount is None else 1.0 - dt / discount
     M = B @ torch.linalg.solve(R, B.mT)

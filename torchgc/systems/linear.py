@@ -1,6 +1,6 @@
 """Linear dynamics with quadratic rewards: the problem with an exact answer (baselines/riccati.py).
 
-    dx = A x dt + B u dt + C dB,   g(x) = -1/2 x'Qx,   g_T(x) = -1/2 x'Qf x,   control cost q = R
+dx = A x dt + B u dt + C dB,   g(x) = -1/2 x'Qx,   g_T(x) = -1/2 x'Qf x,   control cost q = R
 """
 
 from __future__ import annotations

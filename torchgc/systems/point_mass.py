@@ -75,7 +75,9 @@ def build(config: Config, dtype=torch.float64, device="cpu") -> Problem:
         drift=torch.zeros_like,
         control_matrix=lambda x: eye.expand(x.shape[0], d, d),
         control_cost=torch.tensor(config.control_cost, **f),
-        state_reward=(lambda t, x: obs(t, x[:, None, :])) if obs is not None else (lambda t, x: x.new_zeros(x.shape[0])),
+        state_reward=(lambda t, x: obs(t, x[:, None, :]))
+        if obs is not None
+        else (lambda t, x: x.new_zeros(x.shape[0])),
         terminal_reward=goal,
         diffusion=None if C is None else (lambda x: C.expand(x.shape[0], *C.shape)),
         horizon=config.horizon,
