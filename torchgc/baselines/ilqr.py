@@ -1,0 +1,354 @@
+"""Batched iLQR (iterative LQR, Li and Todorov 2004; line search and regularisation after Tassa et al. 2012).
+
+One independent iLQR per start state, all solved at once: every tensor carries the batch of starts, and each
+start has its own regularisation, line-search step and convergence flag.
+
+Notation (problem.py for the problem's):
+
+    B      start states                         N steps of length dt, t_n = n dt
+    X      nominal states: (N+1, B, d)          U   nominal controls: (N, B, m)
+    w_n    discount e^{-t_n/tau} (1 without discounting)
+
+    f(x, u)   = x + dt (a(x) + b(x) u)                    the explicit Euler step of torchgc.rollout
+    l_n(x, u) = -w_n dt (g(t_n, x) - 1/2 u' q u)          running cost (minus the left-point reward)
+    l_N(x)    = -w_N g_T(x)                                terminal cost
+    J         = sum_n l_n(x_n, u_n) + l_N(x_N) = -return  (so J is exactly minus rollout's return)
+
+    fx: (N, B, d, d)   fu: (N, B, d, m)   lx: (N, B, d)   lxx: (N, B, d, d)   lu = w dt q u, luu = w dt q
+    k:  (N, B, m) feedforward step        K:  (N, B, m, d) feedback gains
+
+Backward pass (Gauss-Newton: the dynamics' second derivatives are dropped, which is what makes it iLQR and
+not DDP), with Levenberg-Marquardt regularisation mu per start on Quu:
+
+    Qx = lx + fx'Vx      Qu = lu + fu'Vx      Qxx = lxx + fx'Vxx fx      Quu = luu + fu'Vxx fu      Qux = fu'Vxx fx
+    k = -(Quu + mu s I)^{-1} Qu,   K = -(Quu + mu s I)^{-1} Qux,   s = dt tr(q)/m   (mu is dimensionless)
+
+Forward pass: u_n = U_n + alpha k_n + K_n (x_n - X_n), every alpha of the line search simulated in one batch
+by torchgc.rollout; per start the largest alpha whose actual cost decrease is at least ``armijo`` times the
+decrease the quadratic model predicts, alpha dV1 + alpha^2 dV2, is accepted.
+
+On a linear-quadratic problem the model is exact, so from any initial controls one iteration with alpha = 1
+and mu = 0 lands on the discrete-time LQR solution (tests/test_ilqr.py checks this against the Riccati
+recursion of the Euler-discretised system).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from ..derivatives import jet
+from ..policy import FeedbackPolicy
+from ..problem import Problem
+from ..rollout import rollout
+
+__all__ = ["ILQRSettings", "ILQRResult", "TrackingController", "ilqr"]
+
+
+@dataclass(frozen=True)
+class ILQRSettings:
+    """Settings of ``ilqr``.
+
+    Args:
+        max_iterations: the most backward/forward passes per start.
+        tolerance: a start has converged when the predicted or the achieved cost decrease of an iteration is
+            below ``tolerance * (1 + |J|)``.
+        line_search_steps: alpha tries 1, 1/2, ..., 2^-(steps-1), all simulated in one batch.
+        armijo: the accepted alpha must achieve at least this fraction of the predicted decrease.
+        mu_initial: the starting regularisation; 0, so that a linear-quadratic problem is solved exactly.
+        mu_min: a regularisation reduced below this becomes 0.
+        mu_max: a start whose regularisation would exceed this stops (not converged).
+        mu_factor: the regularisation is multiplied by it after a failure and divided by it after a success.
+    """
+
+    max_iterations: int = 100
+    tolerance: float = 1e-7
+    line_search_steps: int = 10
+    armijo: float = 1e-4
+    mu_initial: float = 0.0
+    mu_min: float = 1e-6
+    mu_max: float = 1e10
+    mu_factor: float = 10.0
+
+    def __post_init__(self) -> None:
+        if self.max_iterations < 1 or self.line_search_steps < 1:
+            raise ValueError("ILQRSettings: max_iterations and line_search_steps must be >= 1")
+        if self.tolerance <= 0 or not 0 < self.armijo < 1:
+            raise ValueError("ILQRSettings: tolerance must be > 0 and armijo in (0, 1)")
+        if self.mu_initial < 0 or not 0 < self.mu_min < self.mu_max or self.mu_factor <= 1:
+            raise ValueError("ILQRSettings: need mu_initial >= 0, 0 < mu_min < mu_max and mu_factor > 1")
+
+
+class TrackingController(FeedbackPolicy):
+    """u = U_n + K_n (x - X_n) for the start in each row: open loop when ``gains`` is None.
+
+    Row r of a batch belongs to start r mod B, so the controller also serves ``starts.repeat(S, 1)`` (the
+    layout of torchgc.rollout.evaluate's Monte-Carlo draws). Subclasses FeedbackPolicy for its time-to-step
+    mapping; it is not a value-gradient policy, so ``forward`` is overridden.
+    """
+
+    def __init__(self, problem: Problem, controls: Tensor, states: Tensor | None = None, gains: Tensor | None = None):
+        super().__init__(problem.control_matrix, problem.control_cost, problem.dt, problem.n_steps)
+        if (states is None) != (gains is None):
+            raise ValueError("TrackingController: pass both states and gains for feedback, or neither for open loop")
+        self.register_buffer("controls", controls)  # (N, B, m)
+        self.register_buffer("states", states)  # (N+1, B, d) or None
+        self.register_buffer("gains", gains)  # (N, B, m, d) or None
+
+    def forward(self, t: Tensor, x: Tensor) -> Tensor:
+        N, B = self.controls.shape[:2]
+        if x.shape[0] % B:
+            raise ValueError(
+                f"TrackingController: it holds controls for {B} starts but got a batch of {x.shape[0]} rows; "
+                "call it with the starts it was computed for (or S repeats of them)"
+            )
+        n = self.step_index(t).clamp_max(N - 1)  # t = T has no control step; hold the last one
+        rows = torch.arange(x.shape[0], device=x.device) % B
+        u = self.controls[n, rows]
+        if self.gains is not None:
+            u = u + (self.gains[n, rows] @ (x - self.states[n, rows]).unsqueeze(-1)).squeeze(-1)
+        return u
+
+
+@dataclass
+class ILQRResult:
+    """The outcome of ``ilqr`` for B starts.
+
+    states (N+1, B, d), controls (N, B, m), gains (N, B, m, d): the final nominal trajectory, its controls and
+    the feedback gains of the last backward pass. cost (B,): J = -return. iterations (B,): accepted updates
+    per start. converged (B,): the convergence test passed (False: max_iterations or mu_max reached).
+    regularisation (B,): the final mu. history: the mean cost over starts after each iteration.
+    """
+
+    states: Tensor
+    controls: Tensor
+    gains: Tensor
+    cost: Tensor
+    iterations: Tensor
+    converged: Tensor
+    regularisation: Tensor
+    history: list[float]
+    seconds: float
+    problem: Problem = dataclasses.field(repr=False)
+
+    def open_loop(self) -> TrackingController:
+        """The controls replayed regardless of the state."""
+        return TrackingController(self.problem, self.controls)
+
+    def feedback(self) -> TrackingController:
+        """u = u_n + K_n (x - x_n): the time-varying LQR tracking law around the trajectory."""
+        return TrackingController(self.problem, self.controls, self.states, self.gains)
+
+
+def _derivatives(problem: Problem, X: Tensor, U: Tensor) -> tuple[Tensor, ...]:
+    """fx, fu, lx, lxx along the trajectory and the terminal cost's gradient and Hessian.
+
+    All N steps are one batch of N*B rows: the problem's callables are row-independent, so ``jet`` gives every
+    per-row derivative at once.
+    """
+    N, B, d = X.shape[0] - 1, X.shape[1], X.shape[2]
+    m = U.shape[-1]
+    dt = problem.dt
+    x = X[:-1].reshape(N * B, d)
+    u = U.reshape(N * B, m)
+    t = (torch.arange(N, dtype=X.dtype, device=X.device) * dt).repeat_interleave(B)
+    w = problem.discount_factor(t)[:, None]
+
+    def step(y: Tensor) -> Tensor:
+        return y + dt * (problem.drift(y) + (problem.control_matrix(y) @ u.unsqueeze(-1)).squeeze(-1))
+
+    fx = jet(step, x, 1)[1]
+    fu = dt * problem.control_matrix(x)
+    _, g1, g2 = jet(lambda y: problem.state_reward(t, y), x, 2)
+    lx = -w * dt * g1
+    lxx = -(w * dt)[..., None] * g2
+    wT = problem.discount_factor(X.new_full((B,), problem.horizon))[:, None]
+    _, gT1, gT2 = jet(problem.terminal_reward, X[-1], 2)
+    shape = (N, B)
+    return (
+        fx.reshape(*shape, d, d),
+        fu.reshape(*shape, d, m),
+        lx.reshape(*shape, d),
+        lxx.reshape(*shape, d, d),
+        -wT * gT1,
+        -wT[..., None] * gT2,
+        w.reshape(N, B, 1),
+    )
+
+
+def _backward(
+    problem: Problem, U: Tensor, derivs: tuple[Tensor, ...], mu: Tensor
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """k (N, B, m), K (N, B, m, d), dV1 (B,), dV2 (B,) and a (B,) flag: Quu + mu s I was not positive definite
+    at some step (those starts' k, K are meaningless)."""
+    fx, fu, lx, lxx, VxT, VxxT, w = derivs
+    N, B, m = U.shape
+    q = problem.control_cost
+    scale = problem.dt * torch.diagonal(q).mean()
+    eye = torch.eye(m, dtype=U.dtype, device=U.device)
+    k = U.new_empty(N, B, m)
+    K = U.new_empty(N, B, m, fx.shape[-1])
+    dV1 = U.new_zeros(B)
+    dV2 = U.new_zeros(B)
+    failed = torch.zeros(B, dtype=torch.bool, device=U.device)
+    Vx, Vxx = VxT, VxxT
+    for n in range(N - 1, -1, -1):
+        fxT, fuT = fx[n].mT, fu[n].mT
+        luu = (w[n] * problem.dt)[..., None] * q  # (B, m, m)
+        Qx = lx[n] + (fxT @ Vx.unsqueeze(-1)).squeeze(-1)
+        Qu = luu @ U[n].unsqueeze(-1)
+        Qu = Qu.squeeze(-1) + (fuT @ Vx.unsqueeze(-1)).squeeze(-1)
+        VxxFx = Vxx @ fx[n]
+        Qxx = lxx[n] + fxT @ VxxFx
+        Quu = luu + fuT @ Vxx @ fu[n]
+        Qux = fuT @ VxxFx
+        Quu_reg = Quu + (mu * scale)[:, None, None] * eye
+        L, info = torch.linalg.cholesky_ex(Quu_reg)
+        bad = info != 0
+        failed |= bad
+        # Solve with identity in place of the failed factors, so one bad start cannot poison the batch.
+        L = torch.where(bad[:, None, None], eye, L)
+        sol = -torch.cholesky_solve(torch.cat([Qu.unsqueeze(-1), Qux], dim=-1), L)
+        k[n], K[n] = sol[..., 0], sol[..., 1:]
+        kn, Kn = sol[..., :1], sol[..., 1:]
+        KT = Kn.mT
+        Vx = Qx + (KT @ Quu @ kn + KT @ Qu.unsqueeze(-1) + Qux.mT @ kn).squeeze(-1)
+        Vxx = Qxx + KT @ Quu @ Kn + KT @ Qux + Qux.mT @ Kn
+        Vxx = 0.5 * (Vxx + Vxx.mT)
+        dV1 = dV1 + (kn.mT @ Qu.unsqueeze(-1)).reshape(B)
+        dV2 = dV2 + 0.5 * (kn.mT @ Quu @ kn).reshape(B)
+    return k, K, dV1, dV2, failed
+
+
+@dataclass
+class _Step:
+    """One iteration's outcome for a subset of starts (the shapes of ``ilqr``'s tensors, restricted)."""
+
+    states: Tensor
+    controls: Tensor
+    gains: Tensor
+    cost: Tensor
+    mu: Tensor
+    accepted: Tensor  # an update was taken
+    converged: Tensor
+    stalled: Tensor  # mu went past mu_max
+
+
+def _iterate(
+    problem: Problem, starts: Tensor, X: Tensor, U: Tensor, K: Tensor, J: Tensor, mu: Tensor, settings: ILQRSettings
+) -> _Step:
+    """One backward pass and line search for the starts (b,) still running."""
+    N, b, m = U.shape
+    zeros = torch.zeros(b, dtype=torch.bool, device=U.device)
+    threshold = settings.tolerance * (1.0 + J.abs())
+    derivs = _derivatives(problem, X, U)
+    # Raise mu until Quu is positive definite for every start, or the start gives up at mu_max.
+    stalled = zeros
+    while True:
+        k, K_new, dV1, dV2, failed = _backward(problem, U, derivs, mu)
+        failed &= ~stalled
+        if not failed.any():
+            break
+        mu = torch.where(failed, torch.clamp_min(mu * settings.mu_factor, settings.mu_min), mu)
+        stalled = stalled | (failed & (mu > settings.mu_max))
+    K = torch.where(stalled[None, :, None, None], K, K_new)
+    # dV1 = sum k'Qu < 0 is the model's first-order decrease: nothing left to gain means converged.
+    converged = ~stalled & (-(dV1 + dV2) < threshold)
+    searching = ~(stalled | converged)
+
+    # Every line-search step in one batch of A*b rows: row a*b + i is start i with step alphas[a].
+    alphas = 0.5 ** torch.arange(settings.line_search_steps, dtype=U.dtype, device=U.device)  # (A,)
+    A = alphas.shape[0]
+    U_try = (U.unsqueeze(0) + alphas[:, None, None, None] * k.unsqueeze(0)).transpose(0, 1).reshape(N, A * b, m)
+    controller = TrackingController(problem, U_try, X.repeat(1, A, 1), K_new.repeat(1, A, 1, 1))
+    trial = rollout(problem, controller, starts.repeat(A, 1))
+    J_try = -trial.returns.reshape(A, b)
+    predicted = -(alphas[:, None] * dV1 + alphas[:, None] ** 2 * dV2)  # (A, b), positive
+    accept = ((J - J_try) >= settings.armijo * predicted) & torch.isfinite(J_try)
+    accepted = accept.any(dim=0) & searching
+    first = torch.argmax(accept.to(torch.int8), dim=0)  # the largest accepted alpha per start
+    cols = torch.arange(b, device=U.device)
+    rows = first * b + cols
+    J_new = torch.where(accepted, J_try[first, cols], J)
+    converged |= accepted & (J - J_new < threshold)
+    # Success relaxes the regularisation towards Gauss-Newton; failure stiffens it.
+    relaxed = mu / settings.mu_factor
+    relaxed = torch.where(relaxed < settings.mu_min, torch.zeros_like(relaxed), relaxed)
+    stiffened = torch.clamp_min(mu * settings.mu_factor, settings.mu_min)
+    mu = torch.where(accepted, relaxed, torch.where(searching, stiffened, mu))
+    stalled |= searching & ~accepted & (mu > settings.mu_max)
+    return _Step(
+        states=torch.where(accepted[None, :, None], trial.states[:, rows], X),
+        controls=torch.where(accepted[None, :, None], trial.controls[:, rows], U),
+        gains=K,
+        cost=J_new,
+        mu=mu,
+        accepted=accepted,
+        converged=converged,
+        stalled=stalled,
+    )
+
+
+def ilqr(
+    problem: Problem,
+    starts: Tensor,
+    settings: ILQRSettings | None = None,
+    initial_controls: Tensor | None = None,
+) -> ILQRResult:
+    """Run one iLQR per row of ``starts`` (B, d), all at once.
+
+    Args:
+        problem: the control problem; a diffusion is ignored (iLQR plans on the noise-free dynamics).
+        starts: (B, d) start states, in the problem's dtype and device.
+        settings: ILQRSettings; defaults to ILQRSettings().
+        initial_controls: (N, B, m); zeros (the paper's choice) when None.
+    """
+    settings = settings or ILQRSettings()
+    begin = time.perf_counter()
+    if problem.stochastic:
+        problem = dataclasses.replace(problem, diffusion=None)
+    if starts.ndim != 2 or starts.shape[1] != problem.state_dim:
+        raise ValueError(f"ilqr: starts must have shape (B, {problem.state_dim}), got {tuple(starts.shape)}")
+    problem.check(starts)
+    N, B, d, m = problem.n_steps, starts.shape[0], problem.state_dim, problem.control_dim
+    if initial_controls is None:
+        initial_controls = starts.new_zeros(N, B, m)
+    elif initial_controls.shape != (N, B, m):
+        raise ValueError(f"ilqr: initial_controls must have shape ({N}, {B}, {m}), got {tuple(initial_controls.shape)}")
+
+    traj = rollout(problem, TrackingController(problem, initial_controls), starts)
+    X, U, J = traj.states, traj.controls, -traj.returns
+    K = starts.new_zeros(N, B, m, d)
+    mu = starts.new_full((B,), settings.mu_initial)
+    iterations = torch.zeros(B, dtype=torch.long, device=starts.device)
+    converged = torch.zeros(B, dtype=torch.bool, device=starts.device)
+    stalled = torch.zeros_like(converged)
+    history = [float(J.mean())]
+    for _ in range(settings.max_iterations):
+        # Only the starts still running are computed: late iterations are cheap once most have converged.
+        idx = torch.nonzero(~(converged | stalled)).squeeze(1)
+        if idx.numel() == 0:
+            break
+        step = _iterate(problem, starts[idx], X[:, idx], U[:, idx], K[:, idx], J[idx], mu[idx], settings)
+        X[:, idx], U[:, idx], K[:, idx], J[idx], mu[idx] = step.states, step.controls, step.gains, step.cost, step.mu
+        iterations[idx] += step.accepted.long()
+        converged[idx] = step.converged
+        stalled[idx] = step.stalled
+        history.append(float(J.mean()))
+
+    return ILQRResult(
+        states=X,
+        controls=U,
+        gains=K,
+        cost=J,
+        iterations=iterations,
+        converged=converged,
+        regularisation=mu,
+        history=history,
+        seconds=time.perf_counter() - begin,
+        problem=problem,
+    )
