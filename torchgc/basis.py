@@ -83,7 +83,7 @@ class MixtureBasis(nn.Module):
     def responsibilities(self, x: Tensor) -> Tensor:
         """alpha(x): (B, k). A softmax over log-weights, so points far from every centre stay finite."""
         diff = x[:, None, :] - self.centres
-        logits = -torch.einsum("bki,ij,bkj->bk", diff, self.precision, diff)
+        logits = -((diff @ self.precision) * diff).sum(-1)
         return torch.softmax(logits, dim=-1)
 
     def features(self, x: Tensor) -> Tensor:

@@ -30,7 +30,6 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal
 
 import torch
 from torch import Tensor
@@ -77,7 +76,7 @@ class SolverSettings:
     hessian_clamp: float | None = 1.0
     max_growth: float = 1e6
     max_residual: float = 0.9
-    factorization: Literal["cached", "lstsq"] = "cached"
+    factorization: str = "cached"
 
     def __post_init__(self) -> None:
         if self.ridge < 0 or self.jacobian_weight <= 0 or self.curvature_weight < 0:
@@ -195,34 +194,34 @@ def solve(
     if not problem.reward_depends_on_time:
         g_const = reward_jet(0.0)
 
+    # Basis values and derivatives stacked, so that one product gives p, J_p, d2 p (and d3 p) at X.
+    n_rows = 1 + d + d * d + (d**3 if stochastic else 0)
+    Phi_stack = torch.cat([Phi[0][:, None], Phi[1]] + [P.reshape(m, d**k, -1) for k, P in enumerate(Phi) if k >= 2], 1)
+    Phi_stack = Phi_stack.reshape(m * n_rows, -1)
+    # Terms whose coefficients vanish at every point (zero drift, constant b) are skipped.
+    has_drift = bool(A0.any() or A1.any() or A2.any())
+    varying_b = bool(M1.any() or M2.any())
+
     def targets(W: Tensor, s: float) -> tuple[Tensor, Tensor]:
-        P0 = Phi[0] @ W
-        P1 = torch.einsum("mjK,Ka->maj", Phi[1], W)
-        P2 = torch.einsum("mjlK,Ka->majl", Phi[2], W)
+        P = (Phi_stack @ W).reshape(m, n_rows, d).transpose(1, 2)  # (m, a, derivative index)
+        P0, P1 = P[:, :, 0], P[:, :, 1 : 1 + d]
+        P2 = P[:, :, 1 + d : 1 + d + d * d].reshape(m, d, d, d)
         g1, g2 = g_const if not problem.reward_depends_on_time else reward_jet(s)
-        MP1 = torch.einsum("mab,mbj->maj", M0, P1)
-        pM1 = torch.einsum("ma,mabj->mbj", P0, M1)
-        grad_h = (
-            g1
-            + torch.einsum("ma,maj->mj", P0, MP1)
-            + 0.5 * torch.einsum("mbj,mb->mj", pM1, P0)
-            + torch.einsum("maj,ma->mj", A1, P0)
-            + torch.einsum("ma,maj->mj", A0, P1)
-        )
-        H = (
-            g2
-            + torch.einsum("mal,maj->mjl", P1, MP1)
-            + torch.einsum("mbl,mbj->mjl", pM1, P1)
-            + torch.einsum("ma,mab,mbjl->mjl", P0, M0, P2)
-            + torch.einsum("mbj,mbl->mjl", pM1, P1)
-            + 0.5 * torch.einsum("ma,mabjl,mb->mjl", P0, M2, P0)
-            + torch.einsum("majl,ma->mjl", A2, P0)
-            + torch.einsum("maj,mal->mjl", A1, P1)
-            + torch.einsum("mal,maj->mjl", A1, P1)
-            + torch.einsum("ma,majl->mjl", A0, P2)
-        )
+        MP1 = M0 @ P1
+        pM0 = (P0[:, None, :] @ M0).squeeze(1)
+        grad_h = g1 + (P0[:, None, :] @ MP1).squeeze(1)
+        H = g2 + P1.mT @ MP1 + torch.einsum("mb,mbjl->mjl", pM0, P2)
+        if varying_b:
+            pM1 = torch.einsum("ma,mabj->mbj", P0, M1)
+            T = pM1.mT @ P1
+            grad_h = grad_h + 0.5 * (P0[:, None, :] @ pM1).squeeze(1)
+            H = H + T + T.mT + 0.5 * torch.einsum("mb,mbjl->mjl", P0, torch.einsum("ma,mabjl->mbjl", P0, M2))
+        if has_drift:
+            grad_h = grad_h + (P0[:, None, :] @ A1).squeeze(1) + (A0[:, None, :] @ P1).squeeze(1)
+            AP = A1.mT @ P1
+            H = H + torch.einsum("majl,ma->mjl", A2, P0) + AP + AP.mT + torch.einsum("ma,majl->mjl", A0, P2)
         if stochastic:
-            P3 = torch.einsum("mjlrK,Ka->majlr", Phi[3], W)
+            P3 = P[:, :, 1 + d + d * d :].reshape(m, d, d, d, d)
             grad_h = grad_h + 0.5 * (torch.einsum("mabj,mab->mj", D1, P1) + torch.einsum("mab,mabj->mj", D0, P2))
             D1P2 = torch.einsum("mabj,mabl->mjl", D1, P2)
             H = H + 0.5 * (

@@ -1,0 +1,21 @@
+# Scenario A of SCENARIOS.md (paper VII-A): a kinematic point mass and a sideways U opening towards -x1.
+name: point_mass_u
+seed: 0
+problem:
+  system: point_mass
+  goal: [8.0, 3.0]
+  goal_weight: [[10.0, 0.0], [0.0, 10.0]]   # Lambda
+  control_cost: [[1.0, 0.0], [0.0, 1.0]]    # q
+  obstacles:                                # 69 bumps 0.25 apart, alpha 150, Sigma 0.5 I
+    - {start: [5.5, -0.5], end: [5.5, 6.5], spacing: 0.25, alpha: 150.0, covariance: [[0.5, 0.0], [0.0, 0.5]]}
+    - {start: [0.5, -0.5], end: [5.25, -0.5], spacing: 0.25, alpha: 150.0, covariance: [[0.5, 0.0], [0.0, 0.5]]}
+    - {start: [0.5, 6.5], end: [5.25, 6.5], spacing: 0.25, alpha: 150.0, covariance: [[0.5, 0.0], [0.0, 0.5]]}
+  diffusion: null
+  horizon: 5.0
+  dt: 0.01
+solver:
+  centres: {low: [-3.0, -3.0], high: [9.0, 9.0], grid: [13, 13]}   # = collocation points (the paper's)
+  precision: [[0.4, 0.0], [0.0, 0.4]]                              # S = I / 2.5
+evaluation:
+  starts: {low: [-3.0, -3.0], high: [9.0, 9.0], grid: [13, 13]}
+methods: {}

@@ -1,0 +1,77 @@
+"""Figures of a run: the common ones here, system-specific ones from SYSTEM_FIGURES.
+
+A system figure module has ``figures(ctx, results) -> dict[str, matplotlib.figure.Figure]``.
+Figures are drawn with the non-interactive Agg backend; the runner logs and saves them.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import torch  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+
+from ..context import MethodResult, RunContext  # noqa: E402
+
+SYSTEM_FIGURES: dict[str, str] = {}
+
+
+def fit_diagnostics(ctx: RunContext) -> Figure:
+    """Per-step fit residual, weight norm, largest target Hessian eigenvalue and clamped share against t."""
+    diag = ctx.solution.diagnostics
+    t = torch.arange(diag["residual"].shape[0]) * ctx.problem.dt
+    fig, axes = plt.subplots(2, 2, figsize=(9, 6), sharex=True)
+    panels = [
+        ("residual", "relative fit residual", True),
+        ("weight_norm", "weight norm", True),
+        ("max_hessian_eigenvalue", "largest target Hessian eigenvalue (before clamp)", False),
+        ("clamped_fraction", "share of points clamped", False),
+    ]
+    for ax, (key, title, log) in zip(axes.flat, panels):
+        ax.plot(t, diag[key])
+        ax.set_title(title, fontsize=9)
+        if log:
+            ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+    for ax in axes[1]:
+        ax.set_xlabel("t [s]")
+    fig.suptitle(f"{ctx.cfg.solver.method}: backward-pass diagnostics ({ctx.cfg.name})")
+    fig.tight_layout()
+    return fig
+
+
+def state_trajectories(ctx: RunContext, results: dict[str, MethodResult]) -> Figure:
+    """For 2-D states: each method's trajectories from every start, with the t = 0 value-gradient field."""
+    methods = [(n, r) for n, r in results.items() if r.evaluation is not None]
+    fig, axes = plt.subplots(1, len(methods), figsize=(5 * len(methods), 4.6), squeeze=False)
+    c = ctx.cfg.solver.centres
+    gx, gy = torch.meshgrid(
+        torch.linspace(c.low[0], c.high[0], 21), torch.linspace(c.low[1], c.high[1], 21), indexing="ij"
+    )
+    pts = torch.stack([gx.flatten(), gy.flatten()], -1).to(ctx.starts)
+    with torch.no_grad():
+        p = ctx.solution.policy.value_gradient(torch.zeros_like(pts[:, 0]), pts).cpu()
+    for ax, (name, res) in zip(axes[0], methods):
+        ax.quiver(gx, gy, p[:, 0].reshape(21, 21), p[:, 1].reshape(21, 21), color="0.75", angles="xy")
+        states = res.evaluation.trajectories.states[:, : ctx.starts.shape[0]].cpu()
+        ax.plot(states[:, :, 0], states[:, :, 1], lw=0.7)
+        ax.plot(states[0, :, 0], states[0, :, 1], "k.", ms=3)
+        ax.set_title(f"{name}: average reward {res.metrics['avg_reward']:.3g}", fontsize=10)
+        ax.set_xlabel("x1")
+        ax.set_ylabel("x2")
+    fig.tight_layout()
+    return fig
+
+
+def run_figures(ctx: RunContext, results: dict[str, MethodResult]) -> dict[str, Figure]:
+    figs = {"fit_diagnostics": fit_diagnostics(ctx)}
+    system = ctx.cfg.problem.system
+    if system in SYSTEM_FIGURES:
+        figs.update(importlib.import_module(SYSTEM_FIGURES[system]).figures(ctx, results))
+    elif ctx.problem.state_dim == 2:
+        figs["trajectories"] = state_trajectories(ctx, results)
+    return figs

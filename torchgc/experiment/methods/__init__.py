@@ -1,0 +1,34 @@
+"""Methods reported beside the main solution, found by name from a config's ``methods:`` mapping.
+
+Each entry is a module with ``Config`` (a dataclass: the keys of ``methods.<name>:``) and
+``run(ctx: RunContext, config) -> MethodResult``.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from ..config import ConfigError
+from ..context import MethodResult, RunContext
+
+METHODS: dict[str, str] = {
+    "riccati": "torchgc.experiment.methods.riccati",
+}
+
+
+def run_method(name: str, options: Any, ctx: RunContext) -> MethodResult:
+    if name not in METHODS:
+        raise ConfigError(f"config key 'methods.{name}': unknown method; known methods: {', '.join(sorted(METHODS))}")
+    module = importlib.import_module(METHODS[name])
+    try:
+        merged = OmegaConf.merge(OmegaConf.structured(module.Config), options or {})
+        config = OmegaConf.to_object(merged)
+    except OmegaConfBaseException as e:
+        raise ConfigError(
+            f"config key 'methods.{name}.{getattr(e, 'full_key', '')}': {str(e).splitlines()[0]}"
+        ) from None
+    return module.run(ctx, config)

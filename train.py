@@ -1,0 +1,58 @@
+#!/usr/bin/env python
+"""Solve a control problem by gradient collocation, evaluate it against the config's methods, log everything.
+
+    python train.py                                   # the default job: configs/point_mass_u.yaml
+    python train.py --config configs/lqr.yaml         # any config
+    python train.py --config configs/lqr.yaml --run-dir runs/mine solver.ridge=1e-10 evaluation.samples=16
+
+Outputs go to runs/<name>-<timestamp>/ (config.yaml, metrics.json, tensorboard events, policy files, PNGs);
+watch them with ``tensorboard --logdir runs``. Config keys: docs/CONFIG.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "point_mass_u.yaml"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="YAML config (default: %(default)s)")
+    parser.add_argument("--run-dir", type=Path, default=None, help="output directory (default: runs/<name>-<time>)")
+    parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    parser.add_argument("overrides", nargs="*", help="dotted config overrides, e.g. solver.ridge=1e-10")
+    args = parser.parse_args(argv)
+
+    from torchgc.experiment.config import ConfigError, load_config
+    from torchgc.experiment.runner import new_run_dir, run
+    from torchgc.solver import DivergenceError
+
+    try:
+        cfg = load_config(args.config, args.overrides)
+        run_dir = args.run_dir or new_run_dir(cfg)
+        metrics = run(cfg, run_dir, progress=not args.no_progress)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except DivergenceError as e:
+        print(f"error: {e}\nno policy was written; see {run_dir}/metrics.json", file=sys.stderr)
+        return 3
+    print(f"run directory: {run_dir}")
+    for name, m in metrics["methods"].items():
+        extra = f" +- {m['stderr']:.2g}" if m.get("stderr") else ""
+        print(
+            f"  {name:>22}: average reward {m['avg_reward']:.6g}{extra}   "
+            f"solve {m['solve_seconds']:.3g} s   eval {m['eval_seconds']:.3g} s"
+        )
+    for row in metrics.get("sweep", []):
+        shown = "diverged" if row["diverged"] else f"{row['avg_reward']:.6g}"
+        print(f"  sweep {'x'.join(map(str, row['grid'])):>7}: {shown}")
+    print(f"total {metrics['total_seconds']:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
