@@ -42,9 +42,9 @@ SolverConfig = dataclasses.make_dataclass(
     [
         ("method", str, field(default="gradient_collocation")),
         ("centres", GridConfig, field(default=MISSING)),
-        ("collocation_points", Optional[GridConfig], field(default=None)),
+        ("collocation_points", Optional[GridConfig], field(default=None)),  # noqa: UP045 (OmegaConf needs Optional)
         ("precision", list[list[float]], field(default=MISSING)),
-        ("sweep", Optional[list[int]], field(default=None)),
+        ("sweep", Optional[list[int]], field(default=None)),  # noqa: UP045
         ("sweep_scale_precision", bool, field(default=True)),
     ]
     + [(f.name, _hints[f.name], field(default=f.default)) for f in dataclasses.fields(SolverSettings)],

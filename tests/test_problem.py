@@ -1,0 +1,57 @@
+import dataclasses
+
+import pytest
+import torch
+
+from torchgc.problem import ProblemShapeError
+from torchgc.solver import solve
+
+from .helpers import config_problem
+
+
+@pytest.fixture(scope="module")
+def lq():
+    _, _, problem, basis, _ = config_problem("lqr", ["problem.horizon=0.05"])
+    return problem, basis
+
+
+@pytest.mark.parametrize(
+    "field, bad, message",
+    [
+        ("drift", lambda x: x[:, 0], r"drift returned shape \(81,\) .* expected \(81, 2\)"),
+        (
+            "control_matrix",
+            lambda x: torch.ones_like(x),
+            r"control_matrix returned shape \(81, 2\) .* expected \(81, 2, 1\)",
+        ),
+        ("state_reward", lambda t, x: x, r"state_reward returned shape \(81, 2\) .* expected \(81,\)"),
+        ("terminal_reward", lambda x: x.float().sum(-1), r"terminal_reward returned torch.float32"),
+        ("diffusion", lambda x: torch.ones(x.shape[0], 3, 1, dtype=x.dtype), r"diffusion returned shape \(81, 3, 1\)"),
+    ],
+)
+def test_shape_contract_names_the_callable(lq, field, bad, message):
+    problem, basis = lq
+    with pytest.raises(ProblemShapeError, match=message):
+        solve(dataclasses.replace(problem, **{field: bad}), basis)
+
+
+def test_time_dependence_must_be_declared(lq):
+    problem, basis = lq
+    moving = dataclasses.replace(problem, state_reward=lambda t, x: -((x[:, 0] - t) ** 2))
+    with pytest.raises(ProblemShapeError, match="reward_depends_on_time"):
+        solve(moving, basis)
+    solve(dataclasses.replace(moving, reward_depends_on_time=True), basis)
+
+
+def test_invalid_problem_parameters(lq):
+    problem, _ = lq
+    with pytest.raises(ProblemShapeError, match="positive definite"):
+        dataclasses.replace(problem, control_cost=-torch.eye(1, dtype=torch.float64))
+    with pytest.raises(ValueError, match="horizon / dt must be an integer"):
+        dataclasses.replace(problem, dt=0.03)
+
+
+def test_states_must_match_problem_dtype(lq):
+    problem, _ = lq
+    with pytest.raises(ProblemShapeError, match="float32"):
+        problem.check(torch.zeros(3, 2, dtype=torch.float32))

@@ -1,0 +1,97 @@
+"""Gradient collocation against closed-form truth: linear-quadratic problems and the Riccati recursion."""
+
+import dataclasses
+
+import pytest
+import torch
+
+from torchgc.baselines.riccati import RiccatiPolicy, riccati_matrices
+from torchgc.rollout import evaluate
+from torchgc.solver import DivergenceError, SolverSettings, solve
+from torchgc.systems import build_problem
+from torchgc.systems.linear import matrices
+
+from .helpers import config_problem
+
+
+def riccati_policy(problem, sys_cfg):
+    m = matrices(sys_cfg)
+    P = riccati_matrices(m["A"], m["B"], m["Q"], m["R"], m["Qf"], problem.dt, problem.n_steps, problem.discount)
+    return RiccatiPolicy(problem, P)
+
+
+def max_relative_gradient_error(policy, reference, problem, x):
+    err = 0.0
+    for n in range(problem.n_steps + 1):
+        t = torch.full((x.shape[0],), n * problem.dt, dtype=x.dtype)
+        g, r = policy.value_gradient(t, x), reference.value_gradient(t, x)
+        err = max(err, float((g - r).norm() / r.norm()))
+    return err
+
+
+@pytest.mark.parametrize("overrides", [[], ["problem.discount=1.5"]], ids=["undiscounted", "discounted"])
+def test_lq_matches_riccati_at_every_step(overrides):
+    _, sys_cfg, problem, basis, starts = config_problem("lqr", overrides)
+    solution = solve(problem, basis)
+    exact = riccati_policy(problem, sys_cfg)
+    assert max_relative_gradient_error(solution.policy, exact, problem, starts) < 1e-6
+    assert max_relative_gradient_error(solution.policy, exact, problem, basis.centres) < 1e-6
+    gc, ric = evaluate(problem, solution.policy, starts), evaluate(problem, exact, starts)
+    assert abs(gc.avg_reward - ric.avg_reward) < 1e-4 * abs(ric.avg_reward)
+
+
+def test_lq_with_additive_noise():
+    cfg, sys_cfg, problem, basis, starts = config_problem("lqr", ["problem.C=[[0.3,0.0],[0.0,0.3]]"])
+    noisy = solve(problem, basis)
+    quiet = solve(build_problem("linear", dataclasses.replace(sys_cfg, C=None)), basis)
+    exact = riccati_policy(problem, sys_cfg)
+    # Additive noise only adds a constant to v: the gradient is the noise-free one.
+    assert max_relative_gradient_error(noisy.policy, quiet.policy, problem, starts) < 1e-7
+    assert max_relative_gradient_error(noisy.policy, exact, problem, starts) < 1e-6
+    gc = evaluate(problem, noisy.policy, starts, samples=32, seed=3)
+    ric = evaluate(problem, exact, starts, samples=32, seed=3)
+    assert gc.stderr > 0
+    assert abs(gc.avg_reward - ric.avg_reward) < gc.stderr
+    # The optimal expected return: -1/2 x'P_0 x minus the noise constant 1/2 sum_n dt Tr(C C' P_{n+1}).
+    C = torch.tensor(sys_cfg.C, dtype=torch.float64)
+    P = exact.P
+    const = 0.5 * problem.dt * torch.einsum("ij,nji->", C @ C.mT, P[1:])
+    value = float((-0.5 * torch.einsum("bi,ij,bj->b", starts, P[0], starts) - const).mean())
+    assert abs(gc.avg_reward - value) < 4 * gc.stderr + 0.01 * abs(value)
+
+
+def test_lstsq_path_matches_cached_factorisation():
+    _, _, problem, basis, starts = config_problem("lqr", ["problem.horizon=0.1"])
+    cached = solve(problem, basis)
+    direct = solve(problem, basis, settings=SolverSettings(factorization="lstsq"))
+    assert torch.allclose(cached.policy.weights, direct.policy.weights, rtol=1e-8, atol=1e-9)
+
+
+def test_divergence_is_detected_with_its_step():
+    # A convex terminal reward (value Hessian +5 I) makes the Riccati equation escape in finite time.
+    _, _, problem, basis, _ = config_problem("lqr", ["problem.Qf=[[-5.0,0.0],[0.0,-5.0]]", "problem.horizon=1.0"])
+    with pytest.raises(DivergenceError) as info:
+        solve(problem, basis, settings=SolverSettings(hessian_clamp=None))
+    assert 0 <= info.value.step < problem.n_steps
+    assert f"step {info.value.step}" in str(info.value) and "grew" in info.value.cause
+    # The clamp on the value Hessian is what keeps this problem finite.
+    solve(problem, basis, settings=SolverSettings(hessian_clamp=1.0))
+
+
+def test_non_finite_targets_stop_the_pass():
+    _, sys_cfg, problem, basis, _ = config_problem("lqr", ["problem.horizon=0.1"])
+    bad = dataclasses.replace(
+        problem, state_reward=lambda t, x: torch.where(t > 0.05, torch.nan, 0.0) * x[:, 0], reward_depends_on_time=True
+    )
+    with pytest.raises(DivergenceError, match="non-finite targets"):
+        solve(bad, basis)
+
+
+def test_u_shaped_obstacle_every_start_reaches_the_goal():
+    """Scenario A with the paper's 13x13 grid and the default stabilisation."""
+    cfg, _, problem, basis, starts = config_problem("point_mass_u")
+    solution = solve(problem, basis)
+    assert solution.diagnostics["weight_norm"].isfinite().all()
+    ev = evaluate(problem, solution.policy, starts)
+    goal = torch.tensor(cfg.problem.goal, dtype=torch.float64)
+    assert ((ev.final_states - goal).norm(dim=1) < 0.5).all()

@@ -1,0 +1,63 @@
+"""The real entry point, run as a user would (subprocess), on a tiny budget."""
+
+import json
+import subprocess
+import sys
+
+from tensorboard.backend.event_processing.event_accumulator import STORE_EVERYTHING_SIZE_GUIDANCE, EventAccumulator
+
+from .helpers import ROOT
+
+
+def train(*args, cwd=ROOT):
+    return subprocess.run(
+        [sys.executable, str(ROOT / "train.py"), "--no-progress", *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+
+
+def test_train_writes_a_complete_run(tmp_path):
+    run_dir = tmp_path / "run"
+    out = train("--config", "configs/lqr.yaml", "--run-dir", str(run_dir), "problem.horizon=0.5", "solver.sweep=[5,9]")
+    assert out.returncode == 0, out.stderr
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    gc, ric = metrics["methods"]["gradient_collocation"], metrics["methods"]["riccati"]
+    assert metrics["status"] == "ok"
+    assert abs(gc["avg_reward"] - ric["avg_reward"]) < 1e-4 * abs(ric["avg_reward"])
+    assert gc["solve_seconds"] > 0 and gc["eval_seconds"] > 0
+    assert [row["grid"] for row in metrics["sweep"]] == [[5, 5], [9, 9]]
+    for name in ("config.yaml", "policy.pt", "fit_diagnostics.png", "trajectories.png"):
+        assert (run_dir / name).is_file(), name
+    events = EventAccumulator(str(run_dir), size_guidance=STORE_EVERYTHING_SIZE_GUIDANCE)
+    events.Reload()
+    tags = events.Tags()
+    assert len(events.Scalars("fit/residual")) == 51
+    assert "eval/riccati/avg_reward" in tags["scalars"] and "fig/fit_diagnostics" in tags["images"]
+    assert "gradient_collocation" in out.stdout and "riccati" in out.stdout
+    # never overwrite a run
+    again = train("--config", "configs/lqr.yaml", "--run-dir", str(run_dir))
+    assert again.returncode == 2 and "not empty" in again.stderr
+
+
+def test_train_reports_divergence_and_writes_no_result(tmp_path):
+    run_dir = tmp_path / "run"
+    out = train(
+        "--config",
+        "configs/lqr.yaml",
+        "--run-dir",
+        str(run_dir),
+        "problem.Qf=[[-5.0,0.0],[0.0,-5.0]]",
+        "solver.hessian_clamp=null",
+    )
+    assert out.returncode == 3 and "failed at step" in out.stderr
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert metrics["status"] == "failed" and "avg_reward" not in json.dumps(metrics)
+    assert not (run_dir / "policy.pt").exists()
+
+
+def test_train_rejects_a_config_typo(tmp_path):
+    out = train("--config", "configs/lqr.yaml", "--run-dir", str(tmp_path / "r"), "evaluation.sampels=3")
+    assert out.returncode == 2 and "evaluation.sampels" in out.stderr
