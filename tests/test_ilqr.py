@@ -23,9 +23,6 @@ LQR = dict(
     dt=0.01,
 )
 
-# Small tensors on 2 shared cores: one thread is several times faster (ECOSYSTEM.md, Threads).
-torch.set_num_threads(1)
-
 
 def discrete_lqr(config: dict) -> tuple[torch.Tensor, torch.Tensor]:
     """Value matrices P_n (N+1, d, d) and gains K_n (N, m, d) of the Euler-discretised problem.

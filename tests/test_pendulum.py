@@ -10,9 +10,6 @@ from torchgc.derivatives import jet
 from torchgc.systems import build_problem, system_config
 from torchgc.systems.pendulum import Config
 
-# Small tensors on 2 shared cores: one thread is several times faster (ECOSYSTEM.md, Threads).
-torch.set_num_threads(1)
-
 
 def _states(n: int = 64, dtype=torch.float64) -> torch.Tensor:
     g = torch.Generator().manual_seed(0)

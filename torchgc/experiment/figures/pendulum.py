@@ -1,0 +1,84 @@
+"""Pendulum figures (scenario C): the phase portrait over GC's torque field, and theta(t), torque(t) per method.
+
+Notation: states (N+1, B, 2) = (theta, thetadot), controls (N, B, 1) = torque, for the B start states.
+"""
+
+from __future__ import annotations
+
+import math
+
+import matplotlib.pyplot as plt
+import torch
+from matplotlib.figure import Figure
+
+from ..context import MethodResult, RunContext
+
+# Starts shown over time: hanging at rest (the pumping swing-up), hanging with some speed, already upright
+# at -pi (a full turn to the goal's branch), and at 2 pi (half a turn back).
+_SHOWCASE = ((0.0, 0.0), (0.0, 2.5), (-math.pi, 0.0), (2 * math.pi, 0.0))
+
+
+def _methods(results: dict[str, MethodResult]) -> list[tuple[str, MethodResult]]:
+    return [(n, r) for n, r in results.items() if r.evaluation is not None]
+
+
+def phase_portrait(ctx: RunContext, results: dict[str, MethodResult]) -> Figure:
+    """Each method's trajectories in (theta, thetadot); the GC torque u(0, x) as the background."""
+    methods = _methods(results)
+    c = ctx.cfg.solver.centres
+    n = 121
+    th, om = torch.meshgrid(
+        torch.linspace(c.low[0], c.high[0], n), torch.linspace(c.low[1], c.high[1], n), indexing="ij"
+    )
+    pts = torch.stack([th.flatten(), om.flatten()], -1).to(ctx.starts)
+    with torch.no_grad():
+        u = ctx.solution.policy(torch.zeros_like(pts[:, 0]), pts)[:, 0].reshape(n, n).cpu()
+    limit = float(u.abs().quantile(0.98))
+    fig, axes = plt.subplots(1, len(methods), figsize=(6 * len(methods), 4.8), squeeze=False)
+    for ax, (name, res) in zip(axes[0], methods):
+        mesh = ax.pcolormesh(th, om, u, cmap="RdBu_r", vmin=-limit, vmax=limit, shading="auto")
+        states = res.evaluation.trajectories.states[:, : ctx.starts.shape[0]].cpu()
+        ax.plot(states[:, :, 0], states[:, :, 1], color="k", lw=0.35, alpha=0.5)
+        ax.plot(states[-1, :, 0], states[-1, :, 1], ".", color="tab:orange", ms=3, label="x(T)")
+        ax.plot([math.pi], [0.0], "*", color="gold", mec="k", ms=14, label="goal (pi, 0)")
+        ax.set_xlim(float(th.min()) - 0.5, float(th.max()) + 0.5)
+        ax.set_ylim(float(om.min()) - 3, float(om.max()) + 3)
+        ax.set_title(f"{name}: average reward {res.metrics['avg_reward']:.4g}", fontsize=10)
+        ax.set_xlabel("theta [rad]  (0 hangs down)")
+        ax.set_ylabel("thetadot [rad/s]")
+        ax.legend(loc="lower right", fontsize=8)
+    fig.colorbar(mesh, ax=axes[0].tolist(), label="GC torque u(t=0, x)")
+    fig.suptitle("Pendulum: trajectories from every start over the GC policy at t = 0")
+    return fig
+
+
+def time_series(ctx: RunContext, results: dict[str, MethodResult]) -> Figure:
+    """theta(t) (top) and torque(t) (bottom) from a few starts, one column per method."""
+    methods = _methods(results)
+    starts = ctx.starts.cpu()
+    chosen = [int(((starts - torch.tensor(s, dtype=starts.dtype)) ** 2).sum(-1).argmin()) for s in _SHOWCASE]
+    t = torch.arange(ctx.problem.n_steps + 1) * ctx.problem.dt
+    fig, axes = plt.subplots(2, len(methods), figsize=(6 * len(methods), 6.5), sharex=True, squeeze=False)
+    for col, (name, res) in enumerate(methods):
+        traj = res.evaluation.trajectories
+        returns = res.evaluation.returns[0].cpu()
+        for i in chosen:
+            x0 = starts[i]
+            label = f"x0 = ({x0[0]:.2f}, {x0[1]:.2f}), return {returns[i]:.3g}"
+            (line,) = axes[0, col].plot(t, traj.states[:, i, 0].cpu(), label=label)
+            axes[1, col].plot(t[:-1], traj.controls[:, i, 0].cpu(), color=line.get_color())
+        axes[0, col].axhline(math.pi, color="k", ls="--", lw=0.8)
+        axes[0, col].set_title(f"{name}", fontsize=10)
+        axes[0, col].set_ylabel("theta [rad]  (goal pi, dashed)")
+        axes[1, col].set_ylabel("torque")
+        axes[1, col].set_xlabel("t [s]")
+        axes[0, col].legend(fontsize=7)
+        for ax in axes[:, col]:
+            ax.grid(alpha=0.3)
+    fig.suptitle("Pendulum swing-up: angle and torque over time")
+    fig.tight_layout()
+    return fig
+
+
+def figures(ctx: RunContext, results: dict[str, MethodResult]) -> dict[str, Figure]:
+    return {"phase_portrait": phase_portrait(ctx, results), "swing_up": time_series(ctx, results)}
