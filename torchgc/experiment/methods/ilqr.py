@@ -4,12 +4,18 @@ Both of its controllers are replayed by the common simulator: the open-loop cont
 ``avg_reward``, the paper's comparison: iLQR plans a control sequence per start) and the tracking law
 u = u_n + K_n (x - x_n). On a deterministic problem the two coincide to rounding, since the replay retraces
 the planned trajectory; with noise the feedback law is the fairer comparison and is reported beside it.
+
+With ``refine: true`` a second iLQR starts from gradient collocation's closed-loop controls. It finds the
+local optimum in GC's basin, so per start max(GC, iLQR, refined) is the best return known (an achieved return,
+hence a bound the true optimum is at least as good as), and each method's gap to it is reported.
 """
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import field
+
+import torch
 
 from ...baselines.ilqr import ILQRSettings, ilqr
 from ...rollout import evaluate
@@ -19,7 +25,7 @@ from ..context import MethodResult, RunContext
 # The options are ILQRSettings' fields (one source of names and defaults) plus the headline controller.
 Config = dataclasses.make_dataclass(
     "Config",
-    [("headline", str, field(default="open_loop"))]
+    [("headline", str, field(default="open_loop")), ("refine", bool, field(default=False))]
     + [(f.name, f.type, field(default=f.default)) for f in dataclasses.fields(ILQRSettings)],
 )
 
@@ -55,8 +61,31 @@ def run(ctx: RunContext, config) -> MethodResult:
     for name, ev in evaluations.items():
         metrics[f"avg_reward_{name}"] = ev.avg_reward
         metrics[f"eval_seconds_{name}"] = ev.seconds
+    if config.refine:
+        metrics.update(_refine(ctx, settings, headline.returns.mean(0)))
     controller = getattr(result, config.headline)()
     return MethodResult(metrics, headline, controller)
+
+
+def _refine(ctx: RunContext, settings: ILQRSettings, ilqr_returns) -> dict:
+    """iLQR warm-started from GC's controls; the best known return per start and each method's gap to it."""
+    gc = ctx.results.get("gradient_collocation")
+    if gc is None or gc.evaluation is None:
+        raise ConfigError("config key 'methods.ilqr.refine': needs the gradient_collocation solution")
+    B = ctx.starts.shape[0]
+    refined = ilqr(ctx.problem, ctx.starts, settings, gc.evaluation.trajectories.controls[:, :B].clone())
+    ev = evaluate(ctx.problem, refined.open_loop(), ctx.starts, ctx.samples, ctx.seed)
+    gc_returns = gc.evaluation.returns.mean(0)
+    best = torch.stack([gc_returns, ilqr_returns, ev.returns.mean(0)]).amax(0)
+    return {
+        "refined_from_gc_avg_reward": ev.avg_reward,
+        "refined_from_gc_solve_seconds": refined.seconds,
+        "best_known_avg_reward": float(best.mean()),
+        "gap_to_best_known": {
+            "gradient_collocation": float((best - gc_returns).mean()),
+            "ilqr": float((best - ilqr_returns).mean()),
+        },
+    }
 
 
 __all__ = ["Config", "run"]
