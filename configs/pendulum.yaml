@@ -18,7 +18,15 @@ problem:
 solver:
   # 21x21 centres = collocation points = start states over theta in [-pi, 3 pi], thetadot in [-5, 5].
   centres: {low: [-3.141592653589793, -5.0], high: [9.42477796076938, 5.0], grid: [21, 21]}
-  precision: [[1.0, 0.0], [0.0, 1.0]]   # PLACEHOLDER until the sweep
+  # S is not given by the paper for this experiment. S = c diag(1/h_theta^2, 1/h_thetadot^2) with the grid
+  # spacings h = (pi/5, 0.5), chosen by measured average reward: c = 1.2, 1.4, 1.6, 1.8, 2.0 gave
+  # -17.99, -16.96, -16.27, -16.65, -17.62 (with the stabilisation below). c = 1.6:
+  precision: [[4.052847345693511, 0.0], [0.0, 6.4]]
+  # Stabilisation, chosen by measured average reward (README of issue 4's note / the report): the default
+  # clamp of 1 on the target Hessian removes the positive curvature this value genuinely has (-35.0 at c = 0.8);
+  # clamp 30 with curvature rows at 0.1 gave -16.27; no clamp, or curvature 0, diverges.
+  hessian_clamp: 30.0
+  curvature_weight: 0.1
 evaluation:
   starts: {low: [-3.141592653589793, -5.0], high: [9.42477796076938, 5.0], grid: [21, 21]}
 methods:

@@ -23,7 +23,8 @@ def _methods(results: dict[str, MethodResult]) -> list[tuple[str, MethodResult]]
 
 
 def phase_portrait(ctx: RunContext, results: dict[str, MethodResult]) -> Figure:
-    """Each method's trajectories in (theta, thetadot); the GC torque u(0, x) as the background."""
+    """Each method's trajectories in (theta, thetadot), every 4th start for legibility; under GC's panel its
+    torque u(0, x) (iLQR has no policy field: its controls belong to one start each)."""
     methods = _methods(results)
     c = ctx.cfg.solver.centres
     n = 121
@@ -36,10 +37,13 @@ def phase_portrait(ctx: RunContext, results: dict[str, MethodResult]) -> Figure:
     limit = float(u.abs().quantile(0.98))
     fig, axes = plt.subplots(1, len(methods), figsize=(6 * len(methods), 4.8), squeeze=False)
     for ax, (name, res) in zip(axes[0], methods):
-        mesh = ax.pcolormesh(th, om, u, cmap="RdBu_r", vmin=-limit, vmax=limit, shading="auto")
-        states = res.evaluation.trajectories.states[:, : ctx.starts.shape[0]].cpu()
-        ax.plot(states[:, :, 0], states[:, :, 1], color="k", lw=0.35, alpha=0.5)
-        ax.plot(states[-1, :, 0], states[-1, :, 1], ".", color="tab:orange", ms=3, label="x(T)")
+        if res.controller is ctx.solution.policy:
+            mesh = ax.pcolormesh(th, om, u, cmap="RdBu_r", vmin=-limit, vmax=limit, shading="auto")
+            fig.colorbar(mesh, ax=ax, label=f"{name} torque u(t=0, x)")
+        states = res.evaluation.trajectories.states[:, : ctx.starts.shape[0] : 4].cpu()
+        ax.plot(states[:, :, 0], states[:, :, 1], color="k", lw=0.4, alpha=0.6)
+        ax.plot(states[0, :, 0], states[0, :, 1], "k.", ms=2)
+        ax.plot(states[-1, :, 0], states[-1, :, 1], ".", color="tab:orange", ms=4, label="x(T)")
         ax.plot([math.pi], [0.0], "*", color="gold", mec="k", ms=14, label="goal (pi, 0)")
         ax.set_xlim(float(th.min()) - 0.5, float(th.max()) + 0.5)
         ax.set_ylim(float(om.min()) - 3, float(om.max()) + 3)
@@ -47,8 +51,8 @@ def phase_portrait(ctx: RunContext, results: dict[str, MethodResult]) -> Figure:
         ax.set_xlabel("theta [rad]  (0 hangs down)")
         ax.set_ylabel("thetadot [rad/s]")
         ax.legend(loc="lower right", fontsize=8)
-    fig.colorbar(mesh, ax=axes[0].tolist(), label="GC torque u(t=0, x)")
-    fig.suptitle("Pendulum: trajectories from every start over the GC policy at t = 0")
+    fig.suptitle("Pendulum: trajectories from every 4th start (black dots) to x(T) (orange)")
+    fig.tight_layout()
     return fig
 
 
@@ -72,7 +76,7 @@ def time_series(ctx: RunContext, results: dict[str, MethodResult]) -> Figure:
         axes[0, col].set_ylabel("theta [rad]  (goal pi, dashed)")
         axes[1, col].set_ylabel("torque")
         axes[1, col].set_xlabel("t [s]")
-        axes[0, col].legend(fontsize=7)
+        axes[1, col].legend(*axes[0, col].get_legend_handles_labels(), fontsize=7, loc="lower left")
         for ax in axes[:, col]:
             ax.grid(alpha=0.3)
     fig.suptitle("Pendulum swing-up: angle and torque over time")
