@@ -4,6 +4,7 @@
     python train.py                                   # the default job: configs/point_mass_u.yaml
     python train.py --config configs/lqr.yaml         # any config
     python train.py --config configs/lqr.yaml --run-dir runs/mine solver.ridge=1e-10 evaluation.samples=16
+    python train.py --evaluate runs/mine             # re-evaluate the exported policy.pt2 of a finished run
 
 Outputs go to runs/<name>-<timestamp>/ (config.yaml, metrics.json, tensorboard events, policy files, PNGs);
 watch them with ``tensorboard --logdir runs``. Config keys: docs/CONFIG.md.
@@ -23,12 +24,28 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="YAML config (default: %(default)s)")
     parser.add_argument("--run-dir", type=Path, default=None, help="output directory (default: runs/<name>-<time>)")
     parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    parser.add_argument(
+        "--evaluate", type=Path, metavar="RUN_DIR", help="re-evaluate a finished run's exported policy.pt2 and exit"
+    )
     parser.add_argument("overrides", nargs="*", help="dotted config overrides, e.g. solver.ridge=1e-10")
     args = parser.parse_args(argv)
 
     from torchgc.experiment.config import ConfigError, load_config
-    from torchgc.experiment.runner import new_run_dir, run
+    from torchgc.experiment.runner import new_run_dir, reevaluate, run
     from torchgc.solver import DivergenceError
+
+    if args.evaluate is not None:
+        try:
+            now, recorded = reevaluate(args.evaluate)
+        except ConfigError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        same = abs(now - recorded) <= 1e-9 * max(1.0, abs(recorded))
+        print(
+            f"{args.evaluate}: exported policy average reward {now:.10g} (metrics.json: {recorded:.10g})"
+            f" {'matches' if same else 'DIFFERS'}"
+        )
+        return 0 if same else 1
 
     try:
         cfg = load_config(args.config, args.overrides)

@@ -37,6 +37,10 @@ def test_train_writes_a_complete_run(tmp_path):
     assert len(events.Scalars("fit/residual")) == 51
     assert "eval/riccati/avg_reward" in tags["scalars"] and "fig/fit_diagnostics" in tags["images"]
     assert "gradient_collocation" in out.stdout and "riccati" in out.stdout
+    assert set(metrics["exports"]) == {"policy.pt", "policy.pt2"} and all(metrics["exports"].values())
+    # the exported program reproduces the run's average reward
+    again = train("--evaluate", str(run_dir))
+    assert again.returncode == 0 and "matches" in again.stdout, again.stdout + again.stderr
     # never overwrite a run
     again = train("--config", "configs/lqr.yaml", "--run-dir", str(run_dir))
     assert again.returncode == 2 and "not empty" in again.stderr

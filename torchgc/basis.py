@@ -59,9 +59,10 @@ class MixtureBasis(nn.Module):
         self.degree = degree
         self.register_buffer("centres", centres)
         self.register_buffer("precision", precision.to(centres))
-        rows, cols = torch.triu_indices(d, d)
-        self.register_buffer("_pair_rows", rows.to(centres.device), persistent=False)
-        self.register_buffer("_pair_cols", cols.to(centres.device), persistent=False)
+        # Separate storages: torch.export saves buffers that share one storage badly.
+        rows, cols = torch.triu_indices(d, d, device=centres.device)
+        self.register_buffer("_pair_rows", rows.clone(), persistent=False)
+        self.register_buffer("_pair_cols", cols.clone(), persistent=False)
 
     @property
     def n_centres(self) -> int:

@@ -36,7 +36,7 @@ class FeedbackPolicy(nn.Module):
         self.dt = float(dt)
         self.n_steps = int(n_steps)
         self.register_buffer("control_cost", control_cost)
-        self.register_buffer("control_cost_inv", torch.linalg.inv(control_cost))
+        self.register_buffer("control_cost_inv", torch.linalg.inv(control_cost).contiguous())
 
     @property
     def horizon(self) -> float:

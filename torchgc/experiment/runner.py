@@ -18,6 +18,7 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 from ..basis import MixtureBasis, grid
+from ..export import export_onnx, export_policy, load_exported
 from ..rollout import evaluate
 from ..solver import DivergenceError, Solution, solve
 from ..systems import build_problem, config_dict, system_config, system_module
@@ -26,7 +27,7 @@ from .context import MethodResult, RunContext
 from .figures import run_figures
 from .methods import run_method
 
-__all__ = ["SOLVERS", "run", "new_run_dir"]
+__all__ = ["SOLVERS", "run", "new_run_dir", "reevaluate"]
 
 # solver.method -> backward pass with the signature of torchgc.solver.solve.
 SOLVERS = {
@@ -164,6 +165,10 @@ def run(cfg: DictConfig, run_dir: str | Path, progress: bool = True) -> dict[str
             raise
         solution.policy.system = {"name": system, "config": config_dict(sys_cfg)}
         solution.policy.save(run_dir / "policy.pt")
+        files = [export_policy(solution.policy, run_dir / "policy.pt2", problem.state_dim)]
+        if cfg.export.onnx:
+            files.append(export_onnx(solution.policy, run_dir / "policy.onnx", problem.state_dim))
+        metrics["exports"] = {f.name: f.stat().st_size for f in [run_dir / "policy.pt", *files]}
 
         ctx = RunContext(
             cfg, problem, sys_cfg, starts, cfg.evaluation.samples, cfg.evaluation.seed, solution, run_dir, writer
@@ -228,3 +233,23 @@ def _flatten(tree: Any, prefix: str = "") -> dict[str, Any]:
             out.update(_flatten(v, f"{prefix}{k}."))
         return out
     return {prefix[:-1]: tree}
+
+
+def reevaluate(run_dir: str | Path) -> tuple[float, float]:
+    """Evaluate the exported ``policy.pt2`` of a finished run on its own problem, starts and seeds.
+
+    Returns (re-evaluated average reward, the one recorded in metrics.json).
+    """
+    run_dir = Path(run_dir)
+    for name in ("config.yaml", "metrics.json", "policy.pt2"):
+        if not (run_dir / name).is_file():
+            raise ConfigError(f"{run_dir} is not a finished run: {name} is missing")
+    cfg = OmegaConf.load(run_dir / "config.yaml")
+    recorded = json.loads((run_dir / "metrics.json").read_text())
+    dtype, dev = torch_dtype(cfg), device(cfg)
+    torch.set_num_threads(cfg.threads)
+    problem = build_problem(cfg.problem.system, system_config(cfg.problem.system, cfg.problem), dtype, dev)
+    policy = load_exported(run_dir / "policy.pt2")
+    starts = _grid(cfg.evaluation.starts, dtype, dev)
+    ev = evaluate(problem, policy, starts, cfg.evaluation.samples, cfg.evaluation.seed)
+    return ev.avg_reward, recorded["methods"][cfg.solver.method]["avg_reward"]

@@ -1,0 +1,74 @@
+"""Exported policies against the live ones, loaded where torchgc is not imported."""
+
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from torchgc.export import export_onnx, export_policy, load_exported
+from torchgc.solver import solve
+
+from .helpers import ROOT, config_problem
+
+CONFIGS = sorted(p.stem for p in (ROOT / "configs").glob("*.yaml") if "sweep" not in p.stem)
+
+
+def tiny_solution(name):
+    """The config's problem and solver, cut to a few steps and a coarse grid so that each export is quick."""
+    cfg, _, problem, _, _ = config_problem(name)
+    steps = 10 * problem.dt
+    cfg, _, problem, basis, _ = config_problem(name, [f"problem.horizon={steps}", "solver.centres.grid=[5,5]"])
+    return cfg, problem, solve(problem, basis)
+
+
+def random_inputs(cfg, problem, batch):
+    g = torch.Generator().manual_seed(batch)
+    low, high = (torch.tensor(v, dtype=torch.float64) for v in (cfg.solver.centres.low, cfg.solver.centres.high))
+    x = low + (high - low) * torch.rand(batch, problem.state_dim, generator=g, dtype=torch.float64)
+    t = (problem.horizon + 2 * problem.dt) * torch.rand(batch, generator=g, dtype=torch.float64) - problem.dt
+    return t, x
+
+
+@pytest.fixture(scope="module", params=CONFIGS)
+def exported(request, tmp_path_factory):
+    cfg, problem, solution = tiny_solution(request.param)
+    path = export_policy(solution.policy, tmp_path_factory.mktemp(request.param) / "policy.pt2", problem.state_dim)
+    return cfg, problem, solution, path
+
+
+@pytest.mark.parametrize("batch", [1, 7, 1000])
+def test_exported_equals_live(exported, batch):
+    cfg, problem, solution, path = exported
+    t, x = random_inputs(cfg, problem, batch)
+    u = load_exported(path)(t, x)
+    assert u.shape == (batch, problem.control_dim)
+    assert torch.allclose(u, solution.policy(t, x), rtol=1e-12, atol=1e-12)
+
+
+def test_exported_runs_without_torchgc(exported, tmp_path):
+    cfg, problem, solution, path = exported
+    t, x = random_inputs(cfg, problem, 7)
+    torch.save({"t": t, "x": x, "u": solution.policy(t, x)}, tmp_path / "io.pt")
+    script = (
+        "import sys, torch\n"
+        f"m = torch.export.load({str(path)!r}).module()\n"
+        f"io = torch.load({str(tmp_path / 'io.pt')!r})\n"
+        "assert 'torchgc' not in sys.modules, 'torchgc was imported'\n"
+        "assert torch.allclose(m(io['t'], io['x']), io['u'], rtol=1e-12, atol=1e-12)\n"
+        "print('ok')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+
+
+def test_onnx_equals_live(tmp_path):
+    ort = pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnxscript")
+    cfg, problem, solution = tiny_solution("lqr")
+    path = export_onnx(solution.policy, tmp_path / "policy.onnx", problem.state_dim)
+    session = ort.InferenceSession(str(path))
+    for batch in (1, 7, 1000):
+        t, x = random_inputs(cfg, problem, batch)
+        (u,) = session.run(None, {"t": t.numpy(), "x": x.numpy()})
+        assert torch.allclose(torch.from_numpy(u), solution.policy(t, x), rtol=1e-12, atol=1e-12)
