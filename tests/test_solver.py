@@ -5,19 +5,12 @@ import dataclasses
 import pytest
 import torch
 
-from torchgc.baselines.riccati import RiccatiPolicy, riccati_matrices
+from torchgc.baselines.riccati import linear_riccati_policy
 from torchgc.rollout import evaluate
 from torchgc.solver import DivergenceError, SolverSettings, solve
 from torchgc.systems import build_problem
-from torchgc.systems.linear import matrices
 
 from .helpers import config_problem
-
-
-def riccati_policy(problem, sys_cfg):
-    m = matrices(sys_cfg)
-    P = riccati_matrices(m["A"], m["B"], m["Q"], m["R"], m["Qf"], problem.dt, problem.n_steps, problem.discount)
-    return RiccatiPolicy(problem, P)
 
 
 def max_relative_gradient_error(policy, reference, problem, x):
@@ -33,7 +26,7 @@ def max_relative_gradient_error(policy, reference, problem, x):
 def test_lq_matches_riccati_at_every_step(overrides):
     _, sys_cfg, problem, basis, starts = config_problem("lqr", overrides)
     solution = solve(problem, basis)
-    exact = riccati_policy(problem, sys_cfg)
+    exact = linear_riccati_policy(problem, sys_cfg)
     assert max_relative_gradient_error(solution.policy, exact, problem, starts) < 1e-6
     assert max_relative_gradient_error(solution.policy, exact, problem, basis.centres) < 1e-6
     gc, ric = evaluate(problem, solution.policy, starts), evaluate(problem, exact, starts)
@@ -44,7 +37,7 @@ def test_lq_with_additive_noise():
     cfg, sys_cfg, problem, basis, starts = config_problem("lqr", ["problem.C=[[0.3,0.0],[0.0,0.3]]"])
     noisy = solve(problem, basis)
     quiet = solve(build_problem("linear", dataclasses.replace(sys_cfg, C=None)), basis)
-    exact = riccati_policy(problem, sys_cfg)
+    exact = linear_riccati_policy(problem, sys_cfg)
     # Additive noise only adds a constant to v: the gradient is the noise-free one.
     assert max_relative_gradient_error(noisy.policy, quiet.policy, problem, starts) < 1e-7
     assert max_relative_gradient_error(noisy.policy, exact, problem, starts) < 1e-6
@@ -58,6 +51,17 @@ def test_lq_with_additive_noise():
     const = 0.5 * problem.dt * torch.einsum("ij,nji->", C @ C.mT, P[1:])
     value = float((-0.5 * torch.einsum("bi,ij,bj->b", starts, P[0], starts) - const).mean())
     assert abs(gc.avg_reward - value) < 4 * gc.stderr + 0.01 * abs(value)
+
+
+def test_state_dependent_noise_enters_through_the_trace_term():
+    # c(x) = [G_1 x, G_2 x]: the value stays quadratic, and the Riccati equation gains sum_l G_l' P G_l.
+    G = "[[[0.4,0.0],[0.1,0.3]],[[0.0,0.2],[-0.3,0.1]]]"
+    _, sys_cfg, problem, basis, starts = config_problem("lqr", [f"problem.G={G}"])
+    exact = linear_riccati_policy(problem, sys_cfg)
+    noise_free = linear_riccati_policy(problem, dataclasses.replace(sys_cfg, G=None))
+    assert not torch.allclose(exact.P[0], noise_free.P[0], rtol=1e-2)  # the noise matters
+    solution = solve(problem, basis)
+    assert max_relative_gradient_error(solution.policy, exact, problem, starts) < 1e-5
 
 
 def test_lstsq_path_matches_cached_factorisation():

@@ -1,6 +1,7 @@
 """Linear dynamics with quadratic rewards: the problem with an exact answer (baselines/riccati.py).
 
-dx = A x dt + B u dt + C dB,   g(x) = -1/2 x'Qx,   g_T(x) = -1/2 x'Qf x,   control cost q = R
+    dx = A x dt + B u dt + c(x) dB,   c(x) = [C | G_1 x | ... | G_k x]   (additive and state-dependent noise)
+    g(x) = -1/2 x'Qx,   g_T(x) = -1/2 x'Qf x,   control cost q = R
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ class Config:
     R: Matrix
     Qf: Matrix
     C: Matrix | None = None
+    G: list[Matrix] | None = None
     horizon: float = 1.0
     dt: float = 0.01
     discount: float | None = None
@@ -49,14 +51,23 @@ def matrices(config: Config, dtype=torch.float64, device="cpu") -> dict[str, tor
         "R": _matrix("R", config.R, (m, m), dtype, device),
         "Qf": _matrix("Qf", config.Qf, (d, d), dtype, device),
         "C": None if config.C is None else _matrix("C", config.C, (d, None), dtype, device),
+        "G": None if not config.G else torch.stack([_matrix(f"G[{i}]", g, (d, d), dtype, device)
+                                                    for i, g in enumerate(config.G)]),
     }
     return out
 
 
 def build(config: Config, dtype=torch.float64, device="cpu") -> Problem:
     mats = matrices(config, dtype, device)
-    A, B, C, Q, Qf = mats["A"], mats["B"], mats["C"], mats["Q"], mats["Qf"]
+    A, B, C, G, Q, Qf = mats["A"], mats["B"], mats["C"], mats["G"], mats["Q"], mats["Qf"]
     d = A.shape[0]
+
+    def diffusion(x: torch.Tensor) -> torch.Tensor:
+        columns = [] if C is None else [C.expand(x.shape[0], *C.shape)]
+        if G is not None:
+            columns.append(torch.einsum("kij,bj->bik", G, x))
+        return torch.cat(columns, dim=-1)
+
     return Problem(
         state_dim=d,
         drift=lambda x: x @ A.mT,
@@ -64,7 +75,7 @@ def build(config: Config, dtype=torch.float64, device="cpu") -> Problem:
         control_cost=mats["R"],
         state_reward=lambda t, x: -0.5 * ((x @ Q) * x).sum(-1),
         terminal_reward=lambda x: -0.5 * ((x @ Qf) * x).sum(-1),
-        diffusion=None if C is None else (lambda x: C.expand(x.shape[0], *C.shape)),
+        diffusion=None if C is None and G is None else diffusion,
         horizon=config.horizon,
         dt=config.dt,
         discount=config.discount,

@@ -5,10 +5,9 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-from ...baselines.riccati import RiccatiPolicy, riccati_matrices
+from ...baselines.riccati import linear_riccati_policy
 from ...rollout import evaluate
 from ...systems.linear import Config as LinearConfig
-from ...systems.linear import matrices
 from ..config import ConfigError
 from ..context import MethodResult, RunContext
 
@@ -21,13 +20,10 @@ class Config:
 def run(ctx: RunContext, config: Config) -> MethodResult:
     if not isinstance(ctx.system_config, LinearConfig):
         raise ConfigError("config key 'methods.riccati': the Riccati solution exists for problem.system: linear only")
-    p = ctx.problem
-    mats = matrices(ctx.system_config, p.dtype, p.device)
     begin = time.perf_counter()
-    P = riccati_matrices(mats["A"], mats["B"], mats["Q"], mats["R"], mats["Qf"], p.dt, p.n_steps, p.discount)
-    policy = RiccatiPolicy(p, P)
+    policy = linear_riccati_policy(ctx.problem, ctx.system_config)
     solve_seconds = time.perf_counter() - begin
-    ev = evaluate(p, policy, ctx.starts, ctx.samples, ctx.seed)
+    ev = evaluate(ctx.problem, policy, ctx.starts, ctx.samples, ctx.seed)
     metrics = {
         "avg_reward": ev.avg_reward,
         "stderr": ev.stderr,
