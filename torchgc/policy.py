@@ -65,6 +65,10 @@ class GradientPolicy(FeedbackPolicy):
         control_matrix, control_cost, dt: as for FeedbackPolicy.
         system: optional ``{"name": ..., "config": {...}}`` naming the system in the registry, stored on
             save so that ``load_policy`` can rebuild b(x) without the caller passing it.
+        domain: optional ``(low, high)``, each (d,): the model is evaluated at x clamped to this box, so that
+            outside the region it was fitted on p is held at its value on the boundary. The local linear
+            models extrapolate with weights no fit constrains there; on scenario A2 a trajectory that left
+            the box grew to 1e137 within 80 steps.
     """
 
     def __init__(
@@ -75,6 +79,7 @@ class GradientPolicy(FeedbackPolicy):
         control_cost: Tensor,
         dt: float,
         system: dict[str, Any] | None = None,
+        domain: tuple[Tensor, Tensor] | None = None,
     ):
         if weights.ndim != 3 or weights.shape[1:] != (basis.n_features, basis.dim):
             raise ValueError(
@@ -85,9 +90,13 @@ class GradientPolicy(FeedbackPolicy):
         self.basis = basis
         self.system = system
         self.register_buffer("weights", weights)
+        self.register_buffer("domain_low", None if domain is None else domain[0])
+        self.register_buffer("domain_high", None if domain is None else domain[1])
 
     def value_gradient(self, t: Tensor, x: Tensor) -> Tensor:
         """p(t, x): (B, d)."""
+        if self.domain_low is not None:
+            x = torch.maximum(torch.minimum(x, self.domain_high), self.domain_low)
         w = self.weights[self.step_index(t)]  # (B, K, d)
         return torch.einsum("bk,bkd->bd", self.basis.features(x), w)
 
@@ -103,6 +112,7 @@ class GradientPolicy(FeedbackPolicy):
                 "control_cost": self.control_cost,
                 "dt": self.dt,
                 "system": self.system,
+                "domain": None if self.domain_low is None else (self.domain_low, self.domain_high),
             },
             path,
         )
@@ -132,4 +142,6 @@ def load_policy(
             device=state["weights"].device,
         ).control_matrix
     basis = MixtureBasis(state["centres"], state["precision"], state["degree"])
-    return GradientPolicy(basis, state["weights"], control_matrix, state["control_cost"], state["dt"], state["system"])
+    return GradientPolicy(
+        basis, state["weights"], control_matrix, state["control_cost"], state["dt"], state["system"], state["domain"]
+    )

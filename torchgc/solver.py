@@ -68,6 +68,8 @@ class SolverSettings:
         max_residual: a failed fit when the relative residual of the value and Jacobian rows exceeds it.
         factorization: "cached" factors the design once; "lstsq" solves each step with
             ``torch.linalg.lstsq`` (driver gelsd), for collocation points that change between steps.
+        clamp_to_domain: the returned policy evaluates its model at x clamped to the bounding box of the
+            collocation points (GradientPolicy's ``domain``), holding p constant outside the fitted region.
     """
 
     ridge: float = 1e-12
@@ -77,6 +79,7 @@ class SolverSettings:
     max_growth: float = 1e6
     max_residual: float = 0.9
     factorization: str = "cached"
+    clamp_to_domain: bool = False
 
     def __post_init__(self) -> None:
         if self.ridge < 0 or self.jacobian_weight <= 0 or self.curvature_weight < 0:
@@ -187,12 +190,20 @@ def solve(
     if stochastic:
         D0, D1, D2 = jet(lambda x: problem.diffusion(x) @ problem.diffusion(x).mT, X, 2)
 
-    def reward_jet(s: float) -> list[Tensor]:
-        ts = torch.full((m,), s, dtype=X.dtype, device=X.device)
-        return jet(lambda x: problem.state_reward(ts, x), X, 2)[1:]
+    def reward_jets(times: Tensor) -> list[Tensor]:
+        """Gradient and Hessian of g at (s, X) for each s in times: (T, m, d) and (T, m, d, d)."""
+        ts, xs = times.repeat_interleave(m), X.repeat(times.shape[0], 1)
+        g1, g2 = jet(lambda x: problem.state_reward(ts, x), xs, 2)[1:]
+        return [g1.reshape(-1, m, d), g2.reshape(-1, m, d, d)]
 
-    if not problem.reward_depends_on_time:
-        g_const = reward_jet(0.0)
+    if problem.reward_depends_on_time:
+        # Row n holds g at s = t_{n+1}, the time the fit of step n reads; times are batched in chunks of
+        # about 20000 rows so that a time-varying reward costs a few calls, not one per step.
+        s_times = (torch.arange(N, dtype=X.dtype, device=X.device) + 1) * dt
+        chunks = [reward_jets(c) for c in s_times.split(max(1, 20000 // m))]
+        G1, G2 = (torch.cat(parts) for parts in zip(*chunks))
+    else:
+        G1, G2 = reward_jets(X.new_zeros(1))
 
     # Basis values and derivatives stacked, so that one product gives p, J_p, d2 p (and d3 p) at X.
     n_rows = 1 + d + d * d + (d**3 if stochastic else 0)
@@ -202,11 +213,12 @@ def solve(
     has_drift = bool(A0.any() or A1.any() or A2.any())
     varying_b = bool(M1.any() or M2.any())
 
-    def targets(W: Tensor, s: float) -> tuple[Tensor, Tensor]:
+    def targets(W: Tensor, n: int) -> tuple[Tensor, Tensor]:
+        """Targets F and J_F of the fit at step n from W = W_{n+1}."""
         P = (Phi_stack @ W).reshape(m, n_rows, d).transpose(1, 2)  # (m, a, derivative index)
         P0, P1 = P[:, :, 0], P[:, :, 1 : 1 + d]
         P2 = P[:, :, 1 + d : 1 + d + d * d].reshape(m, d, d, d)
-        g1, g2 = g_const if not problem.reward_depends_on_time else reward_jet(s)
+        g1, g2 = (G1[n], G2[n]) if problem.reward_depends_on_time else (G1[0], G2[0])
         MP1 = M0 @ P1
         pM0 = (P0[:, None, :] @ M0).squeeze(1)
         grad_h = g1 + (P0[:, None, :] @ MP1).squeeze(1)
@@ -269,7 +281,7 @@ def solve(
     reference_norm = info["weight_norm"]
     for n in range(N, -1, -1):
         if n < N:
-            W, info = fit(n, *targets(weights[n + 1], (n + 1) * dt))
+            W, info = fit(n, *targets(weights[n + 1], n))
             if n == N - 1:
                 reference_norm = max(reference_norm, info["weight_norm"])
             elif info["weight_norm"] > settings.max_growth * max(reference_norm, torch.finfo(X.dtype).tiny):
@@ -287,7 +299,8 @@ def solve(
         if callback is not None:
             callback(n, info)
 
-    policy = GradientPolicy(basis, weights, problem.control_matrix, problem.control_cost, dt)
+    domain = (X.amin(0), X.amax(0)) if settings.clamp_to_domain else None
+    policy = GradientPolicy(basis, weights, problem.control_matrix, problem.control_cost, dt, domain=domain)
     return Solution(
         policy=policy,
         diagnostics=diag,

@@ -57,7 +57,5 @@ def linear_riccati_policy(problem: Problem, config) -> RiccatiPolicy:
     from ..systems.linear import matrices
 
     m = matrices(config, problem.dtype, problem.device)
-    P = riccati_matrices(
-        m["A"], m["B"], m["Q"], m["R"], m["Qf"], problem.dt, problem.n_steps, problem.discount, m["G"]
-    )
+    P = riccati_matrices(m["A"], m["B"], m["Q"], m["R"], m["Qf"], problem.dt, problem.n_steps, problem.discount, m["G"])
     return RiccatiPolicy(problem, P)

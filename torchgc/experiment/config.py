@@ -1,5 +1,8 @@
 """The run configuration: a typed schema (OmegaConf structured configs) and its loading.
 
+A config file may start from another with ``extends: other.yaml`` (a path relative to it); its own keys
+then override the other's (lists are replaced, not merged).
+
 Every key is documented in docs/CONFIG.md. A typo or a wrong type fails with the full key path, e.g.
 ``Key 'gird' not in 'GridConfig' ... full_key: solver.centres.gird``.
 """
@@ -83,6 +86,19 @@ def _key_error(e: OmegaConfBaseException) -> ConfigError:
     return ConfigError(f"config key {key!r}: {msg}" if key else f"config: {msg}")
 
 
+def _read_with_parents(path: Path, seen: tuple[Path, ...] = ()) -> list[DictConfig]:
+    """The YAML at ``path`` preceded by the file its ``extends:`` key names (relative to it), recursively."""
+    if not path.is_file():
+        raise ConfigError(f"config file {path} does not exist")
+    if path.resolve() in seen:
+        raise ConfigError(f"config file {path}: 'extends' forms a cycle")
+    raw = OmegaConf.load(path)
+    parent = raw.pop("extends", None)
+    if parent is None:
+        return [raw]
+    return _read_with_parents(path.parent / parent, (*seen, path.resolve())) + [raw]
+
+
 def load_config(path: str | Path | None, overrides: list[str] = (), base: DictConfig | None = None) -> DictConfig:
     """Read a YAML config, merge dotted ``key=value`` overrides, and validate it against RunConfig.
 
@@ -95,10 +111,7 @@ def load_config(path: str | Path | None, overrides: list[str] = (), base: DictCo
         if base is not None:
             layers.append(base)
         if path is not None:
-            path = Path(path)
-            if not path.is_file():
-                raise ConfigError(f"config file {path} does not exist")
-            layers.append(OmegaConf.load(path))
+            layers += _read_with_parents(Path(path))
         layers.append(OmegaConf.from_dotlist(list(overrides)))
         cfg = OmegaConf.merge(*layers)
         OmegaConf.to_container(cfg, throw_on_missing=True)

@@ -174,6 +174,18 @@ def run(cfg: DictConfig, run_dir: str | Path, progress: bool = True) -> dict[str
             cfg, problem, sys_cfg, starts, cfg.evaluation.samples, cfg.evaluation.seed, solution, run_dir, writer
         )
         ev = evaluate(problem, solution.policy, starts, ctx.samples, ctx.seed)
+        finite = torch.isfinite(ev.trajectories.states).all(-1)  # (N+1, B)
+        if not finite.all():
+            n = int((~finite).any(1).nonzero()[0])
+            e = DivergenceError(
+                n,
+                n * problem.dt,
+                f"the policy's rollout became non-finite for {int((~finite).any(0).sum())} "
+                "trajectories (the model extrapolates outside its collocation domain; try solver.clamp_to_domain=true)",
+            )
+            metrics.update(status="failed", error={"step": e.step, "time": e.time, "cause": e.cause})
+            _write_json(run_dir / "metrics.json", metrics)
+            raise e
         main = MethodResult(
             {
                 "avg_reward": ev.avg_reward,

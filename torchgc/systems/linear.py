@@ -1,7 +1,7 @@
 """Linear dynamics with quadratic rewards: the problem with an exact answer (baselines/riccati.py).
 
-    dx = A x dt + B u dt + c(x) dB,   c(x) = [C | G_1 x | ... | G_k x]   (additive and state-dependent noise)
-    g(x) = -1/2 x'Qx,   g_T(x) = -1/2 x'Qf x,   control cost q = R
+dx = A x dt + B u dt + c(x) dB,   c(x) = [C | G_1 x | ... | G_k x]   (additive and state-dependent noise)
+g(x) = -1/2 x'Qx,   g_T(x) = -1/2 x'Qf x,   control cost q = R
 """
 
 from __future__ import annotations
@@ -51,8 +51,9 @@ def matrices(config: Config, dtype=torch.float64, device="cpu") -> dict[str, tor
         "R": _matrix("R", config.R, (m, m), dtype, device),
         "Qf": _matrix("Qf", config.Qf, (d, d), dtype, device),
         "C": None if config.C is None else _matrix("C", config.C, (d, None), dtype, device),
-        "G": None if not config.G else torch.stack([_matrix(f"G[{i}]", g, (d, d), dtype, device)
-                                                    for i, g in enumerate(config.G)]),
+        "G": None
+        if not config.G
+        else torch.stack([_matrix(f"G[{i}]", g, (d, d), dtype, device) for i, g in enumerate(config.G)]),
     }
     return out
 

@@ -86,3 +86,30 @@ def build(config: Config, dtype=torch.float64, device="cpu") -> Problem:
         reward_depends_on_time=obs is not None and obs.moving,
         name="point_mass",
     )
+
+
+def summarize(config: Config, problem: Problem, evaluation) -> dict[str, float]:
+    """Goal and obstacle statistics of evaluated trajectories (every Monte-Carlo draw counts).
+
+    reached_fraction: share of trajectories ending within 0.5 of the goal; min_obstacle_distance: the
+    smallest distance of any trajectory point to any bump centre at that time; touch_fraction: share of
+    trajectories that come within one standard deviation (sqrt of the largest eigenvalue of Sigma) of a
+    bump centre.
+    """
+    states = evaluation.trajectories.states  # (N+1, B, d)
+    goal = torch.tensor(config.goal, dtype=states.dtype, device=states.device)
+    out = {"reached_fraction": float(((states[-1] - goal).norm(dim=-1) < 0.5).to(states.dtype).mean())}
+    obs = obstacles(config, states.dtype, states.device)
+    if obs is None:
+        return out
+    radius = torch.linalg.eigvalsh(torch.linalg.inv(obs.precisions)).amax(-1).sqrt()  # (n,)
+    nearest = states.new_full(states.shape[1:2], float("inf"))
+    touched = torch.zeros(states.shape[1], dtype=torch.bool, device=states.device)
+    for n in range(states.shape[0]):  # one time at a time keeps memory at (B, n_obstacles)
+        t = states.new_full(states.shape[1:2], n * problem.dt)
+        dist = (states[n][:, None, :] - obs.centres_at(t)).norm(dim=-1)
+        nearest = torch.minimum(nearest, dist.amin(-1))
+        touched |= (dist < radius).any(-1)
+    out["min_obstacle_distance"] = float(nearest.min())
+    out["touch_fraction"] = float(touched.to(states.dtype).mean())
+    return out

@@ -17,6 +17,7 @@ from ..context import MethodResult, RunContext
 
 METHODS: dict[str, str] = {
     "riccati": "torchgc.experiment.methods.riccati",
+    "frozen_obstacles": "torchgc.experiment.methods.frozen_obstacles",
 }
 
 
