@@ -184,44 +184,50 @@ def _backward(
     problem: Problem, U: Tensor, derivs: tuple[Tensor, ...], mu: Tensor
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """k (N, B, m), K (N, B, m, d), dV1 (B,), dV2 (B,) and a (B,) flag: Quu + mu s I was not positive definite
-    at some step (those starts' k, K are meaningless)."""
+    at some step (those starts' k, K are meaningless).
+
+    x and u are stacked, z = (x, u): with fz = [fx | fu] one product gives Qz = (Qx, Qu) and one pair the
+    whole block Hessian Qzz = [[Qxx, Qxu], [Qux, Quu]]. The loop is overhead-bound (small matrices, N steps),
+    so fewer, larger products are what makes it fast.
+    """
     fx, fu, lx, lxx, VxT, VxxT, w = derivs
     N, B, m = U.shape
+    d = fx.shape[-1]
     q = problem.control_cost
-    scale = problem.dt * torch.diagonal(q).mean()
+    luu = (w * problem.dt)[..., None] * q  # (N, B, m, m)
+    fz = torch.cat([fx, fu], dim=-1)  # (N, B, d, d+m)
+    fzT = fz.mT.contiguous()
+    lz = torch.cat([lx, (luu @ U.unsqueeze(-1)).squeeze(-1)], dim=-1).unsqueeze(-1)  # (N, B, d+m, 1)
+    lzz = U.new_zeros(N, B, d + m, d + m)
+    lzz[..., :d, :d] = lxx
+    lzz[..., d:, d:] = luu
     eye = torch.eye(m, dtype=U.dtype, device=U.device)
-    k = U.new_empty(N, B, m)
-    K = U.new_empty(N, B, m, fx.shape[-1])
-    dV1 = U.new_zeros(B)
-    dV2 = U.new_zeros(B)
+    reg = (mu * problem.dt * torch.diagonal(q).mean())[:, None, None] * eye  # mu s I, (B, m, m)
+    sol = U.new_empty(N, B, m, 1 + d)  # [k | K] per step
+    dV = U.new_zeros(B, 1, 2)  # (dV1, 2 dV2)
     failed = torch.zeros(B, dtype=torch.bool, device=U.device)
-    Vx, Vxx = VxT, VxxT
+    Vx, Vxx = VxT.unsqueeze(-1), VxxT
     for n in range(N - 1, -1, -1):
-        fxT, fuT = fx[n].mT, fu[n].mT
-        luu = (w[n] * problem.dt)[..., None] * q  # (B, m, m)
-        Qx = lx[n] + (fxT @ Vx.unsqueeze(-1)).squeeze(-1)
-        Qu = luu @ U[n].unsqueeze(-1)
-        Qu = Qu.squeeze(-1) + (fuT @ Vx.unsqueeze(-1)).squeeze(-1)
-        VxxFx = Vxx @ fx[n]
-        Qxx = lxx[n] + fxT @ VxxFx
-        Quu = luu + fuT @ Vxx @ fu[n]
-        Qux = fuT @ VxxFx
-        Quu_reg = Quu + (mu * scale)[:, None, None] * eye
-        L, info = torch.linalg.cholesky_ex(Quu_reg)
+        Qz = lz[n] + fzT[n] @ Vx  # (B, d+m, 1)
+        Qzz = lzz[n] + fzT[n] @ Vxx @ fz[n]  # (B, d+m, d+m)
+        Qx, Qu = Qz[:, :d], Qz[:, d:]
+        Qxx, Qux, Quu = Qzz[:, :d, :d], Qzz[:, d:, :d], Qzz[:, d:, d:]
+        L, info = torch.linalg.cholesky_ex(Quu + reg)
         bad = info != 0
         failed |= bad
         # Solve with identity in place of the failed factors, so one bad start cannot poison the batch.
         L = torch.where(bad[:, None, None], eye, L)
-        sol = -torch.cholesky_solve(torch.cat([Qu.unsqueeze(-1), Qux], dim=-1), L)
-        k[n], K[n] = sol[..., 0], sol[..., 1:]
-        kn, Kn = sol[..., :1], sol[..., 1:]
-        KT = Kn.mT
-        Vx = Qx + (KT @ Quu @ kn + KT @ Qu.unsqueeze(-1) + Qux.mT @ kn).squeeze(-1)
-        Vxx = Qxx + KT @ Quu @ Kn + KT @ Qux + Qux.mT @ Kn
+        S = -torch.cholesky_solve(torch.cat([Qu, Qux], dim=-1), L)  # (B, m, 1+d) = [k | K]
+        sol[n] = S
+        KT = S[..., 1:].mT
+        QuuS = Quu @ S
+        QuxTS = Qux.mT @ S
+        # V = Q(x, u(x)) with u = k + K dx, quadratic in dx (Tassa et al.'s form, valid for regularised k, K).
+        Vx = Qx + KT @ (QuuS[..., :1] + Qu) + QuxTS[..., :1]
+        Vxx = Qxx + KT @ (QuuS[..., 1:] + Qux) + QuxTS[..., 1:]
         Vxx = 0.5 * (Vxx + Vxx.mT)
-        dV1 = dV1 + (kn.mT @ Qu.unsqueeze(-1)).reshape(B)
-        dV2 = dV2 + 0.5 * (kn.mT @ Quu @ kn).reshape(B)
-    return k, K, dV1, dV2, failed
+        dV = dV + S[..., :1].mT @ torch.cat([Qu, QuuS[..., :1]], dim=-1)  # (k'Qu, k'Quu k)
+    return sol[..., 0], sol[..., 1:], dV[:, 0, 0], 0.5 * dV[:, 0, 1], failed
 
 
 @dataclass
