@@ -1,11 +1,11 @@
 """The sweep that chose configs/pendulum.yaml's kernel precision S and stabilisation (scenario C).
 
-    python benchmarks/pendulum_settings.py            # S = c diag(1/h^2) for c in 1.2..2.0, the config's settings
-    python benchmarks/pendulum_settings.py --settings # hessian_clamp x curvature_weight at the config's S
+    python benchmarks/pendulum_settings.py            # S = c diag(1/h^2) for c in 1.2..2.4, the config's settings
+    python benchmarks/pendulum_settings.py --settings # a few stabilisation settings at the config's S
 
 S is c diag(1/h_theta^2, 1/h_thetadot^2) with h the centre spacings, so c measures the kernel width against the
 grid. Each row: GC's average reward over the 21x21 starts, solve seconds, or the divergence step. One solve is
-10-30 s on 2 shared cores; the default sweep is 5 solves.
+10-30 s on 2 shared cores; the default sweep is 7 solves.
 """
 
 from __future__ import annotations
@@ -42,12 +42,11 @@ def main() -> None:
     config_c = float(torch.tensor(cfg.solver.precision, dtype=torch.float64)[0, 0] * spacing[0] ** 2)
     if args.settings:
         runs = [
-            (config_c, {"hessian_clamp": k, "curvature_weight": w})
-            for k in (1.0, 10.0, 30.0, 100.0)
-            for w in (0.1, 0.2)
+            (config_c, {"hessian_clamp": k, "curvature_weight": w, "jacobian_weight": j})
+            for k, w, j in ((1.0, 0.2, 0.5), (10.0, 0.1, 0.3), (100.0, 0.1, 0.3), (30.0, 0.05, 0.3), (30.0, 0.2, 0.3))
         ]
     else:
-        runs = [(scale, {}) for scale in (1.2, 1.4, 1.6, 1.8, 2.0)]
+        runs = [(scale, {}) for scale in (1.2, 1.4, 1.6, 1.8, 2.0, 2.2, 2.4)]
     print("| c | settings | avg reward | solve s |\n|---|---|---|---|")
     for scale, changes in runs:
         settings = dataclasses.replace(base, **changes)

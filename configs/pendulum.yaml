@@ -18,15 +18,19 @@ problem:
 solver:
   # 21x21 centres = collocation points = start states over theta in [-pi, 3 pi], thetadot in [-5, 5].
   centres: {low: [-3.141592653589793, -5.0], high: [9.42477796076938, 5.0], grid: [21, 21]}
-  # S is not given by the paper for this experiment. S = c diag(1/h_theta^2, 1/h_thetadot^2) with the grid
-  # spacings h = (pi/5, 0.5), chosen by measured average reward: c = 1.2, 1.4, 1.6, 1.8, 2.0 gave
-  # -17.99, -16.96, -16.27, -16.65, -17.62 (with the stabilisation below). c = 1.6:
-  precision: [[4.052847345693511, 0.0], [0.0, 6.4]]
-  # Stabilisation, chosen by measured average reward (README of issue 4's note / the report): the default
-  # clamp of 1 on the target Hessian removes the positive curvature this value genuinely has (-35.0 at c = 0.8);
-  # clamp 30 with curvature rows at 0.1 gave -16.27; no clamp, or curvature 0, diverges.
+  # S is not given by the paper for this experiment: S = c diag(1/h_theta^2, 1/h_thetadot^2), h = (pi/5, 0.5)
+  # the centre spacings, chosen by measured average reward (benchmarks/pendulum_settings.py) with the settings
+  # below: c = 1.2, 1.4, 1.6, 1.8, 2.0, 2.2, 2.4 gave -17.03, -16.41, -15.92, -15.39, -15.33, -16.87, -20.11.
+  # c = 1.8: within 0.06 of the best and in the middle of the plateau.
+  precision: [[4.5594532639052, 0.0], [0.0, 7.2]]
+  # Stabilisation, also chosen by measured average reward (c = 1.6 unless said): the defaults (clamp 1,
+  # curvature 0.2, Jacobian 0.5) gave -36.8, since the clamp removes positive curvature this value really has;
+  # clamp 10 / 30 / 50 / 100 gave -27.4 / -20.6 / -22.5 / -29.3, no clamp diverged (step 36); then curvature
+  # 0.05 / 0.08 / 0.1 / 0.12 / 0.15 / 0.4 gave -19584 / -54.4 / -16.27 / -17.17 / -18.66 / -29.2, and Jacobian
+  # weight 0.1 / 0.2 / 0.3 / 0.5 / 1.0 gave divergence / -15.70 / -15.92 / -16.27 / -24.99.
   hessian_clamp: 30.0
   curvature_weight: 0.1
+  jacobian_weight: 0.3
 evaluation:
   starts: {low: [-3.141592653589793, -5.0], high: [9.42477796076938, 5.0], grid: [21, 21]}
 methods:
