@@ -91,10 +91,11 @@ def build(config: Config, dtype=torch.float64, device="cpu") -> Problem:
 def summarize(config: Config, problem: Problem, evaluation) -> dict[str, float]:
     """Goal and obstacle statistics of evaluated trajectories (every Monte-Carlo draw counts).
 
-    reached_fraction: share of trajectories ending within 0.5 of the goal; min_obstacle_distance: the
-    smallest distance of any trajectory point to any bump centre at that time; touch_fraction: share of
-    trajectories that come within one standard deviation (sqrt of the largest eigenvalue of Sigma) of a
-    bump centre.
+    reached_fraction: share of trajectories ending within 0.5 of the goal. A trajectory touches a bump when
+    it comes within one standard deviation (sqrt of the largest eigenvalue of Sigma) of its centre at that
+    time. Trajectories that start inside a bump touch it whatever the policy does, so the clearance figures
+    count only the others: touch_fraction, min_obstacle_distance, and for moving bumps
+    min_moving_obstacle_distance and moving_touch_fraction.
     """
     states = evaluation.trajectories.states  # (N+1, B, d)
     goal = torch.tensor(config.goal, dtype=states.dtype, device=states.device)
@@ -103,13 +104,23 @@ def summarize(config: Config, problem: Problem, evaluation) -> dict[str, float]:
     if obs is None:
         return out
     radius = torch.linalg.eigvalsh(torch.linalg.inv(obs.precisions)).amax(-1).sqrt()  # (n,)
-    nearest = states.new_full(states.shape[1:2], float("inf"))
-    touched = torch.zeros(states.shape[1], dtype=torch.bool, device=states.device)
+    moving = (obs.velocities != 0).any(-1) if obs.velocities is not None else torch.zeros_like(radius, dtype=bool)
+    B = states.shape[1]
+    nearest = states.new_full((B, 2), float("inf"))  # (all bumps, moving bumps)
+    touched = torch.zeros(B, 2, dtype=torch.bool, device=states.device)
     for n in range(states.shape[0]):  # one time at a time keeps memory at (B, n_obstacles)
-        t = states.new_full(states.shape[1:2], n * problem.dt)
+        t = states.new_full((B,), n * problem.dt)
         dist = (states[n][:, None, :] - obs.centres_at(t)).norm(dim=-1)
-        nearest = torch.minimum(nearest, dist.amin(-1))
-        touched |= (dist < radius).any(-1)
-    out["min_obstacle_distance"] = float(nearest.min())
-    out["touch_fraction"] = float(touched.to(states.dtype).mean())
+        inside = dist < radius
+        if n == 0:
+            clear_start = ~inside.any(-1)
+        far = torch.where(moving, dist, torch.inf)
+        nearest = torch.minimum(nearest, torch.stack([dist.amin(-1), far.amin(-1)], -1))
+        touched |= torch.stack([inside.any(-1), (inside & moving).any(-1)], -1)
+    out["starts_inside_obstacles"] = float((~clear_start).to(states.dtype).mean())
+    out["min_obstacle_distance"] = float(nearest[clear_start, 0].min())
+    out["touch_fraction"] = float(touched[clear_start, 0].to(states.dtype).mean())
+    if moving.any():
+        out["min_moving_obstacle_distance"] = float(nearest[clear_start, 1].min())
+        out["moving_touch_fraction"] = float(touched[clear_start, 1].to(states.dtype).mean())
     return out
