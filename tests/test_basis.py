@@ -45,3 +45,11 @@ def test_bad_precision_is_rejected():
         MixtureBasis(torch.zeros(3, 2), -torch.eye(2))
     with pytest.raises(ValueError, match="precision must have shape"):
         MixtureBasis(torch.zeros(3, 2), torch.eye(3))
+
+
+def test_fast_model_equals_features_times_weights():
+    centres = grid([-1.0, 0.0], [2.0, 3.0], [4, 3], dtype=torch.float64)
+    basis = MixtureBasis(centres, torch.tensor([[1.5, 0.3], [0.3, 0.8]], dtype=torch.float64))
+    W = torch.randn(basis.n_features, 3, dtype=torch.float64)
+    x = 3 * torch.randn(50, 2, dtype=torch.float64)
+    assert torch.allclose(basis(x, W), basis.features(x) @ W, rtol=1e-12, atol=1e-12)

@@ -38,6 +38,14 @@ def test_save_and_load_reproduce_the_policy(lq_solution, tmp_path):
         load_policy(tmp_path / "other.pt")
 
 
+def test_rollout_fast_path_equals_the_generic_call(lq_solution):
+    _, problem, solution, starts = lq_solution
+    fast = rollout(problem, solution.policy, starts)
+    generic = rollout(problem, lambda t, x: solution.policy(t, x), starts)
+    assert torch.allclose(fast.states, generic.states, rtol=1e-13, atol=1e-13)
+    assert torch.allclose(fast.returns, generic.returns, rtol=1e-13)
+
+
 def test_rollout_is_explicit_euler_with_left_point_rewards(lq_solution):
     _, problem, _, starts = lq_solution
     K = torch.tensor([[0.3, -0.2]], dtype=torch.float64)

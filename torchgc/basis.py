@@ -82,9 +82,13 @@ class MixtureBasis(nn.Module):
         return self.n_centres * self.n_local_features
 
     def responsibilities(self, x: Tensor) -> Tensor:
-        """alpha(x): (B, k). A softmax over log-weights, so points far from every centre stay finite."""
-        diff = x[:, None, :] - self.centres
-        logits = -((diff @ self.precision) * diff).sum(-1)
+        """alpha(x): (B, k). A softmax over log-weights, so points far from every centre stay finite.
+
+        -(x - mu)'S(x - mu) = -x'Sx + 2 x'S mu - mu'S mu, and the softmax ignores the per-row -x'Sx, so the
+        logits are one (B, d) x (d, k) product.
+        """
+        Smu = self.centres @ self.precision  # (k, d); S is symmetric
+        logits = 2.0 * (x @ Smu.mT) - (Smu * self.centres).sum(-1)
         return torch.softmax(logits, dim=-1)
 
     def features(self, x: Tensor) -> Tensor:
@@ -103,5 +107,16 @@ class MixtureBasis(nn.Module):
         return [t.movedim(1, -1) for t in out]
 
     def forward(self, x: Tensor, weights: Tensor) -> Tensor:
-        """The model ``Phi(x) @ weights``: (B, n_out) for weights (K, n_out)."""
-        return self.features(x) @ weights
+        """The model ``Phi(x) @ weights``: (B, n_out) for weights (K, n_out).
+
+        Degree 1 never forms Phi: sum_k alpha_k (w0_k + w1_k'(x - mu_k)) = alpha @ (w0 - w1'mu) + x'(alpha @ w1),
+        two (B, k) products instead of a (B, K) basis.
+        """
+        if self.degree != 1:
+            return self.features(x) @ weights
+        k, d = self.centres.shape
+        w = weights.reshape(k, d + 1, -1)
+        alpha = self.responsibilities(x)
+        offset = w[:, 0] - torch.einsum("ki,kio->ko", self.centres, w[:, 1:])
+        slope = (alpha @ w[:, 1:].reshape(k, -1)).reshape(x.shape[0], d, -1)
+        return alpha @ offset + (x.unsqueeze(-1) * slope).sum(1)

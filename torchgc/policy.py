@@ -49,11 +49,21 @@ class FeedbackPolicy(nn.Module):
     def value_gradient(self, t: Tensor, x: Tensor) -> Tensor:
         raise NotImplementedError
 
-    def forward(self, t: Tensor, x: Tensor) -> Tensor:
-        """u = q^{-1} b(x)' p(t, x): (B, m)."""
-        p = self.value_gradient(t, x)
+    def value_gradient_at_step(self, n: int, x: Tensor) -> Tensor:
+        """p at step n for every row: the same as ``value_gradient`` at t = n dt; subclasses may do it faster."""
+        return self.value_gradient(x.new_full((x.shape[0],), n * self.dt), x)
+
+    def _control_law(self, x: Tensor, p: Tensor) -> Tensor:
         bp = (self.control_matrix(x).mT @ p.unsqueeze(-1)).squeeze(-1)
         return bp @ self.control_cost_inv  # q^{-1} is symmetric
+
+    def forward(self, t: Tensor, x: Tensor) -> Tensor:
+        """u = q^{-1} b(x)' p(t, x): (B, m)."""
+        return self._control_law(x, self.value_gradient(t, x))
+
+    def control_at_step(self, n: int, x: Tensor) -> Tensor:
+        """``forward`` at t = n dt for every row (what a simulation on the time grid asks for)."""
+        return self._control_law(x, self.value_gradient_at_step(n, x))
 
 
 class GradientPolicy(FeedbackPolicy):
@@ -93,12 +103,19 @@ class GradientPolicy(FeedbackPolicy):
         self.register_buffer("domain_low", None if domain is None else domain[0])
         self.register_buffer("domain_high", None if domain is None else domain[1])
 
+    def _in_domain(self, x: Tensor) -> Tensor:
+        if self.domain_low is None:
+            return x
+        return torch.maximum(torch.minimum(x, self.domain_high), self.domain_low)
+
     def value_gradient(self, t: Tensor, x: Tensor) -> Tensor:
         """p(t, x): (B, d)."""
-        if self.domain_low is not None:
-            x = torch.maximum(torch.minimum(x, self.domain_high), self.domain_low)
         w = self.weights[self.step_index(t)]  # (B, K, d)
-        return torch.einsum("bk,bkd->bd", self.basis.features(x), w)
+        return torch.einsum("bk,bkd->bd", self.basis.features(self._in_domain(x)), w)
+
+    def value_gradient_at_step(self, n: int, x: Tensor) -> Tensor:
+        # One shared weight matrix instead of a (B, K, d) gather: the rollout's hot path.
+        return self.basis(self._in_domain(x), self.weights[min(max(n, 0), self.n_steps)])
 
     def save(self, path: str | Path) -> None:
         """Write tensors and metadata; reload with ``load_policy``."""

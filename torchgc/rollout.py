@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from .policy import FeedbackPolicy
 from .problem import Problem
 
 __all__ = ["Trajectories", "Evaluation", "rollout", "evaluate"]
@@ -75,7 +76,8 @@ def rollout(
     sqrt_dt = math.sqrt(dt)
     for n in range(N):
         t = starts.new_full((B,), n * dt)
-        u = controller(t, x)
+        # A FeedbackPolicy computes the same control on the time grid without a per-row weight gather.
+        u = controller.control_at_step(n, x) if isinstance(controller, FeedbackPolicy) else controller(t, x)
         if u.shape != (B, problem.control_dim):
             raise ValueError(
                 f"rollout: the controller returned shape {tuple(u.shape)}, expected ({B}, {problem.control_dim})"
