@@ -9,6 +9,12 @@ Notation:
     g_T(x)    = - (psi(x) - x*)' Lambda (psi(x) - x*)                  goal reward, (B,)
 
 Obstacle centres may move: mu_i(t) = mu_i + v_i t.
+
+The exponent is evaluated as one matrix product, q = f(t, p) @ C with quadratic features
+f = [vec(p p'), p, 1, t p, t, t^2] of p taken about the centres' mean, and C (F, n) collecting P_i, P_i mu_i,
+mu_i' P_i mu_i and their velocity terms. Broadcasting the differences p - mu_i instead, and differentiating
+through them, was 4-8x slower (measured on scenario A's 69 bumps), and the potential-field search and every
+rollout evaluate the reward at each step.
 """
 
 from __future__ import annotations
@@ -64,6 +70,16 @@ class GaussianObstacles:
         self.alphas = alphas
         self.precisions = torch.linalg.inv(covariances)
         self.velocities = velocities
+        # Features about the centres' mean keep |p| small, so the expanded quadratic loses little to
+        # cancellation (float32 included).
+        self.origin = centres.mean(dim=0)
+        P, c = self.precisions, centres - self.origin
+        Pc = torch.einsum("nij,nj->ni", P, c)
+        columns = [P.reshape(n, w * w), -2.0 * Pc, (c * Pc).sum(-1, keepdim=True)]
+        if self.moving:
+            Pv = torch.einsum("nij,nj->ni", P, velocities)
+            columns += [-2.0 * Pv, 2.0 * (c * Pv).sum(-1, keepdim=True), (velocities * Pv).sum(-1, keepdim=True)]
+        self.coefficients = torch.cat(columns, dim=1).mT.contiguous()  # (F, n)
 
     @property
     def moving(self) -> bool:
@@ -78,8 +94,12 @@ class GaussianObstacles:
 
     def bumps(self, t: Tensor, points: Tensor) -> Tensor:
         """bump_i(p_j) for points (B, z, w): (B, z, n)."""
-        diff = points[:, :, None, :] - self.centres_at(t)[:, None, :, :]
-        return torch.exp(-torch.einsum("bzni,nij,bznj->bzn", diff, self.precisions, diff))
+        p = points - self.origin
+        features = [(p[..., :, None] * p[..., None, :]).flatten(-2), p, torch.ones_like(p[..., :1])]
+        if self.moving:
+            tz = t[:, None, None].expand(*p.shape[:-1], 1)
+            features += [tz * p, tz, tz * tz]
+        return torch.exp(-(torch.cat(features, dim=-1) @ self.coefficients))
 
     def __call__(self, t: Tensor, points: Tensor) -> Tensor:
         """g = -sum_i alpha_i mean_j bump_i(p_j): (B,)."""
