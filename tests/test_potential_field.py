@@ -5,35 +5,35 @@ from __future__ import annotations
 
 import pytest
 import torch
-from scenario_a import GOAL, PROBLEM
-from scenario_a import problem as scenario_a
 
 from torchgc.baselines.potential_field import PotentialField, search, weight_grid
 from torchgc.basis import grid
 from torchgc.rollout import evaluate
-from torchgc.systems import build_problem, system_config
+from torchgc.systems import build_problem
 from torchgc.systems.point_mass import obstacles as point_mass_obstacles
+
+from .helpers import config_problem
 
 f64 = torch.float64
 
 
 def test_control_is_the_weighted_reward_gradient():
-    problem = scenario_a()
+    _, sys_cfg, problem, _, _ = config_problem("point_mass_u")
     x = torch.rand(30, 2, generator=torch.Generator().manual_seed(0), dtype=f64) * 12 - 3
     t = torch.zeros(30, dtype=f64)
     w_o, w_g = torch.rand(30, dtype=f64), 0.3
     # Scenario A by hand: g = -150 sum_i exp(-2 |x - mu_i|^2) (Sigma = I/2), g_T = -10 |x - x*|^2.
-    mu = point_mass_obstacles(system_config("point_mass", PROBLEM)).centres
+    mu = point_mass_obstacles(sys_cfg).centres
     diff = x[:, None, :] - mu
     grad_g = (600 * diff * torch.exp(-2 * (diff**2).sum(-1, keepdim=True))).sum(1)
-    grad_gT = -20 * (x - GOAL)
+    grad_gT = -20 * (x - torch.tensor(sys_cfg.goal, dtype=f64))
     u = PotentialField(problem, w_o, w_g)(t, x)
     assert grad_g.abs().max() > 1.0
     torch.testing.assert_close(u, w_o[:, None] * grad_g + w_g * grad_gT, rtol=1e-11, atol=1e-11)
 
 
 def test_vectorised_search_equals_a_loop_of_evaluations():
-    problem = scenario_a(horizon=0.3)
+    _, _, problem, _, _ = config_problem("point_mass_u", ["problem.horizon=0.3"])
     starts = grid([-1.0, 1.0], [4.0, 5.0], [3, 2], dtype=f64)
     w_o, w_g = torch.tensor([0.0, 0.1, 1.0], dtype=f64), torch.tensor([0.03, 0.3], dtype=f64)
     # max_rows below one pair's rows still simulates a pair at a time; 10 rows put pairs 2 to a chunk, with a

@@ -5,13 +5,13 @@ from __future__ import annotations
 
 import pytest
 import torch
-from scenario_a import PROBLEM
-from scenario_a import problem as scenario_a
 
 from torchgc.derivatives import jet
 from torchgc.rewards import BoundaryPenalty, GaussianObstacles, QuadraticGoal, bump_line
-from torchgc.systems import build_problem, system_config
+from torchgc.systems import build_problem
 from torchgc.systems.point_mass import obstacles as point_mass_obstacles
+
+from .helpers import config_problem
 
 f64 = torch.float64
 
@@ -80,7 +80,7 @@ def assert_derivatives_match_finite_differences(f, x):
 
 
 def test_scenario_a_reward_gradient_and_hessian_match_finite_differences():
-    problem = scenario_a()
+    _, _, problem, _, _ = config_problem("point_mass_u")
     g = torch.Generator().manual_seed(2)
     x = torch.rand(64, 2, generator=g, dtype=f64) * 12 - 3
     t = torch.zeros(64, dtype=f64)
@@ -99,7 +99,8 @@ def test_moving_obstacle_and_boundary_penalty_derivatives_match_finite_differenc
 
 
 def test_scenario_a_has_69_bumps_on_the_u():
-    obs = point_mass_obstacles(system_config("point_mass", PROBLEM))
+    _, sys_cfg, _, _, _ = config_problem("point_mass_u")
+    obs = point_mass_obstacles(sys_cfg)
     assert obs.centres.shape == (69, 2)
     assert torch.all(obs.alphas == 150.0)
     base = obs.centres[:, 0] == 5.5
@@ -126,8 +127,8 @@ def test_penalties_must_be_positive():
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_rewards_follow_the_input_dtype_and_device(dtype):
     device = "cuda" if torch.cuda.is_available() else "cpu"
-    p64 = scenario_a()
-    p = build_problem("point_mass", PROBLEM, dtype=dtype, device=device)
+    _, sys_cfg, p64, _, _ = config_problem("point_mass_u")
+    p = build_problem("point_mass", sys_cfg, dtype=dtype, device=device)
     x = torch.rand(50, 2, generator=torch.Generator().manual_seed(5), dtype=f64) * 12 - 3
     t = torch.zeros(50, dtype=f64)
     xd, td = x.to(dtype=dtype, device=device), t.to(dtype=dtype, device=device)

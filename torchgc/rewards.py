@@ -10,7 +10,7 @@ Notation:
 
 Obstacle centres may move: mu_i(t) = mu_i + v_i t.
 
-The exponent is evaluated as one matrix product, q = f(t, p) @ C with quadratic features
+The exponent is evaluated as one matrix product, -q = f(t, p) @ C with quadratic features
 f = [vec(p p'), p, 1, t p, t, t^2] of p taken about the centres' mean, and C (F, n) collecting P_i, P_i mu_i,
 mu_i' P_i mu_i and their velocity terms. Broadcasting the differences p - mu_i instead, and differentiating
 through them, was 4-8x slower (measured on scenario A's 69 bumps), and the potential-field search and every
@@ -79,7 +79,8 @@ class GaussianObstacles:
         if self.moving:
             Pv = torch.einsum("nij,nj->ni", P, velocities)
             columns += [-2.0 * Pv, 2.0 * (c * Pv).sum(-1, keepdim=True), (velocities * Pv).sum(-1, keepdim=True)]
-        self.coefficients = torch.cat(columns, dim=1).mT.contiguous()  # (F, n)
+        # Negated, so the exponent is one product with no extra pass over the (B, z, n) array.
+        self.neg_coefficients = -torch.cat(columns, dim=1).mT.contiguous()  # (F, n)
 
     @property
     def moving(self) -> bool:
@@ -99,11 +100,13 @@ class GaussianObstacles:
         if self.moving:
             tz = t[:, None, None].expand(*p.shape[:-1], 1)
             features += [tz * p, tz, tz * tz]
-        return torch.exp(-(torch.cat(features, dim=-1) @ self.coefficients))
+        return torch.exp(torch.cat(features, dim=-1) @ self.neg_coefficients)
 
     def __call__(self, t: Tensor, points: Tensor) -> Tensor:
         """g = -sum_i alpha_i mean_j bump_i(p_j): (B,)."""
-        return -(self.bumps(t, points).mean(dim=1) * self.alphas).sum(-1)
+        # The sum over obstacles as a matrix-vector product: elementwise mul-and-sum, with its backward, cost
+        # more than the exponentials.
+        return -(self.bumps(t, points) @ self.alphas).mean(dim=1)
 
 
 class QuadraticGoal:

@@ -1,0 +1,23 @@
+"""Shared builders for tests: the configs' problems, solved once per test module where it is slow."""
+
+from pathlib import Path
+
+import torch
+
+from torchgc.basis import MixtureBasis, grid
+from torchgc.experiment.config import load_config
+from torchgc.systems import build_problem, system_config
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def config_problem(name: str, overrides=()):
+    """(cfg, system Config, Problem, basis, starts) of configs/<name>.yaml in float64 on the CPU."""
+    cfg = load_config(ROOT / "configs" / f"{name}.yaml", list(overrides))
+    sys_cfg = system_config(cfg.problem.system, cfg.problem)
+    problem = build_problem(cfg.problem.system, sys_cfg)
+    s, e = cfg.solver, cfg.evaluation.starts
+    f64 = dict(dtype=torch.float64)
+    basis = MixtureBasis(grid(s.centres.low, s.centres.high, s.centres.grid, **f64), torch.tensor(s.precision, **f64))
+    starts = grid(e.low, e.high, e.grid, **f64)
+    return cfg, sys_cfg, problem, basis, starts
