@@ -11,6 +11,7 @@ import torch
 
 from ..problem import Problem
 from ..rewards import GaussianObstacles, QuadraticGoal, bump_line
+from ..rollout import Evaluation
 
 Matrix = list[list[float]]
 
@@ -59,6 +60,21 @@ def obstacles(config: Config, dtype=torch.float64, device="cpu") -> GaussianObst
     return GaussianObstacles(
         torch.tensor(centres, **f), torch.tensor(alphas, **f), torch.tensor(covs, **f), v if (v != 0).any() else None
     )
+
+
+REACH_RADIUS = 0.5  # issue 3's criterion: a trajectory reaches the goal when it ends this close to x*
+
+
+def summarize(config: Config, problem: Problem, evaluation: Evaluation) -> dict[str, float | int]:
+    """Per-method metrics for the runner: how many trajectories end within REACH_RADIUS of the goal."""
+    final = evaluation.final_states
+    distance = (final - torch.tensor(config.goal, dtype=final.dtype, device=final.device)).norm(dim=1)
+    return {
+        "n_reached": int((distance < REACH_RADIUS).sum()),
+        "n_trajectories": final.shape[0],
+        "reach_radius": REACH_RADIUS,
+        "max_final_distance": float(distance.max()),
+    }
 
 
 def build(config: Config, dtype=torch.float64, device="cpu") -> Problem:

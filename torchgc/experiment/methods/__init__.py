@@ -17,6 +17,7 @@ from ..context import MethodResult, RunContext
 
 METHODS: dict[str, str] = {
     "riccati": "torchgc.experiment.methods.riccati",
+    "potential_field": "torchgc.experiment.methods.potential_field",
 }
 
 

@@ -1,0 +1,53 @@
+"""The potential-field baseline as a reported method: the grid search over (w_o, w_g) and its winner.
+
+Defaults are scenario A's grids (SCENARIOS.md): w_o in {0} U {10^(k/4): k = -12..8}, w_g in
+{10^(k/4): k = -12..4}.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from ...baselines.potential_field import search, weight_grid
+from ..config import ConfigError
+from ..context import MethodResult, RunContext
+
+
+@dataclass
+class WeightGrid:
+    """{0 if zero} U {10^(k / per_decade): k = low..high}."""
+
+    low: int
+    high: int
+    per_decade: int = 4
+    zero: bool = False
+
+
+@dataclass
+class Config:
+    obstacle_weights: WeightGrid = field(default_factory=lambda: WeightGrid(-12, 8, 4, zero=True))
+    goal_weights: WeightGrid = field(default_factory=lambda: WeightGrid(-12, 4, 4))
+    max_rows: int = 4096  # trajectories simulated at once: chunks of whole weight pairs
+
+
+def run(ctx: RunContext, config: Config) -> MethodResult:
+    f = dict(dtype=ctx.starts.dtype, device=ctx.starts.device)
+    try:
+        grids = [weight_grid(g.low, g.high, g.per_decade, g.zero, **f) for g in (config.obstacle_weights, config.goal_weights)]
+        result = search(ctx.problem, ctx.starts, *grids, ctx.samples, ctx.seed, config.max_rows)
+    except ValueError as e:
+        raise ConfigError(f"config block 'methods.potential_field': {e}") from None
+    metrics = {
+        "avg_reward": result.avg_reward,
+        "stderr": result.evaluation.stderr,
+        "weights": {"obstacle": result.obstacle_weight, "goal": result.goal_weight},
+        # The search is this method's solve: it is what choosing the controller costs.
+        "solve_seconds": result.search_seconds,
+        "eval_seconds": result.evaluation.seconds,
+        "search": {
+            "obstacle_weights": grids[0].tolist(),
+            "goal_weights": grids[1].tolist(),
+            "avg_rewards": result.avg_rewards.tolist(),  # [i][j]: obstacle_weights[i], goal_weights[j]
+        },
+    }
+    return MethodResult(metrics, result.evaluation, result.controller)
