@@ -18,4 +18,8 @@ solver:
   precision: [[0.4, 0.0], [0.0, 0.4]]                              # S = I / 2.5
 evaluation:
   starts: {low: [-3.0, -3.0], high: [9.0, 9.0], grid: [13, 13]}
-methods: {}
+methods:
+  potential_field:                      # u = grad(w_o g + w_g g_T), best pair of a grid search (SCENARIOS A)
+    obstacle_weights: {low: -12, high: 8, per_decade: 4, zero: true}   # {0} U {10^(k/4): k = -12..8}
+    goal_weights: {low: -12, high: 4, per_decade: 4, zero: false}      # {10^(k/4): k = -12..4}
+    max_rows: 4096                      # trajectories simulated at once (chunks of whole weight pairs)

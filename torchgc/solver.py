@@ -13,6 +13,8 @@ Step (s = t + dt, p_s known), SPEC section 2:
 
     F(x)   = (1 - dt/tau) p_s(x) + dt grad_x h(x)
     h(x)   = g_s(x) + 1/2 p_s' M p_s + a' p_s + 1/2 Tr[D J_ps]
+    grad h = J_ps' f + N,   f = a + M p_s (the optimal flow),   N = g1 + 1/2 p_s' dM p_s + J_a' p_s + noise
+    semi-Lagrangian variant (targets="semi_lagrangian"):  F(x) = p_s(x + dt f) - dt/tau p_s(x) + dt N(x)
     fit    p_t(X) ~ F(X),   J_pt(X) ~ J_F(X),   and  w_c * d2 p_t(X) ~ 0   (curvature rows)
 
 The design matrix [Phi; w_j dPhi; w_c d2Phi] at the fixed points is the same at every step, so it is
@@ -68,6 +70,9 @@ class SolverSettings:
         max_residual: a failed fit when the relative residual of the value and Jacobian rows exceeds it.
         factorization: "cached" factors the design once; "lstsq" solves each step with
             ``torch.linalg.lstsq`` (driver gelsd), for collocation points that change between steps.
+        targets: "eulerian" differentiates the advection term J_p' f at the points (SPEC section 2);
+            "semi_lagrangian" evaluates p_s and J_ps at x + dt f(x) instead, which needs the basis at moved
+            points each step but no second derivatives of the fitted field in the advection.
     """
 
     ridge: float = 1e-12
@@ -77,12 +82,15 @@ class SolverSettings:
     max_growth: float = 1e6
     max_residual: float = 0.9
     factorization: str = "cached"
+    targets: str = "eulerian"
 
     def __post_init__(self) -> None:
         if self.ridge < 0 or self.jacobian_weight <= 0 or self.curvature_weight < 0:
             raise ValueError("SolverSettings: ridge and curvature_weight must be >= 0, jacobian_weight > 0")
         if self.factorization not in ("cached", "lstsq"):
             raise ValueError(f"SolverSettings: factorization must be 'cached' or 'lstsq', got {self.factorization!r}")
+        if self.targets not in ("eulerian", "semi_lagrangian"):
+            raise ValueError(f"SolverSettings: targets must be 'eulerian' or 'semi_lagrangian', got {self.targets!r}")
         if self.max_growth <= 1 or not 0 < self.max_residual:
             raise ValueError("SolverSettings: max_growth must be > 1 and max_residual > 0")
 
@@ -207,27 +215,38 @@ def solve(
         P0, P1 = P[:, :, 0], P[:, :, 1 : 1 + d]
         P2 = P[:, :, 1 + d : 1 + d + d * d].reshape(m, d, d, d)
         g1, g2 = g_const if not problem.reward_depends_on_time else reward_jet(s)
-        MP1 = M0 @ P1
-        pM0 = (P0[:, None, :] @ M0).squeeze(1)
-        grad_h = g1 + (P0[:, None, :] @ MP1).squeeze(1)
-        H = g2 + P1.mT @ MP1 + torch.einsum("mb,mbjl->mjl", pM0, P2)
+        # grad h = J_p' f + N with the optimal flow f = a + M p: advection along f, and the sources N (the
+        # reward, what b's and a's x-dependence add, noise). JN and Jf are the Jacobians of N and f.
+        f = (M0 @ P0[:, :, None]).squeeze(-1)
+        Jf = M0 @ P1
+        N, JN = g1, g2
         if varying_b:
             pM1 = torch.einsum("ma,mabj->mbj", P0, M1)
-            T = pM1.mT @ P1
-            grad_h = grad_h + 0.5 * (P0[:, None, :] @ pM1).squeeze(1)
-            H = H + T + T.mT + 0.5 * torch.einsum("mb,mbjl->mjl", P0, torch.einsum("ma,mabjl->mbjl", P0, M2))
+            N = N + 0.5 * (P0[:, None, :] @ pM1).squeeze(1)
+            JN = JN + pM1.mT @ P1 + 0.5 * torch.einsum("mb,mbjl->mjl", P0, torch.einsum("ma,mabjl->mbjl", P0, M2))
+            Jf = Jf + pM1
         if has_drift:
-            grad_h = grad_h + (P0[:, None, :] @ A1).squeeze(1) + (A0[:, None, :] @ P1).squeeze(1)
-            AP = A1.mT @ P1
-            H = H + torch.einsum("majl,ma->mjl", A2, P0) + AP + AP.mT + torch.einsum("ma,majl->mjl", A0, P2)
+            N = N + (P0[:, None, :] @ A1).squeeze(1)
+            JN = JN + torch.einsum("majl,ma->mjl", A2, P0) + A1.mT @ P1
+            f, Jf = f + A0, Jf + A1
         if stochastic:
             P3 = P[:, :, 1 + d + d * d :].reshape(m, d, d, d, d)
-            grad_h = grad_h + 0.5 * (torch.einsum("mabj,mab->mj", D1, P1) + torch.einsum("mab,mabj->mj", D0, P2))
+            N = N + 0.5 * (torch.einsum("mabj,mab->mj", D1, P1) + torch.einsum("mab,mabj->mj", D0, P2))
             D1P2 = torch.einsum("mabj,mabl->mjl", D1, P2)
-            H = H + 0.5 * (
+            JN = JN + 0.5 * (
                 torch.einsum("mabjl,mab->mjl", D2, P1) + D1P2 + D1P2.mT + torch.einsum("mab,mabjl->mjl", D0, P3)
             )
-        return decay * P0 + dt * grad_h, decay * P1 + dt * H
+        if settings.targets == "semi_lagrangian":
+            # p_s at the foot of the characteristic, y = x + dt f(x); the discount stays at x so that the
+            # step is the Riccati recursion exactly on linear-quadratic problems.
+            Py = basis.features_jet(X + dt * f, 1)
+            Py0, Py1 = Py[0] @ W, torch.einsum("mjK,Ka->maj", Py[1], W)
+            F = Py0 - (1.0 - decay) * P0 + dt * N
+            JF = Py1 + dt * Py1 @ Jf - (1.0 - decay) * P1 + dt * JN
+            return F, JF
+        advection = (P1.mT @ f[:, :, None]).squeeze(-1)
+        J_advection = torch.einsum("majl,ma->mjl", P2, f) + P1.mT @ Jf
+        return decay * P0 + dt * (advection + N), decay * P1 + dt * (J_advection + JN)
 
     def fit(n: int, F: Tensor, JF: Tensor) -> tuple[Tensor, dict[str, float]]:
         t_n = n * dt

@@ -33,7 +33,10 @@ class Config:
 def run(ctx: RunContext, config: Config) -> MethodResult:
     f = dict(dtype=ctx.starts.dtype, device=ctx.starts.device)
     try:
-        grids = [weight_grid(g.low, g.high, g.per_decade, g.zero, **f) for g in (config.obstacle_weights, config.goal_weights)]
+        grids = [
+            weight_grid(g.low, g.high, g.per_decade, g.zero, **f)
+            for g in (config.obstacle_weights, config.goal_weights)
+        ]
         result = search(ctx.problem, ctx.starts, *grids, ctx.samples, ctx.seed, config.max_rows)
     except ValueError as e:
         raise ConfigError(f"config block 'methods.potential_field': {e}") from None

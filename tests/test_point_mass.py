@@ -1,0 +1,73 @@
+"""Experiment A's behaviour (paper VII-A): gradient collocation leaves the U, the potential field is trapped;
+and the full pipeline, train.py with both methods and the point-mass figures, on a tiny budget."""
+
+import json
+
+import pytest
+import torch
+
+from torchgc.baselines.potential_field import search, weight_grid
+from torchgc.basis import grid
+from torchgc.rollout import evaluate
+from torchgc.solver import solve
+
+from .helpers import config_problem
+from .test_train import train
+
+INSIDE_U = [3.0, 3.0]  # between the arms (x2 = -0.5, 6.5), in front of the base (x1 = 5.5)
+
+
+@pytest.fixture(scope="module")
+def scenario_a():
+    _, sys_cfg, problem, basis, _ = config_problem("point_mass_u")
+    return sys_cfg, problem, solve(problem, basis)
+
+
+def test_gc_leaves_the_u_and_the_potential_field_stays_trapped(scenario_a):
+    sys_cfg, problem, solution = scenario_a
+    goal = torch.tensor(sys_cfg.goal, dtype=torch.float64)
+    start = torch.tensor([INSIDE_U], dtype=torch.float64)
+
+    gc = evaluate(problem, solution.policy, start)
+    path = gc.trajectories.states[:, 0]
+    assert path[:, 0].min() < 0.5, "GC must leave through the U's opening (x1 < 0.5)"
+    assert float((path[-1] - goal).norm()) < 0.5
+
+    # The potential field's best weights on a coarse search (one value per decade, a 7 x 7 start grid that
+    # holds INSIDE_U): even the best weighting leaves this start trapped in front of the base.
+    starts = grid([-3.0, -3.0], [9.0, 9.0], [7, 7], dtype=torch.float64)
+    assert (starts == start).all(1).any()
+    best = search(problem, starts, weight_grid(-3, 2, 1, zero=True), weight_grid(-3, 0, 1))
+    assert best.obstacle_weight > 0
+    pf = evaluate(problem, best.controller, start)
+    end = pf.final_states[0]
+    assert float((end - goal).norm()) > 2.0
+    assert 0.5 < end[0] < 5.5 and -0.5 < end[1] < 6.5, f"the potential field escaped the U: it ends at {end.tolist()}"
+    assert gc.avg_reward > pf.avg_reward
+
+
+def test_train_reports_both_methods_with_the_point_mass_figures(tmp_path):
+    run_dir = tmp_path / "run"
+    out = train(
+        "--config",
+        "configs/point_mass_u.yaml",
+        "--run-dir",
+        str(run_dir),
+        "problem.horizon=0.3",
+        "solver.centres.grid=[7,7]",
+        "evaluation.starts.grid=[4,4]",
+        "methods.potential_field.obstacle_weights={low: -1, high: 1, per_decade: 1, zero: true}",
+        "methods.potential_field.goal_weights={low: -1, high: 0, per_decade: 1}",
+    )
+    assert out.returncode == 0, out.stderr
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    gc, pf = metrics["methods"]["gradient_collocation"], metrics["methods"]["potential_field"]
+    for m in (gc, pf):
+        assert {"avg_reward", "solve_seconds", "eval_seconds", "n_reached"} <= m.keys()
+        assert m["n_trajectories"] == 16
+    table = torch.tensor(pf["search"]["avg_rewards"], dtype=torch.float64)
+    assert table.shape == (4, 2)
+    assert pf["avg_reward"] == pytest.approx(float(table.max()), rel=1e-9)
+    assert pf["weights"]["obstacle"] in pf["search"]["obstacle_weights"]
+    for name in ("reward_map", "trajectories", "value_gradient", "potential_field_search", "fit_diagnostics"):
+        assert (run_dir / f"{name}.png").is_file(), name

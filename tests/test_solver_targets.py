@@ -1,0 +1,31 @@
+"""The semi-Lagrangian targets keep gradient collocation exact on linear-quadratic problems."""
+
+import pytest
+
+from torchgc.rollout import evaluate
+from torchgc.solver import SolverSettings, solve
+
+from .helpers import config_problem
+from .test_solver import max_relative_gradient_error, riccati_policy
+
+SEMI_LAGRANGIAN = SolverSettings(targets="semi_lagrangian")
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [[], ["problem.discount=1.5"], ["problem.C=[[0.3,0.0],[0.0,0.3]]"]],
+    ids=["undiscounted", "discounted", "additive-noise"],
+)
+def test_semi_lagrangian_matches_riccati_at_every_step(overrides):
+    _, sys_cfg, problem, basis, starts = config_problem("lqr", overrides)
+    solution = solve(problem, basis, settings=SEMI_LAGRANGIAN)
+    exact = riccati_policy(problem, sys_cfg)
+    assert max_relative_gradient_error(solution.policy, exact, problem, starts) < 1e-6
+    if not problem.stochastic:
+        gc, ric = evaluate(problem, solution.policy, starts), evaluate(problem, exact, starts)
+        assert abs(gc.avg_reward - ric.avg_reward) < 1e-4 * abs(ric.avg_reward)
+
+
+def test_unknown_target_scheme_is_rejected():
+    with pytest.raises(ValueError, match="semi_lagrangian"):
+        SolverSettings(targets="lagrangian")
