@@ -10,11 +10,12 @@ from torchgc.baselines.potential_field import search, weight_grid
 from torchgc.basis import grid
 from torchgc.rollout import evaluate
 from torchgc.solver import solve
+from torchgc.systems.point_mass import touching
 
 from .helpers import config_problem
 from .test_train import train
 
-INSIDE_U = [3.0, 3.0]  # between the arms (x2 = -0.5, 6.5), in front of the base (x1 = 5.5)
+INSIDE_U = [2.0, 4.0]  # between the arms (x2 = -0.5, 6.5), in front of the base (x1 = 5.5), off the U's axis
 
 
 @pytest.fixture(scope="module")
@@ -29,14 +30,14 @@ def test_gc_leaves_the_u_and_the_potential_field_stays_trapped(scenario_a):
     start = torch.tensor([INSIDE_U], dtype=torch.float64)
 
     gc = evaluate(problem, solution.policy, start)
-    path = gc.trajectories.states[:, 0]
-    assert path[:, 0].min() < 0.5, "GC must leave through the U's opening (x1 < 0.5)"
-    assert float((path[-1] - goal).norm()) < 0.5
+    path = gc.trajectories.states
+    assert path[:, 0, 0].min() < 0.5, "GC must leave through the U's opening (x1 < 0.5)"
+    assert not touching(sys_cfg, path, problem.dt).any(), "GC must go round the U, not through a wall"
+    assert float((path[-1, 0] - goal).norm()) < 0.5
 
-    # The potential field's best weights on a coarse search (one value per decade, a 7 x 7 start grid that
-    # holds INSIDE_U): even the best weighting leaves this start trapped in front of the base.
+    # The potential field's best weights on a coarse search (one value per decade, a 7 x 7 start grid):
+    # even the best weighting leaves this start trapped in front of the base.
     starts = grid([-3.0, -3.0], [9.0, 9.0], [7, 7], dtype=torch.float64)
-    assert (starts == start).all(1).any()
     best = search(problem, starts, weight_grid(-3, 2, 1, zero=True), weight_grid(-3, 0, 1))
     assert best.obstacle_weight > 0
     pf = evaluate(problem, best.controller, start)
@@ -44,6 +45,17 @@ def test_gc_leaves_the_u_and_the_potential_field_stays_trapped(scenario_a):
     assert float((end - goal).norm()) > 2.0
     assert 0.5 < end[0] < 5.5 and -0.5 < end[1] < 6.5, f"the potential field escaped the U: it ends at {end.tolist()}"
     assert gc.avg_reward > pf.avg_reward
+
+
+def test_touching_detects_a_path_through_a_wall(scenario_a):
+    sys_cfg, problem, _ = scenario_a
+    # Straight through the base at x2 = 3, beside it at x1 = 7, and grazing the base at 0.6 < sqrt(0.5).
+    s = torch.linspace(0, 1, 11, dtype=torch.float64)[:, None]
+    through = torch.cat([4 + 3 * s, torch.full_like(s, 3.0)], 1)
+    beside = torch.cat([torch.full_like(s, 7.0), 3 * s], 1)
+    grazing = torch.cat([torch.full_like(s, 4.9), 3 * s], 1)
+    hit = touching(sys_cfg, torch.stack([through, beside, grazing], 1), problem.dt)
+    assert hit.tolist() == [True, False, True]
 
 
 def test_train_reports_both_methods_with_the_point_mass_figures(tmp_path):
@@ -63,7 +75,7 @@ def test_train_reports_both_methods_with_the_point_mass_figures(tmp_path):
     metrics = json.loads((run_dir / "metrics.json").read_text())
     gc, pf = metrics["methods"]["gradient_collocation"], metrics["methods"]["potential_field"]
     for m in (gc, pf):
-        assert {"avg_reward", "solve_seconds", "eval_seconds", "n_reached"} <= m.keys()
+        assert {"avg_reward", "solve_seconds", "eval_seconds", "n_reached", "n_touching_obstacle"} <= m.keys()
         assert m["n_trajectories"] == 16
     table = torch.tensor(pf["search"]["avg_rewards"], dtype=torch.float64)
     assert table.shape == (4, 2)

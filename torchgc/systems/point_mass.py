@@ -5,9 +5,11 @@ The state is the position, so the world points are the state itself (psi(x) = x,
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import torch
+from torch import Tensor
 
 from ..problem import Problem
 from ..rewards import GaussianObstacles, QuadraticGoal, bump_line
@@ -65,8 +67,25 @@ def obstacles(config: Config, dtype=torch.float64, device="cpu") -> GaussianObst
 REACH_RADIUS = 0.5  # issue 3's criterion: a trajectory reaches the goal when it ends this close to x*
 
 
+def touching(config: Config, states: Tensor, dt: float, steps_per_chunk: int = 64) -> Tensor:
+    """(B,) bool: the trajectory enters some bump's unit ellipse (p - mu_i(t))' Sigma_i^-1 (p - mu_i(t)) < 1
+    at one of its states (N+1, B, d), the states at t_n = n dt. Chunked over time to bound memory."""
+    obs = obstacles(config, states.dtype, states.device)
+    hit = torch.zeros(states.shape[1], dtype=torch.bool, device=states.device)
+    if obs is None:
+        return hit
+    for first in range(0, states.shape[0], steps_per_chunk):
+        chunk = states[first : first + steps_per_chunk]
+        n, B, d = chunk.shape
+        t = (first + torch.arange(n, dtype=states.dtype, device=states.device)).repeat_interleave(B) * dt
+        inside = obs.bumps(t, chunk.reshape(n * B, 1, d)) > math.exp(-1.0)  # (n B, 1, bumps)
+        hit |= inside.reshape(n, B, -1).any(-1).any(0)
+    return hit
+
+
 def summarize(config: Config, problem: Problem, evaluation: Evaluation) -> dict[str, float | int]:
-    """Per-method metrics for the runner: how many trajectories end within REACH_RADIUS of the goal."""
+    """Per-method metrics for the runner: trajectories that end within REACH_RADIUS of the goal, and those
+    that pass through an obstacle (enter a bump's unit ellipse)."""
     final = evaluation.final_states
     distance = (final - torch.tensor(config.goal, dtype=final.dtype, device=final.device)).norm(dim=1)
     return {
@@ -74,6 +93,7 @@ def summarize(config: Config, problem: Problem, evaluation: Evaluation) -> dict[
         "n_trajectories": final.shape[0],
         "reach_radius": REACH_RADIUS,
         "max_final_distance": float(distance.max()),
+        "n_touching_obstacle": int(touching(config, evaluation.trajectories.states, problem.dt).sum()),
     }
 
 

@@ -1,0 +1,69 @@
+"""Gradient collocation's stabilisation settings side by side on scenario A (configs/point_mass_u.yaml).
+
+    python benchmarks/point_mass_settings.py [--variants JSON]
+
+Each variant is a dict of SolverSettings fields over the defaults; the default list is the table of issue 3
+(Hessian clamp level against ridge, curvature and Jacobian row weights, the semi-Lagrangian targets). Prints
+one markdown row per variant: average reward over the 13x13 starts, starts ending within 0.5 of the goal,
+the worst start's return, solve and evaluation seconds (wall clock; noisy on a shared machine).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from torchgc.basis import MixtureBasis, grid  # noqa: E402
+from torchgc.experiment.config import load_config  # noqa: E402
+from torchgc.rollout import evaluate  # noqa: E402
+from torchgc.solver import DivergenceError, SolverSettings, solve  # noqa: E402
+from torchgc.systems import build_problem, system_config  # noqa: E402
+from torchgc.systems.point_mass import summarize  # noqa: E402
+
+VARIANTS = (
+    [{}, {"targets": "semi_lagrangian"}]
+    + [{"hessian_clamp": c, "ridge": r} for c in (1.0, 0.3, 0.0) for r in (1e-12, 1e-10, 1e-8, 1e-6)]
+    + [{"hessian_clamp": 3.0}, {"hessian_clamp": 10.0}]
+    + [{"curvature_weight": w} for w in (0.1, 0.15, 0.3, 0.4)]
+    + [{"jacobian_weight": w} for w in (0.25, 0.4, 0.6, 1.0)]
+)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--variants", type=json.loads, default=VARIANTS, help="JSON list of SolverSettings dicts")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    cfg = load_config(ROOT / "configs" / "point_mass_u.yaml")
+    sys_cfg = system_config("point_mass", cfg.problem)
+    problem = build_problem("point_mass", sys_cfg)
+    s, e = cfg.solver, cfg.evaluation.starts
+    f64 = dict(dtype=torch.float64)
+    basis = MixtureBasis(grid(s.centres.low, s.centres.high, s.centres.grid, **f64), torch.tensor(s.precision, **f64))
+    starts = grid(e.low, e.high, e.grid, **f64)
+    print("| settings | avg reward | within 0.5 of goal | worst return | solve s | eval s |")
+    print("|---|---|---|---|---|---|")
+    for variant in args.variants:
+        try:
+            sol = solve(problem, basis, settings=SolverSettings(**variant))
+        except DivergenceError as err:
+            print(f"| {json.dumps(variant)} | diverged at step {err.step} | | | | |", flush=True)
+            continue
+        ev = evaluate(problem, sol.policy, starts)
+        reached = summarize(sys_cfg, problem, ev)["n_reached"]
+        print(
+            f"| {json.dumps(variant)} | {ev.avg_reward:.3f} | {reached}/{starts.shape[0]} | "
+            f"{float(ev.returns.min()):.1f} | {sol.solve_seconds:.2f} | {ev.seconds:.2f} |",
+            flush=True,
+        )
+
+
+if __name__ == "__main__":
+    main()
