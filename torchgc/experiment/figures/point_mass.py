@@ -107,12 +107,15 @@ def figures(ctx: RunContext, results: dict[str, MethodResult]) -> dict[str, Figu
     if search is not None and "search" in search.metrics:
         s = search.metrics["search"]
         fig, ax = plt.subplots(figsize=(6.4, 4.8))
-        table = torch.tensor(s["avg_rewards"])
+        table = torch.tensor(s["avg_rewards"], dtype=torch.float64)
         image = ax.imshow(-table.clamp_max(-1e-12), origin="lower", norm=LogNorm(), cmap="viridis_r", aspect="auto")
         ax.set_xticks(range(len(s["goal_weights"])), [f"{w:.2g}" for w in s["goal_weights"]], rotation=90, fontsize=7)
         ax.set_yticks(range(len(s["obstacle_weights"])), [f"{w:.2g}" for w in s["obstacle_weights"]], fontsize=7)
         ax.set_xlabel("goal weight w_g")
         ax.set_ylabel("obstacle weight w_o")
+        i, j = divmod(int(table.argmax()), table.shape[1])
+        ax.plot(j, i, "*", color="r", ms=12, mec="w", label=f"best: {table[i, j]:.4g}")
+        ax.legend(loc="upper left", fontsize=8)
         fig.colorbar(image, ax=ax, label="- average reward (lower is better)")
         ax.set_title("potential-field weight search", fontsize=10)
         fig.tight_layout()
