@@ -8,12 +8,13 @@ import torch
 
 from torchgc.baselines.potential_field import search, weight_grid
 from torchgc.basis import grid
+from torchgc.experiment.config import load_config
+from torchgc.experiment.runner import run
 from torchgc.rollout import evaluate
 from torchgc.solver import solve
 from torchgc.systems.point_mass import touching
 
-from .helpers import config_problem
-from .test_train import train
+from .helpers import ROOT, config_problem
 
 INSIDE_U = [2.0, 4.0]  # between the arms (x2 = -0.5, 6.5), in front of the base (x1 = 5.5), off the U's axis
 
@@ -58,21 +59,21 @@ def test_touching_detects_a_path_through_a_wall(scenario_a):
     assert hit.tolist() == [True, False, True]
 
 
-def test_train_reports_both_methods_with_the_point_mass_figures(tmp_path):
-    run_dir = tmp_path / "run"
-    out = train(
-        "--config",
-        "configs/point_mass_u.yaml",
-        "--run-dir",
-        str(run_dir),
-        "problem.horizon=0.3",
-        "solver.centres.grid=[7,7]",
-        "evaluation.starts.grid=[4,4]",
-        "methods.potential_field.obstacle_weights={low: -1, high: 1, per_decade: 1, zero: true}",
-        "methods.potential_field.goal_weights={low: -1, high: 0, per_decade: 1}",
+def test_run_reports_both_methods_with_the_point_mass_figures(tmp_path):
+    # In process (the runner behind train.py; tests/test_train.py runs the script itself), on a tiny budget.
+    cfg = load_config(
+        ROOT / "configs" / "point_mass_u.yaml",
+        [
+            "problem.horizon=0.3",
+            "solver.centres.grid=[7,7]",
+            "evaluation.starts.grid=[4,4]",
+            "methods.potential_field.obstacle_weights={low: -1, high: 1, per_decade: 1, zero: true}",
+            "methods.potential_field.goal_weights={low: -1, high: 0, per_decade: 1}",
+        ],
     )
-    assert out.returncode == 0, out.stderr
-    metrics = json.loads((run_dir / "metrics.json").read_text())
+    run_dir = tmp_path / "run"
+    metrics = run(cfg, run_dir, progress=False)
+    assert json.loads((run_dir / "metrics.json").read_text())["methods"].keys() == metrics["methods"].keys()
     gc, pf = metrics["methods"]["gradient_collocation"], metrics["methods"]["potential_field"]
     for m in (gc, pf):
         assert {"avg_reward", "solve_seconds", "eval_seconds", "n_reached", "n_touching_obstacle"} <= m.keys()

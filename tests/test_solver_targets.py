@@ -23,7 +23,8 @@ SEMI_LAGRANGIAN = SolverSettings(targets="semi_lagrangian")
     ids=["undiscounted", "discounted", "additive-noise", "state-dependent-noise"],
 )
 def test_semi_lagrangian_matches_riccati_at_every_step(overrides):
-    _, sys_cfg, problem, basis, starts = config_problem("lqr", overrides)
+    # Half the config's horizon: exactness does not depend on it.
+    _, sys_cfg, problem, basis, starts = config_problem("lqr", ["problem.horizon=1.0", *overrides])
     solution = solve(problem, basis, settings=SEMI_LAGRANGIAN)
     exact = linear_riccati_policy(problem, sys_cfg)
     # 1e-5 with state-dependent noise, as for the Eulerian targets (tests/test_solver.py)
