@@ -57,7 +57,7 @@ def main() -> None:
             print(f"| {json.dumps(variant)} | diverged at step {err.step} | | | | |", flush=True)
             continue
         ev = evaluate(problem, sol.policy, starts)
-        reached = summarize(sys_cfg, problem, ev)["n_reached"]
+        reached = round(summarize(sys_cfg, problem, ev)["reached_fraction"] * starts.shape[0])
         print(
             f"| {json.dumps(variant)} | {ev.avg_reward:.3f} | {reached}/{starts.shape[0]} | "
             f"{float(ev.returns.min()):.1f} | {sol.solve_seconds:.2f} | {ev.seconds:.2f} |",

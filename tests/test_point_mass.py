@@ -12,7 +12,7 @@ from torchgc.experiment.config import load_config
 from torchgc.experiment.runner import run
 from torchgc.rollout import evaluate
 from torchgc.solver import solve
-from torchgc.systems.point_mass import touching
+from torchgc.systems.point_mass import summarize
 
 from .helpers import ROOT, config_problem
 
@@ -33,7 +33,8 @@ def test_gc_leaves_the_u_and_the_potential_field_stays_trapped(scenario_a):
     gc = evaluate(problem, solution.policy, start)
     path = gc.trajectories.states
     assert path[:, 0, 0].min() < 0.5, "GC must leave through the U's opening (x1 < 0.5)"
-    assert not touching(sys_cfg, path, problem.dt).any(), "GC must go round the U, not through a wall"
+    clearance = summarize(sys_cfg, problem, gc)
+    assert clearance["starts_inside_obstacles"] == 0 and clearance["touch_fraction"] == 0, "GC must go round the U"
     assert float((path[-1, 0] - goal).norm()) < 0.5
 
     # The potential field's best weights on a coarse search (one value per decade, a 7 x 7 start grid):
@@ -46,17 +47,6 @@ def test_gc_leaves_the_u_and_the_potential_field_stays_trapped(scenario_a):
     assert float((end - goal).norm()) > 2.0
     assert 0.5 < end[0] < 5.5 and -0.5 < end[1] < 6.5, f"the potential field escaped the U: it ends at {end.tolist()}"
     assert gc.avg_reward > pf.avg_reward
-
-
-def test_touching_detects_a_path_through_a_wall(scenario_a):
-    sys_cfg, problem, _ = scenario_a
-    # Straight through the base at x2 = 3, beside it at x1 = 7, and grazing the base at 0.6 < sqrt(0.5).
-    s = torch.linspace(0, 1, 11, dtype=torch.float64)[:, None]
-    through = torch.cat([4 + 3 * s, torch.full_like(s, 3.0)], 1)
-    beside = torch.cat([torch.full_like(s, 7.0), 3 * s], 1)
-    grazing = torch.cat([torch.full_like(s, 4.9), 3 * s], 1)
-    hit = touching(sys_cfg, torch.stack([through, beside, grazing], 1), problem.dt)
-    assert hit.tolist() == [True, False, True]
 
 
 def test_run_reports_both_methods_with_the_point_mass_figures(tmp_path):
@@ -76,8 +66,7 @@ def test_run_reports_both_methods_with_the_point_mass_figures(tmp_path):
     assert json.loads((run_dir / "metrics.json").read_text())["methods"].keys() == metrics["methods"].keys()
     gc, pf = metrics["methods"]["gradient_collocation"], metrics["methods"]["potential_field"]
     for m in (gc, pf):
-        assert {"avg_reward", "solve_seconds", "eval_seconds", "n_reached", "n_touching_obstacle"} <= m.keys()
-        assert m["n_trajectories"] == 16
+        assert {"avg_reward", "solve_seconds", "eval_seconds", "reached_fraction", "touch_fraction"} <= m.keys()
     table = torch.tensor(pf["search"]["avg_rewards"], dtype=torch.float64)
     assert table.shape == (4, 2)
     assert pf["avg_reward"] == pytest.approx(float(table.max()), rel=1e-9)

@@ -5,15 +5,12 @@ The state is the position, so the world points are the state itself (psi(x) = x,
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import torch
-from torch import Tensor
 
 from ..problem import Problem
 from ..rewards import GaussianObstacles, QuadraticGoal, bump_line
-from ..rollout import Evaluation
 
 Matrix = list[list[float]]
 
@@ -64,39 +61,6 @@ def obstacles(config: Config, dtype=torch.float64, device="cpu") -> GaussianObst
     )
 
 
-REACH_RADIUS = 0.5  # issue 3's criterion: a trajectory reaches the goal when it ends this close to x*
-
-
-def touching(config: Config, states: Tensor, dt: float, steps_per_chunk: int = 64) -> Tensor:
-    """(B,) bool: the trajectory enters some bump's unit ellipse (p - mu_i(t))' Sigma_i^-1 (p - mu_i(t)) < 1
-    at one of its states (N+1, B, d), the states at t_n = n dt. Chunked over time to bound memory."""
-    obs = obstacles(config, states.dtype, states.device)
-    hit = torch.zeros(states.shape[1], dtype=torch.bool, device=states.device)
-    if obs is None:
-        return hit
-    for first in range(0, states.shape[0], steps_per_chunk):
-        chunk = states[first : first + steps_per_chunk]
-        n, B, d = chunk.shape
-        t = (first + torch.arange(n, dtype=states.dtype, device=states.device)).repeat_interleave(B) * dt
-        inside = obs.bumps(t, chunk.reshape(n * B, 1, d)) > math.exp(-1.0)  # (n B, 1, bumps)
-        hit |= inside.reshape(n, B, -1).any(-1).any(0)
-    return hit
-
-
-def summarize(config: Config, problem: Problem, evaluation: Evaluation) -> dict[str, float | int]:
-    """Per-method metrics for the runner: trajectories that end within REACH_RADIUS of the goal, and those
-    that pass through an obstacle (enter a bump's unit ellipse)."""
-    final = evaluation.final_states
-    distance = (final - torch.tensor(config.goal, dtype=final.dtype, device=final.device)).norm(dim=1)
-    return {
-        "n_reached": int((distance < REACH_RADIUS).sum()),
-        "n_trajectories": final.shape[0],
-        "reach_radius": REACH_RADIUS,
-        "max_final_distance": float(distance.max()),
-        "n_touching_obstacle": int(touching(config, evaluation.trajectories.states, problem.dt).sum()),
-    }
-
-
 def build(config: Config, dtype=torch.float64, device="cpu") -> Problem:
     f = dict(dtype=dtype, device=device)
     d = len(config.goal)
@@ -122,3 +86,41 @@ def build(config: Config, dtype=torch.float64, device="cpu") -> Problem:
         reward_depends_on_time=obs is not None and obs.moving,
         name="point_mass",
     )
+
+
+def summarize(config: Config, problem: Problem, evaluation) -> dict[str, float]:
+    """Goal and obstacle statistics of evaluated trajectories (every Monte-Carlo draw counts).
+
+    reached_fraction: share of trajectories ending within 0.5 of the goal. A trajectory touches a bump when
+    it comes within one standard deviation (sqrt of the largest eigenvalue of Sigma) of its centre at that
+    time. Trajectories that start inside a bump touch it whatever the policy does, so the clearance figures
+    count only the others: touch_fraction, min_obstacle_distance, and for moving bumps
+    min_moving_obstacle_distance and moving_touch_fraction.
+    """
+    states = evaluation.trajectories.states  # (N+1, B, d)
+    goal = torch.tensor(config.goal, dtype=states.dtype, device=states.device)
+    out = {"reached_fraction": float(((states[-1] - goal).norm(dim=-1) < 0.5).to(states.dtype).mean())}
+    obs = obstacles(config, states.dtype, states.device)
+    if obs is None:
+        return out
+    radius = torch.linalg.eigvalsh(torch.linalg.inv(obs.precisions)).amax(-1).sqrt()  # (n,)
+    moving = (obs.velocities != 0).any(-1) if obs.velocities is not None else torch.zeros_like(radius, dtype=bool)
+    B = states.shape[1]
+    nearest = states.new_full((B, 2), float("inf"))  # (all bumps, moving bumps)
+    touched = torch.zeros(B, 2, dtype=torch.bool, device=states.device)
+    for n in range(states.shape[0]):  # one time at a time keeps memory at (B, n_obstacles)
+        t = states.new_full((B,), n * problem.dt)
+        dist = (states[n][:, None, :] - obs.centres_at(t)).norm(dim=-1)
+        inside = dist < radius
+        if n == 0:
+            clear_start = ~inside.any(-1)
+        far = torch.where(moving, dist, torch.inf)
+        nearest = torch.minimum(nearest, torch.stack([dist.amin(-1), far.amin(-1)], -1))
+        touched |= torch.stack([inside.any(-1), (inside & moving).any(-1)], -1)
+    out["starts_inside_obstacles"] = float((~clear_start).to(states.dtype).mean())
+    out["min_obstacle_distance"] = float(nearest[clear_start, 0].min())
+    out["touch_fraction"] = float(touched[clear_start, 0].to(states.dtype).mean())
+    if moving.any():
+        out["min_moving_obstacle_distance"] = float(nearest[clear_start, 1].min())
+        out["moving_touch_fraction"] = float(touched[clear_start, 1].to(states.dtype).mean())
+    return out

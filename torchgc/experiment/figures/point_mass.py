@@ -69,8 +69,8 @@ def figures(ctx: RunContext, results: dict[str, MethodResult]) -> dict[str, Figu
         _trajectories(ax, result, ctx.starts.shape[0], goal)
         m = result.metrics
         title = f"{name}: average reward {m['avg_reward']:.4g}"
-        if "n_reached" in m:
-            title += f"\n{m['n_reached']}/{m['n_trajectories']} end within {m['reach_radius']} of the goal"
+        if "reached_fraction" in m:
+            title += f"\n{m['reached_fraction']:.1%} of the trajectories end within 0.5 of the goal"
         if "weights" in m:
             title += f"\nw_o = {m['weights']['obstacle']:.3g}, w_g = {m['weights']['goal']:.3g}"
         ax.set_title(title, fontsize=9)
