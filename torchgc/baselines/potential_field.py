@@ -105,6 +105,7 @@ def search(
     samples: int = 1,
     seed: int = 0,
     max_rows: int = 4096,
+    evaluation_samples: int | None = None,
 ) -> PotentialFieldSearch:
     """Evaluate u = grad(w_o g + w_g g_T) for every pair of the two weight grids from every start; return the best.
 
@@ -112,8 +113,10 @@ def search(
         problem: a kinematic problem.
         starts: (B, d) start states.
         obstacle_weights: (n_o,) values of w_o; goal_weights: (n_g,) values of w_g.
-        samples, seed: Monte-Carlo draws per start and their seed, for a stochastic problem.
+        samples, seed: Monte-Carlo draws per start in the search and their seed, for a stochastic problem.
         max_rows: rows simulated at once (at least one pair's S * B rows).
+        evaluation_samples: draws per start for the winner's reported evaluation (default: ``samples``); the
+            search costs P times an evaluation, so it may use fewer draws than the reported number.
     """
     if obstacle_weights.ndim != 1 or goal_weights.ndim != 1 or not len(obstacle_weights) or not len(goal_weights):
         raise ValueError("potential field search: the weight grids must be non-empty 1-D tensors")
@@ -145,7 +148,7 @@ def search(
         avg_rewards=avg,
         obstacle_weight=winner.obstacle_weight,
         goal_weight=winner.goal_weight,
-        evaluation=evaluate(problem, winner, starts, samples, seed),
+        evaluation=evaluate(problem, winner, starts, evaluation_samples or samples, seed),
         controller=winner,
         search_seconds=search_seconds,
     )

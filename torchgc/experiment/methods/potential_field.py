@@ -28,6 +28,9 @@ class Config:
     obstacle_weights: WeightGrid = field(default_factory=lambda: WeightGrid(-12, 8, 4, zero=True))
     goal_weights: WeightGrid = field(default_factory=lambda: WeightGrid(-12, 4, 4))
     max_rows: int = 4096  # trajectories simulated at once: chunks of whole weight pairs
+    # Monte-Carlo draws per start in the search of a stochastic problem (null: evaluation.samples); the winner
+    # is always reported with evaluation.samples.
+    search_samples: int | None = None
 
 
 def run(ctx: RunContext, config: Config) -> MethodResult:
@@ -37,7 +40,8 @@ def run(ctx: RunContext, config: Config) -> MethodResult:
             weight_grid(g.low, g.high, g.per_decade, g.zero, **f)
             for g in (config.obstacle_weights, config.goal_weights)
         ]
-        result = search(ctx.problem, ctx.starts, *grids, ctx.samples, ctx.seed, config.max_rows)
+        samples = config.search_samples or ctx.samples
+        result = search(ctx.problem, ctx.starts, *grids, samples, ctx.seed, config.max_rows, ctx.samples)
     except ValueError as e:
         raise ConfigError(f"config block 'methods.potential_field': {e}") from None
     metrics = {
