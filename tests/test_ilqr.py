@@ -129,5 +129,11 @@ def test_batched_equals_one_at_a_time_and_rejects_a_wrong_batch():
         single = ilqr(problem, starts[i : i + 1])
         torch.testing.assert_close(batched.controls[:, i], single.controls[:, 0], rtol=1e-9, atol=1e-9)
         assert batched.iterations[i] == single.iterations[0]
+    # rollout's per-step path and the (t, x) call agree, open loop and with gains, also for repeated starts.
+    x = starts.repeat(2, 1) + 0.1
+    for controller in (batched.open_loop(), batched.feedback()):
+        for n in (0, 17, problem.n_steps - 1):
+            t = torch.full((4,), n * problem.dt, dtype=torch.float64)
+            torch.testing.assert_close(controller.control_at_step(n, x), controller(t, x), rtol=0, atol=0)
     with pytest.raises(ValueError, match="controls for 2 starts"):
         batched.open_loop()(torch.zeros(3, dtype=torch.float64), starts[[0, 1, 0]])

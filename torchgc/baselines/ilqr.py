@@ -88,7 +88,8 @@ class TrackingController(FeedbackPolicy):
 
     Row r of a batch belongs to start r mod B, so the controller also serves ``starts.repeat(S, 1)`` (the
     layout of torchgc.rollout.evaluate's Monte-Carlo draws). Subclasses FeedbackPolicy for its time-to-step
-    mapping; it is not a value-gradient policy, so ``forward`` is overridden.
+    mapping and rollout's per-step path; it is not a value-gradient policy, so both control entry points
+    (``forward`` and ``control_at_step``) are overridden.
     """
 
     def __init__(self, problem: Problem, controls: Tensor, states: Tensor | None = None, gains: Tensor | None = None):
@@ -99,18 +100,33 @@ class TrackingController(FeedbackPolicy):
         self.register_buffer("states", states)  # (N+1, B, d) or None
         self.register_buffer("gains", gains)  # (N, B, m, d) or None
 
-    def forward(self, t: Tensor, x: Tensor) -> Tensor:
-        N, B = self.controls.shape[:2]
+    def _repeats(self, x: Tensor) -> int:
+        B = self.controls.shape[1]
         if x.shape[0] % B:
             raise ValueError(
                 f"TrackingController: it holds controls for {B} starts but got a batch of {x.shape[0]} rows; "
                 "call it with the starts it was computed for (or S repeats of them)"
             )
+        return x.shape[0] // B
+
+    def forward(self, t: Tensor, x: Tensor) -> Tensor:
+        N, B = self.controls.shape[:2]
+        self._repeats(x)
         n = self.step_index(t).clamp_max(N - 1)  # t = T has no control step; hold the last one
         rows = torch.arange(x.shape[0], device=x.device) % B
         u = self.controls[n, rows]
         if self.gains is not None:
             u = u + (self.gains[n, rows] @ (x - self.states[n, rows]).unsqueeze(-1)).squeeze(-1)
+        return u
+
+    def control_at_step(self, n: int, x: Tensor) -> Tensor:
+        """``forward`` at t = n dt: one slice per step instead of a per-row gather (rollout's hot path)."""
+        r = self._repeats(x)
+        n = min(max(n, 0), self.controls.shape[0] - 1)
+        u = self.controls[n].repeat(r, 1)
+        if self.gains is not None:
+            dx = x - self.states[n].repeat(r, 1)
+            u = u + (self.gains[n].repeat(r, 1, 1) @ dx.unsqueeze(-1)).squeeze(-1)
         return u
 
 
