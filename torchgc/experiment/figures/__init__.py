@@ -18,6 +18,7 @@ from matplotlib.figure import Figure  # noqa: E402
 from ..context import MethodResult, RunContext  # noqa: E402
 
 SYSTEM_FIGURES: dict[str, str] = {
+    "pendulum": "torchgc.experiment.figures.pendulum",
     "point_mass": "torchgc.experiment.figures.point_mass",
 }
 

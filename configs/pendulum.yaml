@@ -1,0 +1,37 @@
+# Scenario C of SCENARIOS.md (paper VII-C): minimum-torque swing-up of a damped pendulum, GC against iLQR.
+name: pendulum
+seed: 0
+problem:
+  system: pendulum
+  inertia: 1.0          # M
+  mass: 1.0             # m
+  length: 1.0           # l
+  gravity: 9.81         # g
+  friction: 0.4         # nu
+  control_cost: 1.0     # q: cost 1/2 tau^2
+  goal_angle: 3.141592653589793   # theta = pi is upright; no angle wrapping
+  angle_weight: 5.0     # terminal reward -5 (pi - theta)^2 - thetadot^2 (the paper's + is a typo)
+  speed_weight: 1.0
+  horizon: 2.0
+  dt: 0.01
+  discount: null
+solver:
+  # 21x21 centres = collocation points = start states over theta in [-pi, 3 pi], thetadot in [-5, 5].
+  centres: {low: [-3.141592653589793, -5.0], high: [9.42477796076938, 5.0], grid: [21, 21]}
+  # S is not given by the paper for this experiment: S = c diag(1/h_theta^2, 1/h_thetadot^2), h = (pi/5, 0.5)
+  # the centre spacings, chosen by measured average reward (benchmarks/pendulum_settings.py) with the settings
+  # below: c = 1.2, 1.4, 1.6, 1.8, 2.0, 2.2, 2.4 gave -17.03, -16.41, -15.92, -15.39, -15.33, -16.87, -20.11.
+  # c = 1.8: within 0.06 of the best and in the middle of the plateau.
+  precision: [[4.5594532639052, 0.0], [0.0, 7.2]]
+  # Stabilisation, also chosen by measured average reward (c = 1.6 unless said): the defaults (clamp 1,
+  # curvature 0.2, Jacobian 0.5) gave -36.8, since the clamp removes positive curvature this value really has;
+  # clamp 10 / 30 / 50 / 100 gave -27.4 / -20.6 / -22.5 / -29.3, no clamp diverged (step 36); then curvature
+  # 0.05 / 0.08 / 0.1 / 0.12 / 0.15 / 0.4 gave -19584 / -54.4 / -16.27 / -17.17 / -18.66 / -29.2, and Jacobian
+  # weight 0.1 / 0.2 / 0.3 / 0.5 / 1.0 gave divergence / -15.70 / -15.92 / -16.27 / -24.99.
+  hessian_clamp: 30.0
+  curvature_weight: 0.1
+  jacobian_weight: 0.3
+evaluation:
+  starts: {low: [-3.141592653589793, -5.0], high: [9.42477796076938, 5.0], grid: [21, 21]}
+methods:
+  ilqr: {}   # one iLQR per start, zero initial torques; headline: the open-loop controls replayed
