@@ -22,6 +22,7 @@ __all__ = ["SYSTEMS", "system_module", "system_config", "build_problem", "config
 SYSTEMS: dict[str, str] = {
     "linear": "torchgc.systems.linear",
     "point_mass": "torchgc.systems.point_mass",
+    "planar_arm": "torchgc.systems.planar_arm",
 }
 
 

@@ -1,0 +1,198 @@
+"""The arm of scenario B: pytorch-kinematics FK against the closed-form planar formula, reward derivatives
+through it against closed form and finite differences, any serial chain (3 links), config errors."""
+
+import math
+
+import pytest
+import torch
+
+from torchgc.derivatives import jet
+from torchgc.systems import build_problem, system_config
+from torchgc.systems.planar_arm import kinematics
+
+PI = math.pi
+OBSTACLES = [(0.92, 1.31), (-0.41, 1.55)]
+SCENARIO_B = dict(
+    goal=[-1.6, 0.8],
+    goal_weight=[[10.0, 0.0], [0.0, 10.0]],
+    control_cost=[[2.0, 0.0], [0.0, 2.0]],
+    obstacles=[dict(start=list(c), alpha=1000.0, covariance=[[0.09, 0.0], [0.0, 0.09]]) for c in OBSTACLES],
+    joint_limits=dict(low=[0.0, 0.0], high=[PI, PI]),
+    horizon=2.0,
+    dt=0.01,
+)
+
+
+def planar_points(theta, s, lengths):
+    """Closed-form planar chain: points at arc lengths s along links of ``lengths`` (joint i relative to
+    link i-1), with their first and second derivatives in the angles.
+
+    theta: (B, d), s: (z,) -> p (B, z, 2), J (B, z, 2, d), H (B, z, 2, d, d).
+    """
+    B, d = theta.shape
+    phi = theta.cumsum(-1)  # absolute link angles
+    ends = torch.tensor(lengths, dtype=theta.dtype).cumsum(0)
+    starts = ends - torch.tensor(lengths, dtype=theta.dtype)
+    # length of link i covered by arc length s: clamp(s - start_i, 0, l_i)
+    cover = (s[:, None] - starts).clamp(min=0) - (s[:, None] - ends).clamp(min=0)  # (z, d)
+    u = torch.stack([phi.cos(), phi.sin()], -1)  # (B, d, 2)
+    du = torch.stack([-phi.sin(), phi.cos()], -1)
+    p = torch.einsum("zi,bic->bzc", cover, u)
+    # link i's absolute angle depends on joints j <= i: d phi_i / d theta_j = [j <= i]
+    dep = torch.tril(torch.ones(d, d, dtype=theta.dtype))  # (i, j)
+    J = torch.einsum("zi,bic,ij->bzcj", cover, du, dep)
+    H = -torch.einsum("zi,bic,ij,ik->bzcjk", cover, u, dep, dep)
+    return p, J, H
+
+
+def arc_lengths(total, z):
+    return (torch.arange(z, dtype=torch.float64) + 0.5) * total / z
+
+
+def closed_form_rewards(theta, z=500):
+    """Scenario B's g and g_T with gradients and Hessians by the chain rule on the closed-form FK."""
+    p, J, H = planar_points(theta, arc_lengths(2.0, z), [1.0, 1.0])
+    P = torch.eye(2, dtype=theta.dtype) / 0.09
+    g, dg, d2g = 0.0, 0.0, 0.0
+    for mu in OBSTACLES:
+        e = p - torch.tensor(mu, dtype=theta.dtype)
+        Pe = e @ P
+        f = torch.exp(-(Pe * e).sum(-1))  # (B, z)
+        grad_p = -2 * Pe * f[..., None]
+        hess_p = (4 * Pe[..., :, None] * Pe[..., None, :] - 2 * P) * f[..., None, None]
+        g = g - 1000.0 * f.mean(1)
+        dg = dg - 1000.0 * torch.einsum("bzc,bzcj->bj", grad_p, J) / z
+        d2g = (
+            d2g
+            - 1000.0
+            * (torch.einsum("bzcj,bzce,bzek->bjk", J, hess_p, J) + torch.einsum("bzc,bzcjk->bjk", grad_p, H))
+            / z
+        )
+    for edge in (-0.2, PI + 0.2):  # the joint limits as SCENARIOS B writes them
+        y = theta - edge
+        b = torch.exp(-((y / 0.15) ** 2))
+        g = g - 50 * b.sum(-1)
+        dg = dg - 50 * (-2 * y / 0.15**2 * b)
+        d2g = d2g - 50 * torch.diag_embed((4 * y**2 / 0.15**4 - 2 / 0.15**2) * b)
+    tip_p, tip_J, tip_H = (t[:, -1] for t in planar_points(theta, torch.tensor([2.0], dtype=theta.dtype), [1, 1]))
+    Lam = 10 * torch.eye(2, dtype=theta.dtype)
+    e = tip_p - torch.tensor([-1.6, 0.8], dtype=theta.dtype)
+    Le = e @ Lam
+    gT = -(Le * e).sum(-1)
+    dgT = -2 * torch.einsum("bc,bcj->bj", Le, tip_J)
+    d2gT = -2 * (torch.einsum("bcj,ce,bek->bjk", tip_J, Lam, tip_J) + torch.einsum("bc,bcjk->bjk", Le, tip_H))
+    return (g, dg, d2g), (gT, dgT, d2gT)
+
+
+@pytest.fixture(scope="module")
+def arm_problem():
+    return build_problem("planar_arm", SCENARIO_B)
+
+
+def random_angles(n, d=2, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    return torch.rand(n, d, generator=gen, dtype=torch.float64) * (PI + 0.6) - 0.3
+
+
+def test_fk_matches_closed_form_planar_formula():
+    arm = kinematics(system_config("planar_arm", SCENARIO_B))
+    theta = random_angles(64)
+    p, _, _ = planar_points(theta, arc_lengths(2.0, 500), [1.0, 1.0])
+    torch.testing.assert_close(arm.world_points(theta), p, rtol=0, atol=1e-14)
+    tip = torch.stack([theta[:, 0].cos() + theta.sum(-1).cos(), theta[:, 0].sin() + theta.sum(-1).sin()], -1)
+    torch.testing.assert_close(arm.end_effector(theta), tip, rtol=0, atol=1e-14)
+
+
+def test_reward_derivatives_through_fk_match_closed_form_and_finite_differences(arm_problem):
+    theta = random_angles(40, seed=1)
+    t = torch.zeros(40, dtype=torch.float64)
+    g = jet(lambda x: arm_problem.state_reward(t, x), theta, 2)
+    gT = jet(arm_problem.terminal_reward, theta, 2)
+    for ours, exact in zip((g, gT), closed_form_rewards(theta)):
+        for n, (a, b) in enumerate(zip(ours, exact)):
+            scale = b.abs().max().clamp_min(1.0)
+            assert (a - b).abs().max() / scale < 1e-12, f"order {n}: jet through pytorch-kinematics is off"
+    # central differences of the value (gradient) and of the jet gradient (Hessian)
+    h = 1e-6
+    eye = torch.eye(2, dtype=torch.float64)
+    for f, (_, grad, hess) in ((lambda x: arm_problem.state_reward(t, x), g), (arm_problem.terminal_reward, gT)):
+        fd_grad = torch.stack([(f(theta + h * e) - f(theta - h * e)) / (2 * h) for e in eye], -1)
+        fd_hess = torch.stack([(jet(f, theta + h * e, 1)[1] - jet(f, theta - h * e, 1)[1]) / (2 * h) for e in eye], -1)
+        assert (fd_grad - grad).abs().max() / grad.abs().max() < 1e-7
+        assert (fd_hess - hess).abs().max() / hess.abs().max() < 1e-7
+
+
+def test_world_points_are_evenly_spaced_segment_centres():
+    arm = kinematics(system_config("planar_arm", SCENARIO_B))
+    straight = torch.zeros(1, 2, dtype=torch.float64)  # the arm along the x axis: psi_j = (s_j, 0)
+    pts = arm.world_points(straight)[0]
+    assert pts.shape == (500, 2)
+    torch.testing.assert_close(pts[:, 0], arc_lengths(2.0, 500), rtol=0, atol=1e-15)
+    assert pts[:, 1].abs().max() < 1e-15
+
+
+THREE_LINK_URDF = """<?xml version="1.0"?>
+<robot name="three_link">
+  <link name="base"/><link name="a"/><link name="b"/><link name="c"/><link name="tip"/>
+  <joint name="j1" type="revolute"><parent link="base"/><child link="a"/>
+    <origin xyz="0 0 0"/><axis xyz="0 0 1"/><limit lower="-3" upper="3" effort="1" velocity="1"/></joint>
+  <joint name="j2" type="revolute"><parent link="a"/><child link="b"/>
+    <origin xyz="0.5 0 0"/><axis xyz="0 0 1"/><limit lower="-3" upper="3" effort="1" velocity="1"/></joint>
+  <joint name="j3" type="revolute"><parent link="b"/><child link="c"/>
+    <origin xyz="0.75 0 0"/><axis xyz="0 0 1"/><limit lower="-3" upper="3" effort="1" velocity="1"/></joint>
+  <joint name="end" type="fixed"><parent link="c"/><child link="tip"/><origin xyz="0.25 0 0"/></joint>
+</robot>
+"""
+
+
+def test_any_serial_chain_three_links(tmp_path):
+    # link lengths exact in float32: pytorch-kinematics 0.10 parses URDF origins as float32 (see planar_arm.py)
+    urdf = tmp_path / "three_link.urdf"
+    urdf.write_text(THREE_LINK_URDF)
+    cfg = dict(
+        SCENARIO_B,
+        urdf=str(urdf),
+        end_link="tip",
+        n_points=90,
+        joint_limits=dict(low=[0.0] * 3, high=[PI] * 3),
+        control_cost=torch.eye(3).tolist(),
+    )
+    problem = build_problem("planar_arm", cfg)
+    assert problem.state_dim == 3 and problem.control_dim == 3
+    theta = random_angles(16, d=3, seed=2)
+    p, _, _ = planar_points(theta, arc_lengths(1.5, 90), [0.5, 0.75, 0.25])
+    arm = kinematics(system_config("planar_arm", cfg))
+    torch.testing.assert_close(arm.world_points(theta), p, rtol=0, atol=1e-14)
+    # the goal reward's gradient by jet equals the chain rule on the closed-form tip Jacobian
+    tip_s = torch.tensor([1.5], dtype=torch.float64)
+    tip, tip_J, _ = (t[:, -1] for t in planar_points(theta, tip_s, [0.5, 0.75, 0.25]))
+    e = tip - torch.tensor([-1.6, 0.8], dtype=torch.float64)
+    grad = jet(problem.terminal_reward, theta, 1)[1]
+    torch.testing.assert_close(grad, -20 * torch.einsum("bc,bcj->bj", e, tip_J), rtol=1e-12, atol=1e-12)
+    problem.check(theta)
+
+
+def test_follows_dtype():
+    problem = build_problem("planar_arm", SCENARIO_B, dtype=torch.float32)
+    theta = random_angles(5).float()
+    problem.check(theta)  # every callable returns float32 on the input's device
+    assert problem.state_reward(torch.zeros(5), theta).dtype == torch.float32
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (dict(end_link="hand"), "problem.end_link"),
+        (dict(urdf="no_such_arm.urdf"), "planar_arm_2dof.urdf"),
+        (dict(joint_limits=dict(low=[0.0], high=[PI])), "problem.joint_limits"),
+        (dict(goal=[-1.6, 0.8, 0.0], goal_weight=torch.eye(3).tolist()), "problem.obstacles"),
+    ],
+)
+def test_config_errors_say_what_to_fix(change, message):
+    with pytest.raises((ValueError, FileNotFoundError), match=message):
+        build_problem("planar_arm", dict(SCENARIO_B, **change))
+
+
+def test_config_typo_names_the_key():
+    with pytest.raises(ValueError, match="problem.gaol"):
+        build_problem("planar_arm", dict(SCENARIO_B, gaol=[0.0, 0.0]))

@@ -1,0 +1,215 @@
+"""A kinematic serial arm among obstacles (paper VII-B, scenario B): forward kinematics by pytorch-kinematics.
+
+Notation (problem.py for the problem's):
+
+    d      joints; state theta: (B, d) joint angles, control u: (B, d) joint velocities (a = 0, b = I)
+    F      frames of the serial chain, root to end link (fixed frames included)
+    T      chain transforms from forward kinematics: (F, B, 4, 4); origins o_f(theta) = T[f, :, :w, 3]
+    z      world points per configuration, evenly spaced by arc length along the skeleton o_0 o_1 ... o_{F-1}
+    w      world dimension: that of the goal and the obstacle centres (2 for the planar arm)
+    I      (z, F) fixed interpolation weights, so psi_j(theta) = sum_f I[j, f] o_f(theta): points (B, z, w)
+    psi    the end effector, o_{F-1}(theta): (B, w)
+
+    g(t, theta)  = obstacles(t, psi_j(theta)) + joint-limit penalty(theta)       (eq. 11, SCENARIOS B)
+    g_T(theta)   = -(psi(theta) - x*)' Lambda (psi(theta) - x*)
+
+With revolute joints the segment o_f o_{f+1} is rigid in frame f, so its length is the same in every
+configuration and the points' arc lengths s_j = (j - 1/2) L / z are fixed along the arm.
+
+Derivatives: the solver differentiates g and g_T by nested forward-mode ``torch.func.jvp``
+(derivatives.jet). The FK is therefore always called with ``analytical_grad=False``: pytorch-kinematics'
+default attaches a custom first-order backward that detaches the angles, which gives silently wrong
+second derivatives under autograd (ECOSYSTEM.md). ``torch.func.vmap`` over the FK fails (it writes in
+place); jet needs no vmap because the FK is already batched over configurations.
+
+Precision: pytorch-kinematics 0.10 parses URDF origins as float32 (urdf.py, _convert_transform), so moving
+the chain to float64 keeps link offsets rounded to float32 (relative error ~1e-8 for lengths such as 0.7).
+The shipped arm's unit links are exact; a chain whose lengths are not float32 numbers is accurate to ~1e-8.
+"""
+
+from __future__ import annotations
+
+import importlib.resources
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from ..problem import Problem
+from ..rewards import BoundaryPenalty, QuadraticGoal
+from .point_mass import ObstacleLine, obstacles
+
+__all__ = ["Config", "JointLimits", "ArmKinematics", "load_chain", "kinematics", "build"]
+
+Matrix = list[list[float]]
+
+
+@dataclass
+class JointLimits:
+    """Virtual obstacles just outside [low, high] per joint (rewards.BoundaryPenalty):
+    ``-weight * sum_i [exp(-((theta_i - low_i + offset) / width)^2) + exp(-((theta_i - high_i - offset) / width)^2)]``.
+    """
+
+    low: list[float]
+    high: list[float]
+    offset: float = 0.2
+    width: float = 0.15
+    weight: float = 50.0
+
+
+@dataclass
+class Config:
+    """The ``problem:`` block of an arm config.
+
+    ``urdf`` is a file path or the name of a file shipped in torchgc/assets; ``end_link`` names the link
+    whose frame origin is the end effector (the chain runs from the URDF's root to it).
+    """
+
+    goal: list[float]
+    goal_weight: Matrix
+    control_cost: Matrix
+    obstacles: list[ObstacleLine] = field(default_factory=list)
+    joint_limits: JointLimits | None = None
+    urdf: str = "planar_arm_2dof.urdf"
+    end_link: str = "end_effector"
+    n_points: int = 500
+    horizon: float = 2.0
+    dt: float = 0.01
+    discount: float | None = None
+
+
+def _urdf_text(urdf: str) -> str:
+    path = Path(urdf)
+    if path.is_file():
+        return path.read_text()
+    asset = importlib.resources.files("torchgc") / "assets" / urdf
+    if asset.is_file():
+        return asset.read_text()
+    shipped = sorted(p.name for p in (importlib.resources.files("torchgc") / "assets").iterdir())
+    raise FileNotFoundError(
+        f"problem.urdf: {urdf!r} is neither a file nor one of the URDFs shipped in torchgc/assets "
+        f"({', '.join(shipped)})"
+    )
+
+
+def load_chain(urdf: str, end_link: str, dtype: torch.dtype = torch.float64, device=None):
+    """The serial chain from the URDF's root to ``end_link``, moved to ``dtype`` and ``device``.
+
+    pytorch-kinematics builds float32 chains on the CPU, and a float32 chain given float64 angles raises a
+    dtype error, so the chain is moved explicitly.
+    """
+    import pytorch_kinematics as pk  # a few seconds at import: only the arm pays for it
+
+    text = _urdf_text(urdf)
+    try:
+        chain = pk.build_serial_chain_from_urdf(text, end_link)
+    except (KeyError, ValueError) as e:
+        raise ValueError(f"problem.end_link: cannot build a serial chain to {end_link!r} from {urdf!r}: {e}") from None
+    return chain.to(dtype=dtype, device=torch.device(device) if device is not None else None)
+
+
+class ArmKinematics:
+    """World points along a serial chain's links and its end effector, batched over configurations.
+
+    Args:
+        chain: a pytorch-kinematics SerialChain with revolute (and fixed) joints only, already on the
+            problem's dtype and device.
+        n_points: z, the number of segment centres along the whole arm.
+        world_dim: w, how many world coordinates the rewards see (2 for a planar arm in the xy plane).
+    """
+
+    def __init__(self, chain, n_points: int, world_dim: int):
+        if n_points < 1 or not 1 <= world_dim <= 3:
+            raise ValueError(f"ArmKinematics: need n_points >= 1 and world_dim in 1..3, got {n_points}, {world_dim}")
+        if (chain.joint_type_indices == 2).any():
+            raise ValueError(
+                "ArmKinematics: the chain has prismatic joints; points along the links are placed by fixed arc "
+                "length, which needs revolute joints (rigid links)"
+            )
+        self.chain = chain
+        self.world_dim = world_dim
+        self.n_joints = chain.n_joints
+        # every frame of a serial chain is an ancestor of the end link, whose root-to-end path is the longest
+        self.frames = max(chain.parents_indices, key=len)
+        zero = torch.zeros(1, self.n_joints, dtype=chain.dtype, device=chain.device)
+        origins = chain.forward_kinematics_tensor(zero, analytical_grad=False)[self.frames, 0, :3, 3]
+        lengths = (origins[1:] - origins[:-1]).norm(dim=-1)  # (F-1,)
+        self.length = float(lengths.sum())
+        if self.length <= 0:
+            raise ValueError("ArmKinematics: the chain has zero length; the URDF joints have no offsets")
+        self.interpolation = self._interpolation(lengths, n_points)
+
+    @staticmethod
+    def _interpolation(lengths: Tensor, n_points: int) -> Tensor:
+        """I: (z, F), psi_j = (1 - f) o_i + f o_{i+1} for the segment i holding arc length s_j."""
+        ends = lengths.cumsum(0)
+        s = (torch.arange(n_points, dtype=lengths.dtype, device=lengths.device) + 0.5) * ends[-1] / n_points
+        # the first segment whose end reaches s_j: zero-length segments (coincident frames) are never picked
+        seg = torch.searchsorted(ends, s).clamp_max(len(lengths) - 1)
+        frac = (s - (ends[seg] - lengths[seg])) / lengths[seg]
+        rows = torch.arange(n_points, device=lengths.device)
+        weights = lengths.new_zeros(n_points, len(lengths) + 1)
+        weights[rows, seg] = 1 - frac
+        weights[rows, seg + 1] = frac
+        return weights
+
+    def origins(self, theta: Tensor) -> Tensor:
+        """o_f(theta): (F, B, w)."""
+        if theta.ndim != 2 or theta.shape[1] != self.n_joints:
+            raise ValueError(f"ArmKinematics: angles must be (B, {self.n_joints}), got {tuple(theta.shape)}")
+        T = self.chain.forward_kinematics_tensor(theta, analytical_grad=False)
+        return T[self.frames, :, : self.world_dim, 3]
+
+    def world_points(self, theta: Tensor) -> Tensor:
+        """psi_j(theta): (B, z, w)."""
+        return torch.einsum("zf,fbw->bzw", self.interpolation, self.origins(theta))
+
+    def end_effector(self, theta: Tensor) -> Tensor:
+        """psi(theta): (B, w)."""
+        return self.origins(theta)[-1]
+
+
+def kinematics(config: Config, dtype: torch.dtype = torch.float64, device=None) -> ArmKinematics:
+    """The arm's kinematics for a config (the world dimension is that of the goal)."""
+    chain = load_chain(config.urdf, config.end_link, dtype, device)
+    return ArmKinematics(chain, config.n_points, len(config.goal))
+
+
+def build(config: Config, dtype=torch.float64, device="cpu") -> Problem:
+    f = dict(dtype=dtype, device=device)
+    arm = kinematics(config, dtype, device)
+    d, w = arm.n_joints, arm.world_dim
+    goal = QuadraticGoal(torch.tensor(config.goal, **f), torch.tensor(config.goal_weight, **f))
+    obs = obstacles(config, dtype, device)
+    if obs is not None and obs.centres.shape[1] != w:
+        raise ValueError(
+            f"problem.obstacles: centres are {obs.centres.shape[1]}-D but the goal is {w}-D; both live in the world"
+        )
+    limits = None
+    if config.joint_limits is not None:
+        jl = config.joint_limits
+        if len(jl.low) != d or len(jl.high) != d:
+            raise ValueError(
+                f"problem.joint_limits: low and high need one entry per joint ({d}), got {len(jl.low)}, {len(jl.high)}"
+            )
+        limits = BoundaryPenalty(torch.tensor(jl.low, **f), torch.tensor(jl.high, **f), jl.offset, jl.width, jl.weight)
+
+    def state_reward(t: Tensor, theta: Tensor) -> Tensor:
+        g = obs(t, arm.world_points(theta)) if obs is not None else theta.new_zeros(theta.shape[0])
+        return g + limits(theta) if limits is not None else g
+
+    eye = torch.eye(d, **f)
+    return Problem(
+        state_dim=d,
+        drift=torch.zeros_like,
+        control_matrix=lambda x: eye.expand(x.shape[0], d, d),
+        control_cost=torch.tensor(config.control_cost, **f),
+        state_reward=state_reward,
+        terminal_reward=lambda theta: goal(arm.end_effector(theta)),
+        horizon=config.horizon,
+        dt=config.dt,
+        discount=config.discount,
+        reward_depends_on_time=obs is not None and obs.moving,
+        name="planar_arm",
+    )
