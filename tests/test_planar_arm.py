@@ -7,8 +7,9 @@ import pytest
 import torch
 
 from torchgc.derivatives import jet
+from torchgc.rollout import Evaluation, Trajectories
 from torchgc.systems import build_problem, system_config
-from torchgc.systems.planar_arm import kinematics
+from torchgc.systems.planar_arm import kinematics, summarize
 
 PI = math.pi
 OBSTACLES = [(0.92, 1.31), (-0.41, 1.55)]
@@ -196,3 +197,22 @@ def test_config_errors_say_what_to_fix(change, message):
 def test_config_typo_names_the_key():
     with pytest.raises(ValueError, match="problem.gaol"):
         build_problem("planar_arm", dict(SCENARIO_B, gaol=[0.0, 0.0]))
+
+
+def test_summarize_counts_contact_along_trajectories(arm_problem):
+    # tip on obstacle 1's centre (0.92, 1.31) at radius r: theta2 = acos((r^2 - 2) / 2), theta1 = atan2 - theta2 / 2
+    theta2 = math.acos((0.92**2 + 1.31**2 - 2) / 2)
+    touching = torch.tensor([math.atan2(1.31, 0.92) - theta2 / 2, theta2], dtype=torch.float64)
+    clear = torch.zeros(2, dtype=torch.float64)  # along the x axis: 1.31 from obstacle 1, clearance > 4
+    N = arm_problem.n_steps
+    states = clear.repeat(N + 1, 3, 1)
+    states[10:15, 1] = touching  # starts clear, touches for 5 steps
+    states[:, 2] = touching  # touches from the start
+    ev = Evaluation(0.0, 0.0, torch.zeros(1, 3), Trajectories(states, torch.zeros(N, 3, 2), torch.zeros(3)), 0.0)
+    out = summarize(system_config("planar_arm", SCENARIO_B), arm_problem, ev)
+    assert out["starts_in_contact"] == 1 and out["touching_trajectories"] == 1
+    assert out["contact_fraction"] == pytest.approx((5 + N + 1) / (3 * (N + 1)))
+    assert out["penalty_fraction"] == pytest.approx(out["contact_fraction"])
+    # the last segment centre lies 1/500 short of the tip, on the centre: clearance 0.002 / 0.3
+    assert out["min_clearance"] == pytest.approx(0.002 / 0.3, rel=1e-6)
+    assert out["fk_configurations"] == 3 * (N + 1) and out["fk_seconds"] > 0

@@ -30,19 +30,27 @@ The shipped arm's unit links are exact; a chain whose lengths are not float32 nu
 from __future__ import annotations
 
 import importlib.resources
+import math
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 from torch import Tensor
 
-from ..problem import Problem
+from ..problem import Problem, time_grid
 from ..rewards import BoundaryPenalty, QuadraticGoal
 from .point_mass import ObstacleLine, obstacles
 
-__all__ = ["Config", "JointLimits", "ArmKinematics", "load_chain", "kinematics", "build"]
+__all__ = ["Config", "JointLimits", "ArmKinematics", "load_chain", "kinematics", "build", "clearance", "summarize"]
 
 Matrix = list[list[float]]
+
+# An obstacle penalty rate above which a configuration counts as touching in summarize. For scenario B's
+# bumps (alpha 1000, Sigma 0.09 I) a straight arm passing an obstacle's centre at distance r costs about
+# 1000 * sqrt(0.09 pi) / 2 * exp(-r^2 / 0.09) = 266 exp(-r^2 / 0.09) per second: 1 is r = 0.71, clear by
+# more than two standard radii.
+PENALTY_THRESHOLD = 1.0
 
 
 @dataclass
@@ -213,3 +221,50 @@ def build(config: Config, dtype=torch.float64, device="cpu") -> Problem:
         reward_depends_on_time=obs is not None and obs.moving,
         name="planar_arm",
     )
+
+
+def clearance(obs, t: Tensor, points: Tensor) -> Tensor:
+    """The arm's clearance from the obstacles, for its world points (B, z, w) at times t (B,): min over
+    points j and obstacles i of the Mahalanobis
+    distance sqrt((psi_j - mu_i)' Sigma_i^{-1} (psi_j - mu_i)), shape (B,). Below 1 the arm is within one
+    standard radius of an obstacle's centre (its bump exceeds e^{-1}): that is what "touching" means here."""
+    bumps = obs.bumps(t, points)  # (B, z, n)
+    return torch.sqrt(-torch.log(bumps.amax(dim=(1, 2)).clamp_min(torch.finfo(points.dtype).tiny)))
+
+
+def summarize(config: Config, problem: Problem, evaluation) -> dict[str, float]:
+    """Obstacle contact along a method's trajectories (the runner's system hook) and the FK time it took.
+
+    contact_fraction: share of all trajectory points (steps n = 0..N, every start) with clearance < 1;
+    penalty_fraction: share with an obstacle penalty -sum_i alpha_i mean_j bump_i above PENALTY_THRESHOLD;
+    starts_in_contact: starts already touching at t = 0 (the start grid covers configurations inside
+    obstacles); touching_trajectories: trajectories that start clear and touch later; min_clearance: the
+    smallest clearance along those that start clear; fk_seconds: forward kinematics of every trajectory point.
+    """
+    obs = obstacles(config, problem.dtype, problem.device)
+    if obs is None:
+        return {}
+    arm = kinematics(config, problem.dtype, problem.device)
+    states = evaluation.trajectories.states  # (N+1, B, d)
+    times = time_grid(problem)
+    fk_seconds = 0.0
+    rows, penalties = [], []
+    for n in range(states.shape[0]):  # one step at a time: all points at once would need gigabytes
+        begin = time.perf_counter()
+        points = arm.world_points(states[n])
+        fk_seconds += time.perf_counter() - begin
+        t = times[n].expand(states.shape[1])
+        rows.append(clearance(obs, t, points))
+        penalties.append(-obs(t, points))
+    c = torch.stack(rows)  # (N+1, B)
+    free = c[0] >= 1
+    later = c[1:, free]
+    return {
+        "contact_fraction": float((c < 1).to(c.dtype).mean()),
+        "penalty_fraction": float((torch.stack(penalties) > PENALTY_THRESHOLD).to(c.dtype).mean()),
+        "starts_in_contact": int((~free).sum()),
+        "touching_trajectories": int((later < 1).any(0).sum()),
+        "min_clearance": float(later.min()) if later.numel() else math.inf,
+        "fk_seconds": fk_seconds,
+        "fk_configurations": int(c.numel()),
+    }

@@ -17,7 +17,9 @@ from matplotlib.figure import Figure  # noqa: E402
 
 from ..context import MethodResult, RunContext  # noqa: E402
 
-SYSTEM_FIGURES: dict[str, str] = {}
+SYSTEM_FIGURES: dict[str, str] = {
+    "planar_arm": "torchgc.experiment.figures.planar_arm",
+}
 
 
 def fit_diagnostics(ctx: RunContext) -> Figure:

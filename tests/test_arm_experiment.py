@@ -1,0 +1,36 @@
+"""configs/arm_2dof.yaml through the real entry point on a tiny budget: arm metrics, figures, sweep."""
+
+import json
+import subprocess
+import sys
+
+from tensorboard.backend.event_processing.event_accumulator import STORE_EVERYTHING_SIZE_GUIDANCE, EventAccumulator
+
+from .helpers import ROOT
+
+
+def test_arm_run_writes_contacts_figures_and_sweep(tmp_path):
+    run_dir = tmp_path / "run"
+    tiny = ["problem.horizon=0.1", "solver.centres.grid=[7,7]", "evaluation.starts.grid=[3,3]", "solver.sweep=[5,7]"]
+    out = subprocess.run(
+        [sys.executable, "train.py", "--no-progress", "--config", "configs/arm_2dof.yaml", "--run-dir", str(run_dir)]
+        + tiny
+        + ["methods={}"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 0, out.stderr
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    gc = metrics["methods"]["gradient_collocation"]
+    for key in ("contact_fraction", "penalty_fraction", "touching_trajectories", "min_clearance", "fk_seconds"):
+        assert key in gc, key
+    assert gc["fk_configurations"] == 9 * 11
+    assert [row["grid"] for row in metrics["sweep"]] == [[5, 5], [7, 7]]
+    figures = ("arm_world_and_landscape", "arm_trajectories", "arm_sweep")
+    for name in figures:
+        assert (run_dir / f"{name}.png").stat().st_size > 10_000, name
+    events = EventAccumulator(str(run_dir), size_guidance=STORE_EVERYTHING_SIZE_GUIDANCE)
+    events.Reload()
+    assert {f"fig/{name}" for name in figures} <= set(events.Tags()["images"])
