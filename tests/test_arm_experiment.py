@@ -34,3 +34,14 @@ def test_arm_run_writes_contacts_figures_and_sweep(tmp_path):
     events = EventAccumulator(str(run_dir), size_guidance=STORE_EVERYTHING_SIZE_GUIDANCE)
     events.Reload()
     assert {f"fig/{name}" for name in figures} <= set(events.Tags()["images"])
+
+
+def test_sweep_config_is_the_arm_config_plus_the_sweep():
+    from omegaconf import OmegaConf
+
+    base, sweep = (OmegaConf.load(ROOT / "configs" / f"{n}.yaml") for n in ("arm_2dof", "arm_2dof_sweep"))
+    assert sweep.solver.sweep[0] == 5 and sweep.solver.sweep[-1] >= 25
+    for cfg in (base, sweep):
+        cfg.name = "x"
+        cfg.solver.pop("sweep", None)
+    assert base == sweep

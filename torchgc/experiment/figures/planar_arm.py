@@ -21,6 +21,7 @@ from ..context import MethodResult, RunContext
 __all__ = ["figures"]
 
 FRAMES = 9  # arm configurations drawn along a trajectory
+REACHED = 0.3  # end-effector distance to the goal that counts as arrived, for picking the trajectory shown
 
 
 def _draw_world(ax, ctx: RunContext, obs) -> None:
@@ -51,13 +52,15 @@ def _draw_arm(ax, arm: ArmKinematics, theta: torch.Tensor, **style) -> None:
 
 
 def _representative(ctx: RunContext, arm: ArmKinematics, obs, states: torch.Tensor) -> int:
-    """The start, clear of the obstacles at t = 0, whose end effector travels furthest: the motions that
-    have to get around the obstacles, not the starts already next to the goal."""
+    """The start, clear of the obstacles at t = 0 and ending within REACHED of the goal, whose end effector
+    travels furthest: a motion that has to get around the obstacles (any clear start if none reaches)."""
     t0 = torch.zeros(states.shape[1], dtype=states.dtype, device=states.device)
     free = clearance(obs, t0, arm.world_points(states[0])) >= 1
     tips = torch.stack([arm.end_effector(s) for s in states])  # (N+1, B, w)
     travel = (tips[1:] - tips[:-1]).norm(dim=-1).sum(0)
-    return int(torch.where(free, travel, -1.0).argmax())
+    goal = torch.tensor(ctx.system_config.goal, dtype=states.dtype, device=states.device)
+    reached = free & ((tips[-1] - goal).norm(dim=-1) < REACHED)
+    return int(torch.where(reached if reached.any() else free, travel, -1.0).argmax())
 
 
 def world_and_landscape(ctx: RunContext, arm: ArmKinematics, obs, results: dict[str, MethodResult]) -> Figure:
@@ -83,7 +86,9 @@ def world_and_landscape(ctx: RunContext, arm: ArmKinematics, obs, results: dict[
         g.T, origin="lower", extent=(lo, hi, lo, hi), cmap="viridis", vmin=float(g.quantile(0.02)), vmax=0.0
     )
     fig.colorbar(image, ax=right, label="state reward g(theta)")
-    right.contour(g1.cpu(), g2.cpu(), gT, levels=[-8, -4, -2, -1, -0.25], colors="w", linewidths=0.6)
+    right.contour(g1.cpu(), g2.cpu(), gT, levels=[-4, -1, -0.25], colors="w", linewidths=1.0, linestyles="solid")
+    best = int(gT.flatten().argmax())
+    right.plot(g1.flatten()[best].cpu(), g2.flatten()[best].cpu(), "*", color="gold", mec="k", ms=12)
     s = states.cpu()
     right.plot(s[:, :, 0], s[:, :, 1], color="tab:orange", lw=0.5)
     right.plot(s[0, :, 0], s[0, :, 1], "k.", ms=2)
@@ -93,7 +98,8 @@ def world_and_landscape(ctx: RunContext, arm: ArmKinematics, obs, results: dict[
     right.set_xlabel("theta1 [rad]")
     right.set_ylabel("theta2 [rad]")
     right.set_title(
-        f"joint space: g, goal contours (white), {ctx.cfg.solver.method} trajectories (red: the one at left)",
+        f"joint space: g; g_T = -4, -1, -0.25 (white), best goal configuration (star);\n"
+        f"{ctx.cfg.solver.method} trajectories from every start (red: the one at left)",
         fontsize=9,
     )
     fig.tight_layout()
@@ -122,7 +128,7 @@ def trajectory_frames(ctx: RunContext, arm: ArmKinematics, obs, results: dict[st
             fontsize=10,
         )
     start = [round(float(v), 2) for v in ctx.starts[b]]
-    fig.suptitle(f"arm configurations at t = 0 .. {ctx.problem.horizon:g} s (dark to light) from theta = {start}")
+    fig.suptitle(f"the arm at t = 0 .. {ctx.problem.horizon:g} s (dark to light) from theta = {start}", fontsize=10)
     fig.tight_layout()
     return fig
 
