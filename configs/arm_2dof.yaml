@@ -24,8 +24,14 @@ problem:
 solver:
   # the paper's best: 21x21 centres = collocation points on [0, pi]^2 (spacing h = pi/20)
   centres: {low: [0.0, 0.0], high: [3.141592653589793, 3.141592653589793], grid: [21, 21]}
-  # S = 8 / h^2 I: chosen by measured average reward (the paper does not give it; see README/notes)
+  # S = 8 / h^2 I (h = pi/20): the paper does not give S; chosen by measured average reward over
+  # S h^2 in {0.5, 1, 2, 4, 6, 8, 10, 11, 12, 16, 32} (wider kernels blur the obstacles, narrower ones give
+  # large controls from the local linear models' steep slopes)
   precision: [[324.2277, 0.0], [0.0, 324.2277]]
+  # chosen by measured average reward: the obstacle peaks add dt * (Hessian of g) ~ 165 to the target
+  # Hessian each step, so the default clamp at 1 flattens them; at 30 the pass overshoots, at 100 it diverges
+  hessian_clamp: 10.0
+  jacobian_weight: 0.25
 evaluation:
   starts: {low: [0.0, 0.0], high: [3.141592653589793, 3.141592653589793], grid: [15, 15]}
 methods: {}

@@ -1,36 +1,8 @@
-# The resolution sweep of paper Fig. 3 on scenario B: configs/arm_2dof.yaml (a test keeps the two identical
-# but for name and solver.sweep) with GC also solved and evaluated at n x n centres for every n in solver.sweep.
-# Scenario B of SCENARIOS.md (paper VII-B, Figs. 1, 3, 4): a kinematic planar 2-link arm (l1 = l2 = 1,
-# from torchgc/assets/planar_arm_2dof.urdf) among two obstacles, 500 segment centres along the links.
+# The resolution sweep of paper Fig. 3 on scenario B: configs/arm_2dof.yaml, with GC also solved and
+# evaluated at n x n centres = collocation points for every n below. S scales with (n - 1)^2
+# (solver.sweep_scale_precision), so the kernels exp(-8 |x - mu|^2 / h^2) keep their shape against the
+# grid spacing h at every n.
+extends: arm_2dof.yaml
 name: arm_2dof_sweep
-seed: 0
-problem:
-  system: planar_arm
-  urdf: planar_arm_2dof.urdf
-  end_link: end_effector
-  n_points: 500                              # segment centres at s_j = (j - 1/2) (l1 + l2) / 500
-  goal: [-1.6, 0.8]                          # x* for the end effector
-  goal_weight: [[10.0, 0.0], [0.0, 10.0]]    # Lambda
-  control_cost: [[2.0, 0.0], [0.0, 2.0]]     # q
-  obstacles:                                 # world coordinates, alpha 1000, Sigma 0.09 I
-    - {start: [0.92, 1.31], alpha: 1000.0, covariance: [[0.09, 0.0], [0.0, 0.09]]}
-    - {start: [-0.41, 1.55], alpha: 1000.0, covariance: [[0.09, 0.0], [0.0, 0.09]]}
-  joint_limits:                              # -50 sum_i [exp(-((th_i + 0.2)/0.15)^2) + exp(-((th_i - pi - 0.2)/0.15)^2)]
-    low: [0.0, 0.0]
-    high: [3.141592653589793, 3.141592653589793]
-    offset: 0.2
-    width: 0.15
-    weight: 50.0
-  horizon: 2.0
-  dt: 0.01
 solver:
-  # the paper's best: 21x21 centres = collocation points on [0, pi]^2 (spacing h = pi/20)
-  centres: {low: [0.0, 0.0], high: [3.141592653589793, 3.141592653589793], grid: [21, 21]}
-  # S = 8 / h^2 I: chosen by measured average reward (the paper does not give it; see README/notes)
-  precision: [[324.2277, 0.0], [0.0, 324.2277]]
-  # n x n centres = collocation points; S scales with (n - 1)^2 (sweep_scale_precision) so that the kernel
-  # kernels exp(-8 |x - mu|^2 / h^2) keep the same shape against the spacing h at every n
   sweep: [5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25]
-evaluation:
-  starts: {low: [0.0, 0.0], high: [3.141592653589793, 3.141592653589793], grid: [15, 15]}
-methods: {}

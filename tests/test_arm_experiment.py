@@ -6,6 +6,8 @@ import sys
 
 from tensorboard.backend.event_processing.event_accumulator import STORE_EVERYTHING_SIZE_GUIDANCE, EventAccumulator
 
+from torchgc.experiment.config import load_config
+
 from .helpers import ROOT
 
 
@@ -37,11 +39,9 @@ def test_arm_run_writes_contacts_figures_and_sweep(tmp_path):
 
 
 def test_sweep_config_is_the_arm_config_plus_the_sweep():
-    from omegaconf import OmegaConf
-
-    base, sweep = (OmegaConf.load(ROOT / "configs" / f"{n}.yaml") for n in ("arm_2dof", "arm_2dof_sweep"))
+    base, sweep = (load_config(ROOT / "configs" / f"{n}.yaml") for n in ("arm_2dof", "arm_2dof_sweep"))
     assert sweep.solver.sweep[0] == 5 and sweep.solver.sweep[-1] >= 25
     for cfg in (base, sweep):
         cfg.name = "x"
-        cfg.solver.pop("sweep", None)
+        cfg.solver.sweep = None
     assert base == sweep
