@@ -145,8 +145,11 @@ def sweep_plot(ctx: RunContext, results: dict[str, MethodResult]) -> Figure:
             ax.axhline(res.metrics["avg_reward"], ls="--", color="tab:red", label=name)
     if failed:
         ax.plot(failed, [min(r["avg_reward"] for r in rows)] * len(failed), "kx", ms=9, label="diverged")
+    # symmetric log: coarse grids can fail by orders of magnitude, and the fine ones differ by a few percent
+    ax.set_yscale("symlog", linthresh=10)
+    ax.set_xticks(n)
     ax.set_xlabel("centres per joint (n x n grid)")
-    ax.set_ylabel("average reward", color="tab:blue")
+    ax.set_ylabel("average reward (symlog)", color="tab:blue")
     ax.grid(alpha=0.3)
     seconds = ax.twinx()
     seconds.plot(n, [r["solve_seconds"] for r in rows], "s:", color="0.4")
