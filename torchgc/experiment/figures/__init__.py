@@ -20,6 +20,7 @@ from ..context import MethodResult, RunContext  # noqa: E402
 SYSTEM_FIGURES: dict[str, str] = {
     "pendulum": "torchgc.experiment.figures.pendulum",
     "point_mass": "torchgc.experiment.figures.point_mass",
+    "planar_arm": "torchgc.experiment.figures.planar_arm",
 }
 
 
