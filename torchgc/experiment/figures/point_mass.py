@@ -23,7 +23,7 @@ def _window(ctx: RunContext, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.
     x1, x2 = torch.meshgrid(
         torch.linspace(c.low[0], c.high[0], n), torch.linspace(c.low[1], c.high[1], n), indexing="ij"
     )
-    return x1, x2, torch.stack([x1.flatten(), x2.flatten()], -1).to(ctx.starts)
+    return x1.numpy(), x2.numpy(), torch.stack([x1.flatten(), x2.flatten()], -1).to(ctx.starts)
 
 
 def _reward_map(ax, ctx: RunContext, x1, x2, g) -> None:
@@ -31,7 +31,7 @@ def _reward_map(ax, ctx: RunContext, x1, x2, g) -> None:
     cs = ax.contourf(x1, x2, g, levels=30, cmap="magma")
     obs = obstacles(ctx.system_config)
     if obs is not None:
-        ax.plot(*obs.centres.cpu().T, ".", color="c", ms=2, label="bump centres")
+        ax.plot(*obs.centres.cpu().T.numpy(), ".", color="c", ms=2, label="bump centres")
     ax.plot(*ctx.system_config.goal, "*", color="lime", ms=14, mec="k", label="goal")
     ax.set_xlabel("x1")
     ax.set_ylabel("x2")
@@ -43,15 +43,16 @@ def _trajectories(ax, result: MethodResult, n_starts: int, goal) -> None:
     states = result.evaluation.trajectories.states[:, :n_starts].cpu()
     ends = states[-1]
     reached = (ends - torch.tensor(goal, dtype=ends.dtype)).norm(dim=1) < 0.5
-    ax.plot(states[:, :, 0], states[:, :, 1], color="w", lw=0.6, alpha=0.8)
-    ax.plot(states[0, :, 0], states[0, :, 1], "o", color="w", ms=2.5)
-    ax.plot(ends[~reached, 0], ends[~reached, 1], "x", color="r", ms=5, label="ends > 0.5 from goal")
+    x, missed = states.numpy(), (~reached).numpy()
+    ax.plot(x[:, :, 0], x[:, :, 1], color="w", lw=0.6, alpha=0.8)
+    ax.plot(x[0, :, 0], x[0, :, 1], "o", color="w", ms=2.5)
+    ax.plot(x[-1, missed, 0], x[-1, missed, 1], "x", color="r", ms=5, label="ends > 0.5 from goal")
 
 
 def figures(ctx: RunContext, results: dict[str, MethodResult]) -> dict[str, Figure]:
     x1, x2, pts = _window(ctx, RESOLUTION)
     with torch.no_grad():
-        g = ctx.problem.state_reward(torch.zeros_like(pts[:, 0]), pts).reshape(RESOLUTION, RESOLUTION).cpu()
+        g = ctx.problem.state_reward(torch.zeros_like(pts[:, 0]), pts).reshape(RESOLUTION, RESOLUTION).cpu().numpy()
     goal = ctx.system_config.goal
     figs: dict[str, Figure] = {}
 
@@ -90,9 +91,9 @@ def figures(ctx: RunContext, results: dict[str, MethodResult]) -> dict[str, Figu
     arrows = ax.quiver(
         q1,
         q2,
-        (p[:, 0] / norm).reshape(n, n),
-        (p[:, 1] / norm).reshape(n, n),
-        norm.reshape(n, n),
+        (p[:, 0] / norm).reshape(n, n).numpy(),
+        (p[:, 1] / norm).reshape(n, n).numpy(),
+        norm.reshape(n, n).numpy(),
         cmap="viridis",
         norm=LogNorm(),
         angles="xy",
@@ -108,7 +109,9 @@ def figures(ctx: RunContext, results: dict[str, MethodResult]) -> dict[str, Figu
         s = search.metrics["search"]
         fig, ax = plt.subplots(figsize=(6.4, 4.8))
         table = torch.tensor(s["avg_rewards"], dtype=torch.float64)
-        image = ax.imshow(-table.clamp_max(-1e-12), origin="lower", norm=LogNorm(), cmap="viridis_r", aspect="auto")
+        image = ax.imshow(
+            -table.clamp_max(-1e-12).numpy(), origin="lower", norm=LogNorm(), cmap="viridis_r", aspect="auto"
+        )
         ax.set_xticks(range(len(s["goal_weights"])), [f"{w:.2g}" for w in s["goal_weights"]], rotation=90, fontsize=7)
         ax.set_yticks(range(len(s["obstacle_weights"])), [f"{w:.2g}" for w in s["obstacle_weights"]], fontsize=7)
         ax.set_xlabel("goal weight w_g")
