@@ -29,13 +29,13 @@ def _partial(f: Callable[[Tensor], Tensor], j: int) -> Callable[[Tensor], Tensor
 
 
 def jet(f: Callable[[Tensor], Tensor], x: Tensor, order: int) -> list[Tensor]:
-    """Values and per-row derivatives of ``f`` at ``x`` up to ``order`` (0..3).
+    """Values and per-row derivatives of ``f`` at ``x`` up to ``order`` (0..4).
 
     Returns a list whose entry n has shape ``f(x).shape + (d,) * n``. Mixed partials are computed once
     per sorted multi-index and mirrored, since they are symmetric for smooth f.
     """
-    if not 0 <= order <= 3:
-        raise ValueError(f"jet: order must be 0..3, got {order}")
+    if not 0 <= order <= 4:
+        raise ValueError(f"jet: order must be 0..4, got {order}")
     d = x.shape[1]
     value = f(x)
     out = [value]

@@ -37,7 +37,7 @@ from torch import Tensor
 
 from .basis import MixtureBasis
 from .derivatives import jet
-from .policy import GradientPolicy
+from .policy import FeedbackPolicy, GradientPolicy
 from .problem import Problem, ProblemShapeError
 
 __all__ = ["SolverSettings", "Solution", "DivergenceError", "solve"]
@@ -46,8 +46,8 @@ __all__ = ["SolverSettings", "Solution", "DivergenceError", "solve"]
 class DivergenceError(RuntimeError):
     """The backward pass diverged or the fit failed; ``step`` is the time index n of the failed fit."""
 
-    def __init__(self, step: int, time: float, cause: str):
-        super().__init__(f"gradient collocation failed at step {step} (t = {time:.4g}): {cause}")
+    def __init__(self, step: int, time: float, cause: str, method: str = "gradient collocation"):
+        super().__init__(f"{method} failed at step {step} (t = {time:.4g}): {cause}")
         self.step = step
         self.time = time
         self.cause = cause
@@ -97,7 +97,7 @@ class Solution:
     ``clamped_fraction`` (share of collocation points whose target Hessian was clamped).
     """
 
-    policy: GradientPolicy
+    policy: FeedbackPolicy
     diagnostics: dict[str, Tensor]
     condition_number: float
     effective_rank: int
@@ -131,6 +131,175 @@ class _Design:
         Y_ridge = torch.cat([Y, Y.new_zeros(self.A.shape[1], Y.shape[1])])
         return torch.linalg.lstsq(self.A_ridge, Y_ridge, driver="gelsd" if Y.device.type == "cpu" else None).solution
 
+    def fit(self, Y: Tensor, n_target_rows: int, n: int, t_n: float, method: str) -> tuple[Tensor, dict[str, float]]:
+        """Weights for targets Y (R, n_out), checked: finite, and explaining the first n_target_rows rows
+        (the ones with nonzero targets) to within settings.max_residual."""
+        W = self.solve(Y)
+        fitted = self.A[:n_target_rows] @ W
+        residual = float((fitted - Y[:n_target_rows]).norm() / Y[:n_target_rows].norm().clamp_min(1e-300))
+        info = {"residual": residual, "weight_norm": float(W.norm())}
+        if not torch.isfinite(W).all():
+            raise DivergenceError(n, t_n, "the least-squares fit returned non-finite weights", method)
+        if residual > self.settings.max_residual:
+            raise DivergenceError(
+                n,
+                t_n,
+                f"the fit explains too little of its targets (relative residual {residual:.3g} > "
+                f"max_residual {self.settings.max_residual}); the design is singular or the targets are not "
+                "representable",
+                method,
+            )
+        return W, info
+
+
+class _HJBTerms:
+    """The problem's terms at fixed collocation points X (m, d), and the Hamiltonian
+
+        h(x) = g_s(x) + 1/2 p' M p + a' p + 1/2 Tr[D J_p]
+
+    with its x-derivatives, as contractions of p = grad v and its derivatives P0..P3 at X (module notation).
+    Time-invariant terms are evaluated once.
+    """
+
+    def __init__(self, problem: Problem, X: Tensor):
+        self.problem, self.X = problem, X
+        self.stochastic = problem.stochastic
+        q_inv = torch.linalg.inv(problem.control_cost)
+        self.A0, self.A1, self.A2 = jet(problem.drift, X, 2)
+        self.M0, self.M1, self.M2 = jet(
+            lambda x: problem.control_matrix(x) @ q_inv @ problem.control_matrix(x).mT, X, 2
+        )
+        if self.stochastic:
+            self.D0, self.D1, self.D2 = jet(lambda x: problem.diffusion(x) @ problem.diffusion(x).mT, X, 2)
+        if not problem.reward_depends_on_time:
+            self._g_const = self._reward_jet(0.0)
+
+    def _reward_jet(self, s: float) -> list[Tensor]:
+        ts = torch.full((self.X.shape[0],), s, dtype=self.X.dtype, device=self.X.device)
+        return jet(lambda x: self.problem.state_reward(ts, x), self.X, 2)
+
+    def reward(self, s: float) -> list[Tensor]:
+        """[g_s(X): (m,), its gradient (m, d), its Hessian (m, d, d)]."""
+        return self._g_const if not self.problem.reward_depends_on_time else self._reward_jet(s)
+
+    def value(self, P0: Tensor, P1: Tensor, s: float) -> Tensor:
+        """h(X): (m,)."""
+        h = (
+            self.reward(s)[0]
+            + 0.5 * torch.einsum("ma,mab,mb->m", P0, self.M0, P0)
+            + torch.einsum("ma,ma->m", self.A0, P0)
+        )
+        if self.stochastic:
+            h = h + 0.5 * torch.einsum("mab,mab->m", self.D0, P1)
+        return h
+
+    def gradient(self, P0: Tensor, P1: Tensor, P2: Tensor, P3: Tensor | None, s: float) -> tuple[Tensor, Tensor]:
+        """grad_x h (m, d) and its Jacobian, the Hessian of h (m, d, d); P3 is needed only with noise."""
+        _, g1, g2 = self.reward(s)
+        A0, A1, A2, M0, M1, M2 = self.A0, self.A1, self.A2, self.M0, self.M1, self.M2
+        MP1 = torch.einsum("mab,mbj->maj", M0, P1)
+        pM1 = torch.einsum("ma,mabj->mbj", P0, M1)
+        grad_h = (
+            g1
+            + torch.einsum("ma,maj->mj", P0, MP1)
+            + 0.5 * torch.einsum("mbj,mb->mj", pM1, P0)
+            + torch.einsum("maj,ma->mj", A1, P0)
+            + torch.einsum("ma,maj->mj", A0, P1)
+        )
+        H = (
+            g2
+            + torch.einsum("mal,maj->mjl", P1, MP1)
+            + torch.einsum("mbl,mbj->mjl", pM1, P1)
+            + torch.einsum("ma,mab,mbjl->mjl", P0, M0, P2)
+            + torch.einsum("mbj,mbl->mjl", pM1, P1)
+            + 0.5 * torch.einsum("ma,mabjl,mb->mjl", P0, M2, P0)
+            + torch.einsum("majl,ma->mjl", A2, P0)
+            + torch.einsum("maj,mal->mjl", A1, P1)
+            + torch.einsum("mal,maj->mjl", A1, P1)
+            + torch.einsum("ma,majl->mjl", A0, P2)
+        )
+        if self.stochastic:
+            D0, D1, D2 = self.D0, self.D1, self.D2
+            grad_h = grad_h + 0.5 * (torch.einsum("mabj,mab->mj", D1, P1) + torch.einsum("mab,mabj->mj", D0, P2))
+            D1P2 = torch.einsum("mabj,mabl->mjl", D1, P2)
+            H = H + 0.5 * (
+                torch.einsum("mabjl,mab->mjl", D2, P1) + D1P2 + D1P2.mT + torch.einsum("mab,mabjl->mjl", D0, P3)
+            )
+        return grad_h, H
+
+
+def _clamped_hessian(J: Tensor, settings: SolverSettings) -> tuple[Tensor, dict[str, float]]:
+    """The symmetrised target Hessian (m, d, d) with its eigenvalues clamped at settings.hessian_clamp."""
+    Js = 0.5 * (J + J.mT)
+    evals, evecs = torch.linalg.eigh(Js)
+    top = evals[:, -1]
+    info = {"max_hessian_eigenvalue": float(top.max()), "clamped_fraction": 0.0}
+    if settings.hessian_clamp is not None:
+        over = top > settings.hessian_clamp
+        info["clamped_fraction"] = float(over.to(J.dtype).mean())
+        Js = (evecs * evals.clamp_max(settings.hessian_clamp)[:, None, :]) @ evecs.mT
+    return Js, info
+
+
+def _check_inputs(problem: Problem, basis: MixtureBasis, collocation_points: Tensor | None, caller: str) -> Tensor:
+    """The collocation points (default: the centres), checked against the problem and the basis."""
+    X = basis.centres if collocation_points is None else collocation_points
+    if X.ndim != 2 or X.shape[1] != problem.state_dim or basis.dim != problem.state_dim:
+        raise ProblemShapeError(
+            f"{caller}: collocation points must be (m, {problem.state_dim}) and the basis {problem.state_dim}-D, "
+            f"got points {tuple(X.shape)} and basis dimension {basis.dim}"
+        )
+    problem.check(X)
+    if basis.centres.dtype != X.dtype or basis.centres.device != X.device:
+        raise ProblemShapeError(f"{caller}: basis and collocation points must share dtype and device")
+    return X
+
+
+def _backward_pass(
+    problem: Problem,
+    weight_shape: tuple[int, ...],
+    terminal_fit: Callable[[], tuple[Tensor, dict[str, float]]],
+    step_fit: Callable[[int, Tensor], tuple[Tensor, dict[str, float]]],
+    settings: SolverSettings,
+    callback: Callable[[int, dict[str, float]], None] | None,
+    like: Tensor,
+    method: str,
+) -> tuple[Tensor, dict[str, Tensor]]:
+    """Run the fits from n = N down to 0, watch the weights for divergence, collect diagnostics.
+
+    ``step_fit(n, W_next)`` returns the weights at t_n from those at t_{n+1}. Returns the weights
+    (N+1, *weight_shape) and the (N+1,) diagnostics.
+    """
+    N, dt = problem.n_steps, problem.dt
+    weights = like.new_empty(N + 1, *weight_shape)
+    diag = {
+        key: torch.zeros(N + 1, dtype=torch.float64)
+        for key in ("residual", "weight_norm", "max_hessian_eigenvalue", "clamped_fraction")
+    }
+    W, info = terminal_fit()
+    reference_norm = info["weight_norm"]
+    for n in range(N, -1, -1):
+        if n < N:
+            W, info = step_fit(n, weights[n + 1])
+            if n == N - 1:
+                reference_norm = max(reference_norm, info["weight_norm"])
+            elif info["weight_norm"] > settings.max_growth * max(reference_norm, torch.finfo(like.dtype).tiny):
+                raise DivergenceError(
+                    n,
+                    n * dt,
+                    f"the weights grew by a factor {info['weight_norm'] / reference_norm:.3g} "
+                    f"(max_growth {settings.max_growth:g}); the largest target Hessian eigenvalue was "
+                    f"{info['max_hessian_eigenvalue']:.3g}; enable or lower solver.hessian_clamp, raise "
+                    "solver.curvature_weight, or use a smaller dt",
+                    method,
+                )
+        weights[n] = W
+        for key, value in info.items():
+            diag[key][n] = value
+        if callback is not None:
+            callback(n, info)
+    return weights, diag
+
 
 def solve(
     problem: Problem,
@@ -155,22 +324,15 @@ def solve(
     """
     settings = settings or SolverSettings()
     start = time.perf_counter()
-    X = basis.centres if collocation_points is None else collocation_points
     if basis.degree != 1:
         raise ValueError("solve: gradient collocation needs a degree-1 basis (local linear features)")
-    if X.ndim != 2 or X.shape[1] != problem.state_dim or basis.dim != problem.state_dim:
-        raise ProblemShapeError(
-            f"solve: collocation points must be (m, {problem.state_dim}) and the basis {problem.state_dim}-D, "
-            f"got points {tuple(X.shape)} and basis dimension {basis.dim}"
-        )
-    problem.check(X)
-    if basis.centres.dtype != X.dtype or basis.centres.device != X.device:
-        raise ProblemShapeError("solve: basis and collocation points must share dtype and device")
+    X = _check_inputs(problem, basis, collocation_points, "solve")
 
     m, d = X.shape
-    N, dt = problem.n_steps, problem.dt
+    dt = problem.dt
     stochastic = problem.stochastic
     decay = 1.0 if problem.discount is None else 1.0 - dt / problem.discount
+    method = "gradient collocation"
 
     # Constants at the fixed points: basis derivatives and time-invariant problem terms.
     Phi = basis.features_jet(X, 3 if stochastic else 2)
@@ -181,113 +343,35 @@ def solve(
     design = _Design(blocks, settings)
     n_target_rows = m * (1 + d)
     zeros_curv = X.new_zeros(design.A.shape[0] - n_target_rows, d)
-
-    q_inv = torch.linalg.inv(problem.control_cost)
-    A0, A1, A2 = jet(problem.drift, X, 2)
-    M0, M1, M2 = jet(lambda x: problem.control_matrix(x) @ q_inv @ problem.control_matrix(x).mT, X, 2)
-    if stochastic:
-        D0, D1, D2 = jet(lambda x: problem.diffusion(x) @ problem.diffusion(x).mT, X, 2)
-
-    def reward_jet(s: float) -> list[Tensor]:
-        ts = torch.full((m,), s, dtype=X.dtype, device=X.device)
-        return jet(lambda x: problem.state_reward(ts, x), X, 2)[1:]
-
-    if not problem.reward_depends_on_time:
-        g_const = reward_jet(0.0)
-
-    def targets(W: Tensor, s: float) -> tuple[Tensor, Tensor]:
-        P0 = Phi[0] @ W
-        P1 = torch.einsum("mjK,Ka->maj", Phi[1], W)
-        P2 = torch.einsum("mjlK,Ka->majl", Phi[2], W)
-        g1, g2 = g_const if not problem.reward_depends_on_time else reward_jet(s)
-        MP1 = torch.einsum("mab,mbj->maj", M0, P1)
-        pM1 = torch.einsum("ma,mabj->mbj", P0, M1)
-        grad_h = (
-            g1
-            + torch.einsum("ma,maj->mj", P0, MP1)
-            + 0.5 * torch.einsum("mbj,mb->mj", pM1, P0)
-            + torch.einsum("maj,ma->mj", A1, P0)
-            + torch.einsum("ma,maj->mj", A0, P1)
-        )
-        H = (
-            g2
-            + torch.einsum("mal,maj->mjl", P1, MP1)
-            + torch.einsum("mbl,mbj->mjl", pM1, P1)
-            + torch.einsum("ma,mab,mbjl->mjl", P0, M0, P2)
-            + torch.einsum("mbj,mbl->mjl", pM1, P1)
-            + 0.5 * torch.einsum("ma,mabjl,mb->mjl", P0, M2, P0)
-            + torch.einsum("majl,ma->mjl", A2, P0)
-            + torch.einsum("maj,mal->mjl", A1, P1)
-            + torch.einsum("mal,maj->mjl", A1, P1)
-            + torch.einsum("ma,majl->mjl", A0, P2)
-        )
-        if stochastic:
-            P3 = torch.einsum("mjlrK,Ka->majlr", Phi[3], W)
-            grad_h = grad_h + 0.5 * (torch.einsum("mabj,mab->mj", D1, P1) + torch.einsum("mab,mabj->mj", D0, P2))
-            D1P2 = torch.einsum("mabj,mabl->mjl", D1, P2)
-            H = H + 0.5 * (
-                torch.einsum("mabjl,mab->mjl", D2, P1) + D1P2 + D1P2.mT + torch.einsum("mab,mabjl->mjl", D0, P3)
-            )
-        return decay * P0 + dt * grad_h, decay * P1 + dt * H
+    terms = _HJBTerms(problem, X)
 
     def fit(n: int, F: Tensor, JF: Tensor) -> tuple[Tensor, dict[str, float]]:
         t_n = n * dt
         if not (torch.isfinite(F).all() and torch.isfinite(JF).all()):
-            raise DivergenceError(n, t_n, "non-finite targets: the dynamics, rewards or the previous fit gave NaN/inf")
-        Js = 0.5 * (JF + JF.mT)
-        evals, evecs = torch.linalg.eigh(Js)
-        top = evals[:, -1]
-        info = {"max_hessian_eigenvalue": float(top.max()), "clamped_fraction": 0.0}
-        if settings.hessian_clamp is not None:
-            over = top > settings.hessian_clamp
-            info["clamped_fraction"] = float(over.to(X.dtype).mean())
-            Js = (evecs * evals.clamp_max(settings.hessian_clamp)[:, None, :]) @ evecs.mT
-        Y = torch.cat([F, settings.jacobian_weight * Js.permute(0, 2, 1).reshape(m * d, d), zeros_curv])
-        W = design.solve(Y)
-        fitted = design.A[:n_target_rows] @ W
-        residual = float((fitted - Y[:n_target_rows]).norm() / Y[:n_target_rows].norm().clamp_min(1e-300))
-        info["residual"] = residual
-        info["weight_norm"] = float(W.norm())
-        if not torch.isfinite(W).all():
-            raise DivergenceError(n, t_n, "the least-squares fit returned non-finite weights")
-        if residual > settings.max_residual:
             raise DivergenceError(
-                n,
-                t_n,
-                f"the fit explains too little of its targets (relative residual {residual:.3g} > "
-                f"max_residual {settings.max_residual}); the design is singular or the targets are not representable",
+                n, t_n, "non-finite targets: the dynamics, rewards or the previous fit gave NaN/inf", method
             )
-        return W, info
+        Js, info = _clamped_hessian(JF, settings)
+        Y = torch.cat([F, settings.jacobian_weight * Js.permute(0, 2, 1).reshape(m * d, d), zeros_curv])
+        W, fit_info = design.fit(Y, n_target_rows, n, t_n, method)
+        return W, info | fit_info
+
+    def step_fit(n: int, W: Tensor) -> tuple[Tensor, dict[str, float]]:
+        P0 = Phi[0] @ W
+        P1 = torch.einsum("mjK,Ka->maj", Phi[1], W)
+        P2 = torch.einsum("mjlK,Ka->majl", Phi[2], W)
+        P3 = torch.einsum("mjlrK,Ka->majlr", Phi[3], W) if stochastic else None
+        grad_h, H = terms.gradient(P0, P1, P2, P3, (n + 1) * dt)
+        return fit(n, decay * P0 + dt * grad_h, decay * P1 + dt * H)
+
+    def terminal_fit() -> tuple[Tensor, dict[str, float]]:
+        g_T = jet(problem.terminal_reward, X, 2)
+        return fit(problem.n_steps, g_T[1], g_T[2])
 
     setup_seconds = time.perf_counter() - start
-    weights = X.new_empty(N + 1, basis.n_features, d)
-    diag = {
-        key: torch.zeros(N + 1, dtype=torch.float64)
-        for key in ("residual", "weight_norm", "max_hessian_eigenvalue", "clamped_fraction")
-    }
-    g_T = jet(problem.terminal_reward, X, 2)
-    W, info = fit(N, g_T[1], g_T[2])
-    reference_norm = info["weight_norm"]
-    for n in range(N, -1, -1):
-        if n < N:
-            W, info = fit(n, *targets(weights[n + 1], (n + 1) * dt))
-            if n == N - 1:
-                reference_norm = max(reference_norm, info["weight_norm"])
-            elif info["weight_norm"] > settings.max_growth * max(reference_norm, torch.finfo(X.dtype).tiny):
-                raise DivergenceError(
-                    n,
-                    n * dt,
-                    f"the weights grew by a factor {info['weight_norm'] / reference_norm:.3g} "
-                    f"(max_growth {settings.max_growth:g}); the largest target Hessian eigenvalue was "
-                    f"{info['max_hessian_eigenvalue']:.3g}; enable or lower solver.hessian_clamp, raise "
-                    "solver.curvature_weight, or use a smaller dt",
-                )
-        weights[n] = W
-        for key, value in info.items():
-            diag[key][n] = value
-        if callback is not None:
-            callback(n, info)
-
+    weights, diag = _backward_pass(
+        problem, (basis.n_features, d), terminal_fit, step_fit, settings, callback, X, method
+    )
     policy = GradientPolicy(basis, weights, problem.control_matrix, problem.control_cost, dt)
     return Solution(
         policy=policy,
