@@ -13,6 +13,17 @@ from torchgc.systems.linear import Config, matrices
 from torchgc.value_collocation import ValuePolicy, solve_value
 
 F64 = torch.float64
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Small-tensor code runs several times slower with 2 threads on the 2 shared cores (ECOSYSTEM.md)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 LQ = dict(
     A=[[0.0, 1.0], [-1.0, -0.5]], B=[[0.0], [1.0]], Q=[[1.0, 0.0], [0.0, 0.5]], R=[[0.5]], Qf=[[2.0, 0.5], [0.5, 1.0]]
 )

@@ -1,0 +1,275 @@
+"""A reference optimum for 2-D problems: semi-Lagrangian dynamic programming on a fine grid.
+
+Notation (problem.py for the problem's):
+
+    n1, n2     nodes per axis of the grid over [low, high], spacing h = (high - low) / (n - 1)
+    V_n        the value at the nodes at t_n: (n1, n2)
+    C_n        its cubic B-spline coefficients: (n1 + 2, n2 + 2);  I[V_n](x) the spline at x
+    backup     V_n(x) = max_u [ dt r_{t_n}(x, u) + e^{-dt/tau} I[V_{n+1}](x + dt (a(x) + b(x) u)) ],  V_N = g_T
+
+This is the exact dynamic programme of the discrete-time problem that ``torchgc.rollout`` simulates (same
+explicit Euler step, same left-point reward, same discount), up to the interpolation and the maximisation.
+
+Interpolation: a not-a-knot cubic B-spline per axis (the coefficients are a fixed linear map of the values,
+(n + 2, n), factored once), so cubic polynomials, and hence linear-quadratic values, are reproduced exactly,
+and smooth values to O(h^4) (linear interpolation smears V by O(h^2) per step, O(h^2 / dt) over a horizon).
+Outside the grid the boundary cells' cubics extrapolate: choose the grid to contain the trajectories.
+
+Maximisation over the unbounded control: the maximiser satisfies q u = b' grad I[V](x'), x' the next state.
+Candidates u = q^{-1} b' p come from p = the spline gradient at x and every combination of backward,
+central and forward finite differences of V on the grid (9 in 2-D: where V has a kink, where optimal
+trajectories part, the one-sided slopes give the controls of both sides), and u = 0; each is scored by the
+true backup, and the best is refined by fixed-point iterations of the optimality condition, each iterate
+scored again and kept only when it improves.
+
+The greedy policy does the same maximisation at any state, with I[V_{n+1}], so its average reward (measured
+by ``torchgc.evaluate``) is the yardstick for every method's optimality gap.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from ..problem import Problem
+
+__all__ = ["CubicSpline2D", "GridDP", "GreedyPolicy", "solve_grid_dp"]
+
+
+def _spline_matrix(n: int, dtype, device) -> Tensor:
+    """G (n + 2, n): the not-a-knot B-spline coefficients c_{-1..n} of values at n uniform nodes."""
+    if n < 5:
+        raise ValueError(f"grid_dp: each axis needs at least 5 nodes for a not-a-knot cubic spline, got {n}")
+    system = torch.zeros(n + 2, n + 2, dtype=torch.float64)
+    for i in range(n):  # value at node i: (c_{i-1} + 4 c_i + c_{i+1}) / 6; column j holds c_{j-1}
+        system[i + 1, i : i + 3] = torch.tensor([1.0, 4.0, 1.0], dtype=torch.float64) / 6.0
+    # not-a-knot: the third derivative is continuous across the second and the second-to-last nodes,
+    # i.e. the fourth difference of the coefficients vanishes there.
+    fourth = torch.tensor([1.0, -4.0, 6.0, -4.0, 1.0], dtype=torch.float64)
+    system[0, :5] = fourth
+    system[n + 1, n - 3 :] = fourth
+    return torch.linalg.inv(system)[:, 1 : n + 1].to(dtype=dtype, device=device)
+
+
+def _bspline_weights(f: Tensor, derivative: bool) -> tuple[Tensor, Tensor | None]:
+    """Uniform cubic B-spline weights of the 4 coefficients of a cell at fraction f (P,), and (when asked)
+    their f-derivatives: both (P, 4)."""
+    g = 1 - f
+    f2, f3 = f * f, f * f * f
+    w = torch.stack([g * g * g, 3 * f3 - 6 * f2 + 4, -3 * f3 + 3 * f2 + 3 * f + 1, f3], dim=-1) / 6.0
+    if not derivative:
+        return w, None
+    dw = torch.stack([-3 * g * g, 9 * f2 - 12 * f, -9 * f2 + 6 * f + 3, 3 * f2], dim=-1) / 6.0
+    return w, dw
+
+
+class CubicSpline2D:
+    """Cubic B-spline interpolation of values on a uniform 2-D grid, for many coefficient sets at once.
+
+    Args:
+        low, high: the grid's corners (2,); n: nodes per axis (2,).
+    """
+
+    def __init__(self, low: Sequence[float], high: Sequence[float], n: Sequence[int], dtype, device):
+        if not (len(low) == len(high) == len(n) == 2):
+            raise ValueError(f"grid_dp: low, high and n must have 2 entries each, got {low}, {high}, {n}")
+        if any(hi <= lo for lo, hi in zip(low, high)):
+            raise ValueError(f"grid_dp: high must exceed low on both axes, got low {list(low)} high {list(high)}")
+        self.n = [int(v) for v in n]
+        self.low = torch.tensor(low, dtype=dtype, device=device)
+        self.high = torch.tensor(high, dtype=dtype, device=device)
+        self.h = (self.high - self.low) / torch.tensor([v - 1 for v in self.n], dtype=dtype, device=device)
+        self.G = [_spline_matrix(v, dtype, device) for v in self.n]
+        self._last_cell = torch.tensor([v - 2 for v in self.n], device=device)
+        self.axes = [
+            torch.linspace(float(lo), float(hi), v, dtype=dtype, device=device) for lo, hi, v in zip(low, high, n)
+        ]
+
+    @property
+    def nodes(self) -> Tensor:
+        """(n1 n2, 2), row-major like torchgc.basis.grid."""
+        return torch.stack(torch.meshgrid(*self.axes, indexing="ij"), dim=-1).reshape(-1, 2)
+
+    def coefficients(self, values: Tensor) -> Tensor:
+        """C (n1 + 2, n2 + 2) from node values (n1, n2)."""
+        return self.G[0] @ values @ self.G[1].mT
+
+    def patches(self, coefficients: Tensor) -> Tensor:
+        """Each cell's 4 x 4 coefficients, contiguous: ((n1 - 1) (n2 - 1), 16), so that evaluating a point
+        gathers one row instead of 16 scattered entries."""
+        return coefficients.unfold(0, 4, 1).unfold(1, 4, 1).reshape(-1, 16)
+
+    def __call__(self, patches: Tensor, x: Tensor, gradient: bool = True) -> tuple[Tensor, Tensor | None]:
+        """The spline with cell ``patches`` (from ``patches``) and, when ``gradient``, its gradient at x (P, 2):
+        (P,), (P, 2) or None."""
+        u = (x - self.low) / self.h
+        cell = torch.minimum(torch.floor(u).long().clamp_min(0), self._last_cell)  # boundary cells extrapolate
+        f = u - cell.to(x.dtype)
+        w1, dw1 = _bspline_weights(f[:, 0], gradient)
+        w2, dw2 = _bspline_weights(f[:, 1], gradient)
+        c = patches[cell[:, 0] * (self.n[1] - 1) + cell[:, 1]].reshape(-1, 4, 4)  # (P, 4, 4)
+        cw2 = (c * w2[:, None, :]).sum(-1)  # (P, 4): contracted along axis 2
+        value = (w1 * cw2).sum(-1)
+        if not gradient:
+            return value, None
+        g1 = (dw1 * cw2).sum(-1) / self.h[0]
+        g2 = ((w1[:, :, None] * c).sum(1) * dw2).sum(-1) / self.h[1]
+        return value, torch.stack([g1, g2], dim=-1)
+
+
+class _Backup:
+    """Scores controls by the backup dt (-1/2 u'qu) + e^{-dt/tau} I[V_{n+1}](x + dt (a + b u)) (the state
+    reward g is the same for every control, so the caller adds it) and maximises it."""
+
+    def __init__(self, problem: Problem, spline: CubicSpline2D, iterations: int):
+        self.problem, self.spline, self.iterations = problem, spline, iterations
+        self.decay = 1.0 if problem.discount is None else math.exp(-problem.dt / problem.discount)
+        self.q_inv = torch.linalg.inv(problem.control_cost)
+
+    def score(self, patches, x, drift, bmat, u, gradient=True) -> tuple[Tensor, Tensor | None]:
+        """The backup's score of u (P,), and the spline gradient at the next state (when ``gradient``)."""
+        dt = self.problem.dt
+        nxt = x + dt * (drift + (bmat @ u.unsqueeze(-1)).squeeze(-1))
+        value, grad = self.spline(patches, nxt, gradient)
+        cost = 0.5 * ((u @ self.problem.control_cost) * u).sum(-1)
+        return -dt * cost + self.decay * value, grad
+
+    def control(self, p: Tensor, bmat: Tensor) -> Tensor:
+        """u = q^{-1} b' p: (.., m)."""
+        return (bmat.mT @ p.unsqueeze(-1)).squeeze(-1) @ self.q_inv
+
+    def maximise(self, patches, x, drift, bmat, candidates: Tensor) -> tuple[Tensor, Tensor]:
+        """The best control (P, m) and its score (P,) over gradient candidates (C, P, d), refined by
+        fixed-point steps of q u = b' grad I[V](x')."""
+        C, P = candidates.shape[:2]
+        rows = torch.arange(P, device=x.device)
+        u_all = self.control(candidates, bmat.expand(C, *bmat.shape))  # (C, P, m)
+        rep = lambda t: t.expand(C, *t.shape).reshape(C * P, *t.shape[1:])  # noqa: E731
+        scores = self.score(patches, rep(x), rep(drift), rep(bmat), u_all.reshape(C * P, -1), False)[0].reshape(C, P)
+        best = scores.argmax(0)
+        u, score = u_all[best, rows], scores[best, rows]
+        _, grad = self.score(patches, x, drift, bmat, u)
+        for _ in range(self.iterations):
+            trial = self.control(grad, bmat)
+            trial_score, trial_grad = self.score(patches, x, drift, bmat, trial)
+            better = trial_score > score
+            u = torch.where(better[:, None], trial, u)
+            score = torch.where(better, trial_score, score)
+            grad = torch.where(better[:, None], trial_grad, grad)
+        return u, score
+
+
+def _difference_gradients(V: Tensor, h: Tensor) -> Tensor:
+    """The 9 combinations of backward, central and forward differences per axis of V (n1, n2): (9, n1 n2, 2).
+    At an edge the missing one-sided difference is replaced by the other one."""
+
+    def one_axis(dim: int) -> list[Tensor]:
+        d = torch.diff(V, dim=dim) / h[dim]
+        backward = torch.cat([d.narrow(dim, 0, 1), d], dim)
+        forward = torch.cat([d, d.narrow(dim, -1, 1)], dim)
+        return [backward, 0.5 * (backward + forward), forward]
+
+    pairs = itertools.product(one_axis(0), one_axis(1))
+    return torch.stack([torch.stack([g1, g2], dim=-1).reshape(-1, 2) for g1, g2 in pairs])
+
+
+class GreedyPolicy:
+    """u(t_n, x) = the maximiser of the backup with I[V_{n+1}] at any state x: a controller for rollout.
+
+    Candidates: the spline gradient at x, the 9 finite-difference combinations of the spline at x +- h e_i
+    (the grid's spacing, as in the backup), and u = 0, refined like the backup.
+    """
+
+    def __init__(self, dp: GridDP):
+        self.dp = dp
+
+    def __call__(self, t: Tensor, x: Tensor) -> Tensor:
+        dp = self.dp
+        n = torch.clamp(torch.floor(t / dp.problem.dt + 1e-6), 0, dp.problem.n_steps - 1).long() + 1
+        u = x.new_empty(x.shape[0], dp.problem.control_dim)
+        for step in torch.unique(n).tolist():  # rollout passes one time for all rows
+            rows = n == step
+            u[rows] = self._control(dp.spline.patches(dp.coefficients[step]), x[rows])
+        return u
+
+    def _control(self, patches: Tensor, x: Tensor) -> Tensor:
+        spline, h = self.dp.spline, self.dp.spline.h
+        eye = torch.eye(2, dtype=x.dtype, device=x.device)
+        v0, g0 = spline(patches, x)
+        lo = [spline(patches, x - h[i] * eye[i], False)[0] for i in range(2)]
+        hi = [spline(patches, x + h[i] * eye[i], False)[0] for i in range(2)]
+        per_axis = [[(v0 - lo[i]) / h[i], (hi[i] - lo[i]) / (2 * h[i]), (hi[i] - v0) / h[i]] for i in range(2)]
+        fd = [torch.stack([g1, g2], dim=-1) for g1, g2 in itertools.product(*per_axis)]
+        candidates = torch.stack([g0, torch.zeros_like(x), *fd])
+        problem = self.dp.problem
+        return self.dp.backup.maximise(patches, x, problem.drift(x), problem.control_matrix(x), candidates)[0]
+
+
+@dataclass
+class GridDP:
+    """The result of ``solve_grid_dp``: spline coefficients of V_n for n = 0..N and the greedy policy."""
+
+    problem: Problem
+    spline: CubicSpline2D
+    coefficients: Tensor  # (N + 1, n1 + 2, n2 + 2)
+    backup: _Backup
+    solve_seconds: float
+
+    @property
+    def policy(self) -> GreedyPolicy:
+        return GreedyPolicy(self)
+
+    def value(self, step: int, x: Tensor) -> Tensor:
+        """The DP's value estimate I[V_n](x) at t_n, n = step: (B,)."""
+        return self.spline(self.spline.patches(self.coefficients[step]), x, False)[0]
+
+
+def solve_grid_dp(
+    problem: Problem, low: Sequence[float], high: Sequence[float], n: Sequence[int], iterations: int = 3
+) -> GridDP:
+    """Run the backward recursion on the grid {low, high, n} (2-D problems only).
+
+    Args:
+        problem: a deterministic 2-D problem (the backup has no expectation over noise).
+        low, high, n: the grid; it must contain the trajectories that the greedy policy is evaluated on.
+        iterations: fixed-point refinements of the best candidate control per node and step.
+
+    Memory: (N + 1) (n1 + 2) (n2 + 2) coefficients (for N = 500 and 161 x 161 nodes, 107 MB in float64).
+    """
+    if problem.state_dim != 2:
+        raise ValueError(
+            f"grid_dp: the grid reference handles 2-D problems only; {problem.name} has state dimension "
+            f"{problem.state_dim} (its cost grows as n^d)"
+        )
+    if problem.stochastic:
+        raise ValueError(f"grid_dp: {problem.name} is stochastic; the grid backup here is for deterministic problems")
+    start = time.perf_counter()
+    spline = CubicSpline2D(low, high, n, problem.dtype, problem.device)
+    X = spline.nodes
+    problem.check(X)
+    N, dt = problem.n_steps, problem.dt
+    backup = _Backup(problem, spline, iterations)
+    drift, bmat = problem.drift(X), problem.control_matrix(X)
+    coefficients = X.new_empty(N + 1, spline.n[0] + 2, spline.n[1] + 2)
+    V = problem.terminal_reward(X).reshape(spline.n)
+    coefficients[N] = spline.coefficients(V)
+    if not problem.reward_depends_on_time:
+        g_const = problem.state_reward(X.new_zeros(X.shape[0]), X)
+    for step in range(N - 1, -1, -1):
+        t = X.new_full((X.shape[0],), step * dt)
+        g = g_const if not problem.reward_depends_on_time else problem.state_reward(t, X)
+        patches = spline.patches(coefficients[step + 1])
+        spline_gradient = spline(patches, X)[1]
+        candidates = torch.cat([spline_gradient[None], torch.zeros_like(X)[None], _difference_gradients(V, spline.h)])
+        _, score = backup.maximise(patches, X, drift, bmat, candidates)
+        V = (dt * g + score).reshape(spline.n)
+        if not torch.isfinite(V).all():
+            raise FloatingPointError(f"grid_dp: non-finite values at step {step}; check the problem's rewards")
+        coefficients[step] = spline.coefficients(V)
+    return GridDP(problem, spline, coefficients, backup, time.perf_counter() - start)
