@@ -131,3 +131,39 @@ def test_divergence_names_the_step():
     with pytest.raises(DivergenceError, match="value collocation") as info:
         solve_value(problem, kernel_basis(5), settings=SolverSettings(hessian_clamp=None), residual="derivatives")
     assert 0 < info.value.step < problem.n_steps
+
+
+def test_saved_value_policy_reloads(tmp_path):
+    from torchgc.policy import load_policy
+
+    problem, _, _ = riccati_value(dict(LQ, horizon=0.05, dt=0.01))
+    policy = solve_value(problem, kernel_basis(5), residual="derivatives").policy
+    policy.save(tmp_path / "policy.pt")
+    loaded = load_policy(tmp_path / "policy.pt", control_matrix=problem.control_matrix)
+    assert isinstance(loaded, ValuePolicy)
+    x, t = torch.randn(10, 2, dtype=F64), torch.rand(10, dtype=F64) * 0.05
+    torch.testing.assert_close(loaded(t, x), policy(t, x), rtol=0, atol=0)
+
+
+def test_train_runs_value_collocation_and_the_dp_reference(tmp_path):
+    """The entry point with solver.method=value_collocation_derivatives and the grid_dp method."""
+    import json
+
+    from .test_train import train
+
+    run_dir = tmp_path / "run"
+    out = train(
+        "--config",
+        "configs/lqr.yaml",
+        "--run-dir",
+        str(run_dir),
+        "problem.horizon=0.2",
+        "solver.method=value_collocation_derivatives",
+        "methods.grid_dp.n=[21,21]",
+    )
+    assert out.returncode == 0, out.stderr
+    methods = json.loads((run_dir / "metrics.json").read_text())["methods"]
+    vc, ric, dp = (methods[k] for k in ("value_collocation_derivatives", "riccati", "grid_dp"))
+    assert abs(vc["avg_reward"] - ric["avg_reward"]) < 1e-6 * abs(ric["avg_reward"])
+    assert abs(dp["avg_reward"] - ric["avg_reward"]) < 1e-3 * abs(ric["avg_reward"])
+    assert set(dp["gap"]) == {"value_collocation_derivatives", "riccati"} and dp["outside_fraction"] == 0.0

@@ -110,8 +110,8 @@ class GradientPolicy(FeedbackPolicy):
 
 def load_policy(
     path: str | Path, control_matrix: Callable[[Tensor], Tensor] | None = None, map_location: Any = None
-) -> GradientPolicy:
-    """Rebuild a GradientPolicy saved by ``GradientPolicy.save``.
+) -> FeedbackPolicy:
+    """Rebuild a GradientPolicy saved by ``GradientPolicy.save`` (or a ValuePolicy, saved in the same format).
 
     ``control_matrix`` defaults to the saved system's, rebuilt from the system registry.
     """
@@ -132,4 +132,7 @@ def load_policy(
             device=state["weights"].device,
         ).control_matrix
     basis = MixtureBasis(state["centres"], state["precision"], state["degree"])
-    return GradientPolicy(basis, state["weights"], control_matrix, state["control_cost"], state["dt"], state["system"])
+    cls = GradientPolicy
+    if state["degree"] == 2:  # a value model, written by value collocation (imported here: it imports this module)
+        from .value_collocation import ValuePolicy as cls
+    return cls(basis, state["weights"], control_matrix, state["control_cost"], state["dt"], state["system"])

@@ -30,14 +30,14 @@ from __future__ import annotations
 import itertools
 import time
 from collections.abc import Callable
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 from torch import Tensor
 
 from .basis import MixtureBasis
 from .derivatives import jet
-from .policy import FeedbackPolicy
+from .policy import FeedbackPolicy, GradientPolicy
 from .problem import Problem
 from .solver import (
     DivergenceError,
@@ -61,7 +61,7 @@ class ValuePolicy(FeedbackPolicy):
     Args:
         basis: the mixture basis, degree 2.
         weights: (N + 1, K), one fit per time step t_n = n dt.
-        control_matrix, control_cost, dt: as for FeedbackPolicy.
+        control_matrix, control_cost, dt, system: as for GradientPolicy.
 
     With alpha_k = softmax_k(-(x - mu_k)' S (x - mu_k)) and the local quadratic l_k(x) = c_k + b_k' e + e' Q_k e,
     e = x - mu_k, the gradient is sum_k alpha_k [(s_k - sum_j alpha_j s_j) l_k + b_k + 2 Q_k e] with
@@ -75,6 +75,7 @@ class ValuePolicy(FeedbackPolicy):
         control_matrix: Callable[[Tensor], Tensor],
         control_cost: Tensor,
         dt: float,
+        system: dict[str, Any] | None = None,
     ):
         if basis.degree != 2 or weights.ndim != 2 or weights.shape[1] != basis.n_features:
             raise ValueError(
@@ -83,6 +84,7 @@ class ValuePolicy(FeedbackPolicy):
             )
         super().__init__(control_matrix, control_cost, dt, weights.shape[0] - 1)
         self.basis = basis
+        self.system = system
         self.register_buffer("weights", weights)
         d = basis.dim
         # pair p = (i, j), i <= j, of the local features -> its symmetric matrix, so that the product
@@ -93,6 +95,9 @@ class ValuePolicy(FeedbackPolicy):
             pair[p, i, j] += 0.5
             pair[p, j, i] += 0.5
         self.register_buffer("pair_matrix", pair, persistent=False)
+
+    # The gradient policy's file format: the basis degree (2) tells ``torchgc.load_policy`` to rebuild this class.
+    save = GradientPolicy.save
 
     def value(self, t: Tensor, x: Tensor) -> Tensor:
         """v(t, x): (B,)."""

@@ -7,6 +7,7 @@ Run directory contents: config.yaml (resolved), metrics.json, the tensorboard ev
 from __future__ import annotations
 
 import datetime
+import functools
 import json
 import time
 from pathlib import Path
@@ -21,6 +22,7 @@ from ..basis import MixtureBasis, grid
 from ..rollout import evaluate
 from ..solver import DivergenceError, Solution, solve
 from ..systems import build_problem, config_dict, system_config, system_module
+from ..value_collocation import solve_value
 from .config import ConfigError, device, solver_settings, torch_dtype
 from .context import MethodResult, RunContext
 from .figures import run_figures
@@ -31,6 +33,8 @@ __all__ = ["SOLVERS", "run", "new_run_dir"]
 # solver.method -> backward pass with the signature of torchgc.solver.solve.
 SOLVERS = {
     "gradient_collocation": solve,
+    "value_collocation": solve_value,  # eq. 13; value_collocation_derivatives: Sec. V
+    "value_collocation_derivatives": functools.partial(solve_value, residual="derivatives"),
 }
 
 

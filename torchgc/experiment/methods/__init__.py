@@ -17,6 +17,7 @@ from ..context import MethodResult, RunContext
 
 METHODS: dict[str, str] = {
     "riccati": "torchgc.experiment.methods.riccati",
+    "grid_dp": "torchgc.experiment.methods.grid_dp",
 }
 
 

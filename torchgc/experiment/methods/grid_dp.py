@@ -1,0 +1,67 @@
+"""The grid dynamic-programming reference as a reported method (deterministic 2-D problems only).
+
+Besides its own average reward it reports every earlier method's optimality gap against it,
+``gap[name] = avg_reward(grid_dp) - avg_reward(name)`` (>= 0 when the DP is the better policy), so list it
+last in ``methods:``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from ...baselines.grid_dp import solve_grid_dp
+from ...rollout import evaluate
+from ..config import ConfigError
+from ..context import MethodResult, RunContext
+
+
+@dataclass
+class Config:
+    n: list[int] | None = None  # nodes per axis; default [121, 121]
+    low: list[float] | None = None  # grid corners; default: the start grid padded by margin
+    high: list[float] | None = None
+    margin: float = 0.1  # padding on each side, as a fraction of the start grid's extent
+    iterations: int = 3  # fixed-point refinements of the best candidate control
+
+
+def domain(ctx: RunContext, config: Config) -> tuple[list[float], list[float], list[int]]:
+    """The DP grid: the configured corners, or the start grid's box padded by ``margin`` on each side."""
+    starts = ctx.starts
+    lo, hi = starts.min(0).values, starts.max(0).values
+    pad = config.margin * (hi - lo)
+    low = config.low if config.low is not None else (lo - pad).tolist()
+    high = config.high if config.high is not None else (hi + pad).tolist()
+    return list(low), list(high), list(config.n or [121, 121])
+
+
+def run(ctx: RunContext, config: Config) -> MethodResult:
+    p = ctx.problem
+    if p.state_dim != 2 or p.stochastic:
+        raise ConfigError(
+            f"config key 'methods.grid_dp': the grid DP reference needs a deterministic 2-D problem; "
+            f"{ctx.cfg.problem.system!r} has state dimension {p.state_dim}"
+            + (" and noise" if p.stochastic else "")
+            + "; remove grid_dp from methods"
+        )
+    low, high, n = domain(ctx, config)
+    try:
+        dp = solve_grid_dp(p, low, high, n, config.iterations)
+    except ValueError as e:
+        raise ConfigError(f"config key 'methods.grid_dp': {e}") from None
+    ev = evaluate(p, dp.policy, ctx.starts, ctx.samples, ctx.seed)
+    states = ev.trajectories.states
+    lo_t, hi_t = torch.tensor(low).to(states), torch.tensor(high).to(states)
+    outside = ((states < lo_t) | (states > hi_t)).any(-1).to(states.dtype).mean()
+    metrics = {
+        "avg_reward": ev.avg_reward,
+        "stderr": ev.stderr,
+        "solve_seconds": dp.solve_seconds,
+        "eval_seconds": ev.seconds,
+        "grid": {"low": low, "high": high, "n": n},
+        # extrapolated states: the reference is only as good as its grid covers the trajectories
+        "outside_fraction": float(outside),
+        "gap": {name: ev.avg_reward - r.metrics["avg_reward"] for name, r in ctx.results.items()},
+    }
+    return MethodResult(metrics, ev, dp.policy)
