@@ -30,10 +30,14 @@ def cubic_gradient(x):
 def test_spline_reproduces_cubics_including_extrapolation():
     spline = CubicSpline2D([-1.0, -2.0], [2.0, 1.0], [9, 11], F64, "cpu")
     patches = spline.patches(spline.coefficients(cubic(spline.nodes).reshape(9, 11)))
-    x = torch.rand(200, 2, dtype=F64, generator=torch.Generator().manual_seed(1)) * 4 - 2.5  # partly outside
+    # partly outside, by up to one cell (0.3 on both axes)
+    x = torch.rand(200, 2, dtype=F64, generator=torch.Generator().manual_seed(1)) * 3.6 - torch.tensor([1.3, 2.3])
     value, gradient = spline(patches, x)
     torch.testing.assert_close(value, cubic(x), rtol=0, atol=1e-10)
     torch.testing.assert_close(gradient, cubic_gradient(x), rtol=0, atol=1e-9)
+    far = torch.tensor([[50.0, 0.0], [1e30, -1e30]], dtype=F64)
+    edge = torch.tensor([[2.375, 0.0], [2.375, -2.3]], dtype=F64)  # one cell (h = 0.375, 0.3) out
+    torch.testing.assert_close(spline(patches, far, False)[0], spline(patches, edge, False)[0])
 
 
 def test_spline_error_falls_as_h_to_the_fourth():
