@@ -145,25 +145,30 @@ def test_saved_value_policy_reloads(tmp_path):
     torch.testing.assert_close(loaded(t, x), policy(t, x), rtol=0, atol=0)
 
 
-def test_train_runs_value_collocation_and_the_dp_reference(tmp_path):
-    """The entry point with solver.method=value_collocation_derivatives and the grid_dp method."""
-    import json
+def test_runner_solves_by_value_collocation_and_reports_the_dp_reference(tmp_path):
+    """A run with solver.method=value_collocation_derivatives and the grid_dp method (in-process: the
+    subprocess entry point is tested in test_train.py)."""
+    from torchgc.experiment.config import load_config
+    from torchgc.experiment.runner import run
 
-    from .test_train import train
+    from .helpers import ROOT
 
-    run_dir = tmp_path / "run"
-    out = train(
-        "--config",
-        "configs/lqr.yaml",
-        "--run-dir",
-        str(run_dir),
-        "problem.horizon=0.2",
-        "solver.method=value_collocation_derivatives",
-        "methods.grid_dp.n=[21,21]",
-    )
-    assert out.returncode == 0, out.stderr
-    methods = json.loads((run_dir / "metrics.json").read_text())["methods"]
+    overrides = ["problem.horizon=0.2", "solver.method=value_collocation_derivatives", "methods.grid_dp.n=[21,21]"]
+    metrics = run(load_config(ROOT / "configs" / "lqr.yaml", overrides), tmp_path / "run", progress=False)
+    methods = metrics["methods"]
     vc, ric, dp = (methods[k] for k in ("value_collocation_derivatives", "riccati", "grid_dp"))
     assert abs(vc["avg_reward"] - ric["avg_reward"]) < 1e-6 * abs(ric["avg_reward"])
     assert abs(dp["avg_reward"] - ric["avg_reward"]) < 1e-3 * abs(ric["avg_reward"])
     assert set(dp["gap"]) == {"value_collocation_derivatives", "riccati"} and dp["outside_fraction"] == 0.0
+    assert (tmp_path / "run" / "policy.pt2").is_file()
+
+
+def test_exported_value_policy_equals_the_live_one(tmp_path):
+    from torchgc.export import export_policy, load_exported
+
+    problem, _, _ = riccati_value(dict(LQ, horizon=0.05, dt=0.01))
+    policy = solve_value(problem, kernel_basis(5), residual="derivatives").policy
+    exported = load_exported(export_policy(policy, tmp_path / "policy.pt2", 2))
+    for batch in (1, 7):
+        x, t = torch.randn(batch, 2, dtype=F64), torch.rand(batch, dtype=F64) * 0.06
+        torch.testing.assert_close(exported(t, x), policy(t, x), rtol=1e-12, atol=1e-12)
