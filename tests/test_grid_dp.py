@@ -105,3 +105,36 @@ def test_only_deterministic_2d_problems():
         solve_grid_dp(noisy, [-1, -1], [1, 1], [11, 11])
     with pytest.raises(ValueError, match="at least 5 nodes"):
         solve_grid_dp(build_problem("linear", LQ), [-1, -1], [1, 1], [4, 11])
+
+
+def test_backup_maximiser_with_obstacles_and_two_controls():
+    """The point mass (b = I, 2-D control) by a bump, at the experiments' dt: at every node the chosen
+    control scores at least as well as the best of a dense 2-D control grid, by the same backup.
+
+    (The maximisation is local; with dt = 0.1 it misses jumps over the bump, see the module docstring.)"""
+    config = dict(
+        goal=[1.0, 0.0],
+        goal_weight=[[10.0, 0.0], [0.0, 10.0]],
+        control_cost=[[1.0, 0.0], [0.0, 1.0]],
+        obstacles=[dict(start=[0.0, 0.0], alpha=150.0, covariance=[[0.5, 0.0], [0.0, 0.5]])],
+        horizon=0.02,
+        dt=0.01,
+    )
+    problem = build_problem("point_mass", config)
+    dp = solve_grid_dp(problem, [-2.0, -2.0], [2.0, 2.0], [13, 13])
+    X = dp.spline.nodes
+    drift, bmat = problem.drift(X), problem.control_matrix(X)
+    axis = torch.linspace(-40, 40, 101, dtype=F64)
+    dense_u = torch.cartesian_prod(axis, axis)  # (U, 2)
+    for step in (0, 1):
+        patches = dp.spline.patches(dp.coefficients[step + 1])
+        chosen_u = dp.policy(torch.full((X.shape[0],), step * problem.dt, dtype=F64), X)
+        chosen = dp.backup.score(patches, X, drift, bmat, chosen_u, False)[0]
+        dense = torch.full_like(chosen, -torch.inf)
+        for chunk in dense_u.split(2000):  # chunks keep the memory small
+            U = chunk.shape[0]
+            rep = lambda t: t.expand(U, *t.shape).reshape(-1, *t.shape[1:])  # noqa: E731, B023
+            u_all = chunk[:, None, :].expand(U, X.shape[0], 2).reshape(-1, 2)
+            scores = dp.backup.score(patches, rep(X), rep(drift), rep(bmat), u_all, False)[0]
+            dense = torch.maximum(dense, scores.reshape(U, -1).max(0).values)
+        assert (chosen >= dense - 1e-9).all()

@@ -20,8 +20,11 @@ Maximisation over the unbounded control: the maximiser satisfies q u = b' grad I
 Candidates u = q^{-1} b' p come from p = the spline gradient at x and every combination of backward,
 central and forward finite differences of V on the grid (9 in 2-D: where V has a kink, where optimal
 trajectories part, the one-sided slopes give the controls of both sides), and u = 0; each is scored by the
-true backup, and the best is refined by fixed-point iterations of the optimality condition, each iterate
-scored again and kept only when it improves.
+true backup, and the best is refined by steps along the fixed-point direction q^{-1} b' grad I[V](x') - u
+(an ascent direction of the backup; the full step is the fixed-point iteration of the optimality condition,
+a quarter step keeps ascending where dt |Hess V| is too large for it), each scored again and kept only when
+it improves. The maximisation is local: a maximiser far from every candidate (a step dt |u| spanning many
+cells) can be missed; with dt = 0.01 the steps span about a cell.
 
 The greedy policy does the same maximisation at any state, with I[V_{n+1}], so its average reward (measured
 by ``torchgc.evaluate``) is the yardstick for every method's optimality gap.
@@ -131,6 +134,8 @@ class _Backup:
     """Scores controls by the backup dt (-1/2 u'qu) + e^{-dt/tau} I[V_{n+1}](x + dt (a + b u)) (the state
     reward g is the same for every control, so the caller adds it) and maximises it."""
 
+    STEPS = (1.0, 0.25)  # step lengths of each refinement along the fixed-point direction
+
     def __init__(self, problem: Problem, spline: CubicSpline2D, iterations: int):
         self.problem, self.spline, self.iterations = problem, spline, iterations
         self.decay = 1.0 if problem.discount is None else math.exp(-problem.dt / problem.discount)
@@ -159,13 +164,21 @@ class _Backup:
         best = scores.argmax(0)
         u, score = u_all[best, rows], scores[best, rows]
         _, grad = self.score(patches, x, drift, bmat, u)
+        steps = torch.tensor(self.STEPS, dtype=x.dtype, device=x.device)[:, None, None]
+        S = len(self.STEPS)
+        rep = lambda t: t.expand(S, *t.shape).reshape(S * P, *t.shape[1:])  # noqa: E731
         for _ in range(self.iterations):
-            trial = self.control(grad, bmat)
-            trial_score, trial_grad = self.score(patches, x, drift, bmat, trial)
-            better = trial_score > score
-            u = torch.where(better[:, None], trial, u)
-            score = torch.where(better, trial_score, score)
-            grad = torch.where(better[:, None], trial_grad, grad)
+            # u_fp - u = q^{-1} grad_u J / dt: a preconditioned ascent direction; the full step is the
+            # fixed-point iteration, the shorter ones keep ascending where dt |Hess V| is too large for it.
+            trial = u + steps * (self.control(grad, bmat) - u)  # (S, P, m)
+            trial_score, trial_grad = self.score(patches, rep(x), rep(drift), rep(bmat), trial.reshape(S * P, -1))
+            trial_score = trial_score.reshape(S, P)
+            pick = trial_score.argmax(0)
+            best_score = trial_score[pick, rows]
+            better = best_score > score
+            u = torch.where(better[:, None], trial[pick, rows], u)
+            grad = torch.where(better[:, None], trial_grad.reshape(S, P, -1)[pick, rows], grad)
+            score = torch.where(better, best_score, score)
         return u, score
 
 
