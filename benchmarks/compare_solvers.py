@@ -52,13 +52,25 @@ RESULTS = ROOT / "benchmarks" / "results"
 SHORT = {
     "gradient_collocation": "GC",
     "value_collocation": "VC (eq. 13)",
+    "value_collocation_dense": "VC (eq. 13, m >= K)",
     "value_collocation_derivatives": "VC (Sec. V)",
 }
+# (label, runner.SOLVERS entry, collocation points dense enough for eq. 13) of the per-experiment runs
+VARIANTS = [
+    ("gradient_collocation", "gradient_collocation", False),
+    ("value_collocation", "value_collocation", False),
+    ("value_collocation_dense", "value_collocation", True),
+    ("value_collocation_derivatives", "value_collocation_derivatives", False),
+]
 
 
 def run_solver(name, problem, basis, points, settings, starts, samples, seed) -> dict:
     """One solve and its evaluation; divergence and blown-up trajectories are results, not errors."""
-    row: dict = {"solver": name, "n_centres": basis.n_centres}
+    row: dict = {
+        "solver": name,
+        "n_centres": basis.n_centres,
+        "n_points": basis.n_centres if points is None else len(points),
+    }
     try:
         sol = SOLVERS[name](problem, basis, points, settings, None)
     except DivergenceError as e:
@@ -91,17 +103,24 @@ def experiment(name: str, dp_nodes: list[int], writer) -> dict:
     print(f"== {name}: {problem.n_steps} steps, d = {problem.state_dim}", flush=True)
     results: dict[str, MethodResult] = {}
     solutions = {}
+    c = cfg.solver.centres
     for n in (max(3, n0 - 4), None, n0 + 4):
         basis, points = _basis(cfg, F64, torch.device("cpu"), n)
-        for solver in SOLVERS:
-            row = run_solver(solver, problem, basis, points, settings, starts, e.samples, e.seed)
+        # eq. 13 has one row per point for L = 1 + d + d(d+1)/2 unknowns per centre: also run it with m >= K
+        # points, a grid L^(1/d) times denser per axis over the centres' box
+        L = 1 + basis.dim + basis.dim * (basis.dim + 1) // 2
+        per_axis = [n or int(g) for g in c.grid]
+        dense = grid(list(c.low), list(c.high), [math.ceil(a * L ** (1 / basis.dim)) for a in per_axis], dtype=F64)
+        for label, solver, dense_points in VARIANTS:
+            pts = dense if dense_points else points
+            row = run_solver(solver, problem, basis, pts, settings, starts, e.samples, e.seed) | {"solver": label}
             row["grid"] = n0 if n is None else n
             sol, ev = row.pop("_solution", None), row.pop("_evaluation", None)
             out["grids"].append(row)
-            print(f"  {solver:30s} grid {row['grid']:3d}: {row['status']} {row.get('avg_reward', '')}", flush=True)
+            print(f"  {label:30s} grid {row['grid']:3d}: {row['status']} {row.get('avg_reward', '')}", flush=True)
             if n is None and ev is not None:
-                results[solver] = MethodResult({"avg_reward": ev.avg_reward}, ev, sol.policy)
-                solutions[solver] = sol
+                results[label] = MethodResult({"avg_reward": ev.avg_reward}, ev, sol.policy)
+                solutions[label] = sol
     # the baselines see GC's solution as the run's, as in train.py
     solution = solutions.get("gradient_collocation")
     ctx = RunContext(
@@ -212,15 +231,15 @@ def markdown(report: dict) -> str:
     ]
     lines += ["## Per experiment and centre grid", ""]
     lines += [
-        "| experiment | grid | solver | avg reward | solve s | setup s | eval s | status |",
-        "|---|---|---|---|---|---|---|---|",
+        "| experiment | grid | solver | points m | avg reward | solve s | setup s | eval s | status |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for ex in report["experiments"]:
         for r in ex["grids"]:
             lines.append(
-                f"| {ex['config']} | {r['grid']}^d | {SHORT[r['solver']]} | {fmt(r.get('avg_reward'), 6)} | "
-                f"{fmt(r.get('solve_seconds'), 3)} | {fmt(r.get('setup_seconds'), 3)} | "
-                f"{fmt(r.get('eval_seconds'), 3)} | {r['status']} |"
+                f"| {ex['config']} | {r['grid']}^d | {SHORT[r['solver']]} | {r['n_points']} | "
+                f"{fmt(r.get('avg_reward'), 6)} | {fmt(r.get('solve_seconds'), 3)} | "
+                f"{fmt(r.get('setup_seconds'), 3)} | {fmt(r.get('eval_seconds'), 3)} | {r['status']} |"
             )
     lines += ["", "## Optimality gap against the grid-DP reference (config's own grid for the solvers)", ""]
     for ex in report["experiments"]:
@@ -280,7 +299,7 @@ def plot(report: dict, path: Path) -> None:
         # with a DP reference: the optimality gap to its finer grid on a log axis (failed fits stay visible as
         # large gaps); without one: the average reward
         best = max((d["avg_reward"] for d in ex["dp"]), default=None)
-        for name in SOLVERS:
+        for name, _, _ in VARIANTS:
             ok = [r for r in ex["grids"] if r["solver"] == name and r["status"] == "ok"]
             ys = [r["avg_reward"] if best is None else max(best - r["avg_reward"], 1e-7) for r in ok]
             ax.plot([r["grid"] for r in ok], ys, "o-", label=SHORT[name])
