@@ -44,7 +44,7 @@ from torchgc.experiment.methods import grid_dp as grid_dp_method  # noqa: E402
 from torchgc.experiment.methods import run_method  # noqa: E402
 from torchgc.experiment.runner import SOLVERS, _basis  # noqa: E402
 from torchgc.rollout import evaluate  # noqa: E402
-from torchgc.solver import DivergenceError, SolverSettings  # noqa: E402
+from torchgc.solver import DivergenceError, SolverSettings, _Design  # noqa: E402
 from torchgc.systems import build_problem, system_config  # noqa: E402
 
 F64 = torch.float64
@@ -191,6 +191,37 @@ def random_lq(d: int, generator: torch.Generator):
     return build_problem("linear", config, dtype=F64)
 
 
+def design_shape(method: str, m: int, k: int, d: int) -> tuple[int, int]:
+    """(rows, columns) of the design each backward pass factors, with the default rows (curvature on)."""
+    pairs, triples = d * (d + 1) // 2, d * (d + 1) * (d + 2) // 6
+    if method == "gradient_collocation":  # p, J_p and the curvature rows; K = k (d + 1), shared by d outputs
+        return m * (1 + d + pairs), k * (d + 1)
+    L = 1 + d + pairs
+    if method == "value_collocation":  # v and the third-derivative rows
+        return m * (1 + triples), k * L
+    return m * (L + triples), k * L  # v, grad v, Hess v and the third-derivative rows
+
+
+def scaling_regression(dims: list[int], k: int, repeats: int) -> list[dict]:
+    """The regression alone (the count of Sec. V): factoring a design of each method's shape (random entries),
+    m = k points, as the solver's cached factorisation does once per solve."""
+    rows = []
+    for d in dims:
+        for name in SOLVERS:
+            R, K = design_shape(name, k, k, d)
+            A = torch.randn(R, K, dtype=F64, generator=torch.Generator().manual_seed(d))
+            times = []
+            for _ in range(repeats):
+                begin = time.perf_counter()
+                _Design([A], SolverSettings())
+                times.append(time.perf_counter() - begin)
+            rows.append(
+                {"solver": name, "d": d, "k": k, "rows": R, "columns": K, "seconds": min(times), "status": "ok"}
+            )
+            print(f"  regression d = {d} {name:30s} {R} x {K}: {min(times):.3g} s", flush=True)
+    return rows
+
+
 def scaling_d(dims: list[int], k: int, repeats: int) -> list[dict]:
     rows = []
     for d in dims:
@@ -272,6 +303,17 @@ def markdown(report: dict) -> str:
         lines += ["", f"Fitted exponents (time ~ {axis}^e): "]
         lines += [f"- {SHORT[n]}: setup e = {f['setup']:.2f}, solve e = {f['solve']:.2f}" for n, f in fits.items()]
         lines.append("")
+    lines += [
+        "## The regression alone against d (k = m = 64, a random design of each method's shape, factored once)",
+        "",
+        "| d | solver | rows x columns | seconds |",
+        "|---|---|---|---|",
+    ]
+    for r in report["scaling_regression"]:
+        lines.append(f"| {r['d']} | {SHORT[r['solver']]} | {r['rows']} x {r['columns']} | {fmt(r['seconds'], 3)} |")
+    lines += ["", "Fitted exponents (time ~ d^e): "]
+    lines += [f"- {SHORT[n]}: e = {e:.2f}" for n, e in report["fit_regression"].items()]
+    lines.append("")
     return "\n".join(lines)
 
 
@@ -288,6 +330,10 @@ def plot(report: dict, path: Path) -> None:
             ok = [r for r in rows if r["solver"] == name and r["status"] == "ok"]
             ax.loglog([r[axis] for r in ok], [r["setup_seconds"] for r in ok], "o--", label=f"{SHORT[name]} setup")
             ax.loglog([r[axis] for r in ok], [r["solve_seconds"] for r in ok], "s-", label=f"{SHORT[name]} solve")
+        if axis == "d":
+            for name in SOLVERS:
+                rr = [r for r in report["scaling_regression"] if r["solver"] == name]
+                ax.loglog([r["d"] for r in rr], [r["seconds"] for r in rr], "^:", label=f"{SHORT[name]} regression")
         ax.set_xlabel(axis)
         ax.set_ylabel("seconds")
         ax.set_title(f"time against {axis}")
@@ -342,6 +388,7 @@ def main() -> None:
     repeats = 1 if args.quick else 2
     rows_k = scaling_k([5, 7] if args.quick else [5, 7, 9, 11, 13, 15, 17], repeats)
     rows_d = scaling_d([2, 3] if args.quick else [2, 3, 4, 5], 64, repeats)
+    rows_r = scaling_regression([2, 3] if args.quick else [2, 3, 4, 5, 6], 64, repeats)
     report = {
         "machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} thread(s) of "
         f"{os.cpu_count()} cores",
@@ -350,6 +397,13 @@ def main() -> None:
         "scaling_d": rows_d,
         "fit_k": exponents(rows_k, "k"),
         "fit_d": exponents(rows_d, "d"),
+        "scaling_regression": rows_r,
+        "fit_regression": {
+            name: fitted_exponent(
+                [r["d"] for r in rows_r if r["solver"] == name], [r["seconds"] for r in rows_r if r["solver"] == name]
+            )
+            for name in SOLVERS
+        },
     }
     report["seconds"] = time.perf_counter() - begin
     out = RESULTS if not args.quick else Path(tempfile.mkdtemp())
