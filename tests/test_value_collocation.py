@@ -133,16 +133,19 @@ def test_divergence_names_the_step():
     assert 0 < info.value.step < problem.n_steps
 
 
-def test_saved_value_policy_reloads(tmp_path):
+def test_saved_value_policy_reloads_with_its_domain(tmp_path):
     from torchgc.policy import load_policy
 
+    """Saved and reloaded with its domain clamp: outside the points' box p is held at the boundary's."""
     problem, _, _ = riccati_value(dict(LQ, horizon=0.05, dt=0.01))
-    policy = solve_value(problem, kernel_basis(5), residual="derivatives").policy
+    settings = SolverSettings(clamp_to_domain=True)
+    policy = solve_value(problem, kernel_basis(5), settings=settings, residual="derivatives").policy
     policy.save(tmp_path / "policy.pt")
     loaded = load_policy(tmp_path / "policy.pt", control_matrix=problem.control_matrix)
     assert isinstance(loaded, ValuePolicy)
-    x, t = torch.randn(10, 2, dtype=F64), torch.rand(10, dtype=F64) * 0.05
+    x, t = 3 * torch.randn(10, 2, dtype=F64), torch.rand(10, dtype=F64) * 0.05
     torch.testing.assert_close(loaded(t, x), policy(t, x), rtol=0, atol=0)
+    torch.testing.assert_close(loaded.value_gradient(t, x), policy.value_gradient(t, x.clamp(-2, 2)), rtol=0, atol=0)
 
 
 def test_runner_solves_by_value_collocation_and_reports_the_dp_reference(tmp_path):

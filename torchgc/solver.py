@@ -68,6 +68,8 @@ class SolverSettings:
         max_residual: a failed fit when the relative residual of the value and Jacobian rows exceeds it.
         factorization: "cached" factors the design once; "lstsq" solves each step with
             ``torch.linalg.lstsq`` (driver gelsd), for collocation points that change between steps.
+        clamp_to_domain: the returned policy evaluates its model at x clamped to the bounding box of the
+            collocation points (GradientPolicy's ``domain``), holding p constant outside the fitted region.
     """
 
     ridge: float = 1e-12
@@ -77,6 +79,7 @@ class SolverSettings:
     max_growth: float = 1e6
     max_residual: float = 0.9
     factorization: str = "cached"
+    clamp_to_domain: bool = False
 
     def __post_init__(self) -> None:
         if self.ridge < 0 or self.jacobian_weight <= 0 or self.curvature_weight < 0:
@@ -163,6 +166,8 @@ class _HJBTerms:
     def __init__(self, problem: Problem, X: Tensor):
         self.problem, self.X = problem, X
         self.stochastic = problem.stochastic
+        m, d = X.shape
+        N, dt = problem.n_steps, problem.dt
         q_inv = torch.linalg.inv(problem.control_cost)
         self.A0, self.A1, self.A2 = jet(problem.drift, X, 2)
         self.M0, self.M1, self.M2 = jet(
@@ -170,30 +175,41 @@ class _HJBTerms:
         )
         if self.stochastic:
             self.D0, self.D1, self.D2 = jet(lambda x: problem.diffusion(x) @ problem.diffusion(x).mT, X, 2)
-        if not problem.reward_depends_on_time:
-            self._g_const = self._reward_jet(0.0)
+
+        def reward_jets(times: Tensor) -> list[Tensor]:
+            """g, its gradient and Hessian at (s, X) for each s in times: (T, m), (T, m, d), (T, m, d, d)."""
+            ts, xs = times.repeat_interleave(m), X.repeat(times.shape[0], 1)
+            g0, g1, g2 = jet(lambda x: problem.state_reward(ts, x), xs, 2)
+            return [g0.reshape(-1, m), g1.reshape(-1, m, d), g2.reshape(-1, m, d, d)]
+
+        if problem.reward_depends_on_time:
+            # Row n holds g at s = t_{n+1}, the time the fit of step n reads; times are batched in chunks of
+            # about 20000 rows so that a time-varying reward costs a few calls, not one per step.
+            s_times = (torch.arange(N, dtype=X.dtype, device=X.device) + 1) * dt
+            chunks = [reward_jets(c) for c in s_times.split(max(1, 20000 // m))]
+            self.G = [torch.cat(parts) for parts in zip(*chunks)]
+        else:
+            self.G = reward_jets(X.new_zeros(1))
         # Terms whose coefficients vanish at every point (zero drift, constant b) are skipped.
         self.has_drift = bool(self.A0.any() or self.A1.any() or self.A2.any())
         self.varying_b = bool(self.M1.any() or self.M2.any())
 
-    def _reward_jet(self, s: float) -> list[Tensor]:
-        ts = torch.full((self.X.shape[0],), s, dtype=self.X.dtype, device=self.X.device)
-        return jet(lambda x: self.problem.state_reward(ts, x), self.X, 2)
+    def reward(self, n: int) -> list[Tensor]:
+        """[g_s(X): (m,), its gradient (m, d), its Hessian (m, d, d)] for the fit of step n (s = t_{n+1})."""
+        i = n if self.problem.reward_depends_on_time else 0
+        return [G[i] for G in self.G]
 
-    def reward(self, s: float) -> list[Tensor]:
-        """[g_s(X): (m,), its gradient (m, d), its Hessian (m, d, d)]."""
-        return self._g_const if not self.problem.reward_depends_on_time else self._reward_jet(s)
-
-    def value(self, P0: Tensor, P1: Tensor, s: float) -> Tensor:
-        """h(X): (m,)."""
-        h = self.reward(s)[0] + 0.5 * torch.einsum("ma,mab,mb->m", P0, self.M0, P0) + (self.A0 * P0).sum(-1)
+    def value(self, P0: Tensor, P1: Tensor, n: int) -> Tensor:
+        """h(X) for the fit of step n: (m,)."""
+        h = self.reward(n)[0] + 0.5 * torch.einsum("ma,mab,mb->m", P0, self.M0, P0) + (self.A0 * P0).sum(-1)
         if self.stochastic:
             h = h + 0.5 * torch.einsum("mab,mab->m", self.D0, P1)
         return h
 
-    def gradient(self, P0: Tensor, P1: Tensor, P2: Tensor, P3: Tensor | None, s: float) -> tuple[Tensor, Tensor]:
-        """grad_x h (m, d) and its Jacobian, the Hessian of h (m, d, d); P3 is needed only with noise."""
-        _, g1, g2 = self.reward(s)
+    def gradient(self, P0: Tensor, P1: Tensor, P2: Tensor, P3: Tensor | None, n: int) -> tuple[Tensor, Tensor]:
+        """grad_x h (m, d) and its Jacobian, the Hessian of h (m, d, d), for the fit of step n; P3 is needed
+        only with noise."""
+        _, g1, g2 = self.reward(n)
         A0, A1, A2, M0, M1, M2 = self.A0, self.A1, self.A2, self.M0, self.M1, self.M2
         MP1 = M0 @ P1
         pM0 = (P0[:, None, :] @ M0).squeeze(1)
@@ -355,7 +371,7 @@ def solve(
         P0, P1 = P[:, :, 0], P[:, :, 1 : 1 + d]
         P2 = P[:, :, 1 + d : 1 + d + d * d].reshape(m, d, d, d)
         P3 = P[:, :, 1 + d + d * d :].reshape(m, d, d, d, d) if stochastic else None
-        grad_h, H = terms.gradient(P0, P1, P2, P3, (n + 1) * dt)
+        grad_h, H = terms.gradient(P0, P1, P2, P3, n)
         return fit(n, decay * P0 + dt * grad_h, decay * P1 + dt * H)
 
     def terminal_fit() -> tuple[Tensor, dict[str, float]]:
@@ -366,7 +382,8 @@ def solve(
     weights, diag = _backward_pass(
         problem, (basis.n_features, d), terminal_fit, step_fit, settings, callback, X, method
     )
-    policy = GradientPolicy(basis, weights, problem.control_matrix, problem.control_cost, dt)
+    domain = (X.amin(0), X.amax(0)) if settings.clamp_to_domain else None
+    policy = GradientPolicy(basis, weights, problem.control_matrix, problem.control_cost, dt, domain=domain)
     return Solution(
         policy=policy,
         diagnostics=diag,

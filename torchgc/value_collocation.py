@@ -61,7 +61,8 @@ class ValuePolicy(FeedbackPolicy):
     Args:
         basis: the mixture basis, degree 2.
         weights: (N + 1, K), one fit per time step t_n = n dt.
-        control_matrix, control_cost, dt, system: as for GradientPolicy.
+        control_matrix, control_cost, dt, system, domain: as for GradientPolicy (``domain`` clamps x before the
+            model is evaluated, holding v and p at their values on the box's boundary).
 
     With alpha_k = softmax_k(-(x - mu_k)' S (x - mu_k)) and the local quadratic l_k(x) = c_k + b_k' e + e' Q_k e,
     e = x - mu_k, the gradient is sum_k alpha_k [(s_k - sum_j alpha_j s_j) l_k + b_k + 2 Q_k e] with
@@ -76,6 +77,7 @@ class ValuePolicy(FeedbackPolicy):
         control_cost: Tensor,
         dt: float,
         system: dict[str, Any] | None = None,
+        domain: tuple[Tensor, Tensor] | None = None,
     ):
         if basis.degree != 2 or weights.ndim != 2 or weights.shape[1] != basis.n_features:
             raise ValueError(
@@ -86,6 +88,8 @@ class ValuePolicy(FeedbackPolicy):
         self.basis = basis
         self.system = system
         self.register_buffer("weights", weights)
+        self.register_buffer("domain_low", None if domain is None else domain[0])
+        self.register_buffer("domain_high", None if domain is None else domain[1])
         d = basis.dim
         # pair p = (i, j), i <= j, of the local features -> its symmetric matrix, so that the product
         # coefficient c_p e_i e_j equals e' (c_p pair_matrix[p]) e.
@@ -99,12 +103,19 @@ class ValuePolicy(FeedbackPolicy):
     # The gradient policy's file format: the basis degree (2) tells ``torchgc.load_policy`` to rebuild this class.
     save = GradientPolicy.save
 
+    def _clamped(self, x: Tensor) -> Tensor:
+        if self.domain_low is None:
+            return x
+        return torch.maximum(torch.minimum(x, self.domain_high), self.domain_low)
+
     def value(self, t: Tensor, x: Tensor) -> Tensor:
         """v(t, x): (B,)."""
+        x = self._clamped(x)
         return (self.basis.features(x) * self.weights[self.step_index(t)]).sum(-1)
 
     def value_gradient(self, t: Tensor, x: Tensor) -> Tensor:
         """p(t, x) = grad_x v: (B, d)."""
+        x = self._clamped(x)
         d, k = self.basis.dim, self.basis.n_centres
         w = self.weights[self.step_index(t)].reshape(x.shape[0], k, -1)  # (B, k, L)
         c, b = w[..., 0], w[..., 1 : 1 + d]
@@ -208,13 +219,12 @@ def solve_value(
         return [Phi[i] @ w for i in range(orders + 1)]
 
     def step_fit(n: int, w: Tensor) -> tuple[Tensor, dict]:
-        s = (n + 1) * dt
         V = model(w, need)
         P1 = V[2] if len(V) > 2 else None
-        h = terms.value(V[1], P1, s)
+        h = terms.value(V[1], P1, n)
         if not derivatives:
             return fit(n, decay * V[0] + dt * h, None, None, Phi[2] @ w)
-        grad_h, H = terms.gradient(V[1], V[2], V[3], V[4] if stochastic else None, s)
+        grad_h, H = terms.gradient(V[1], V[2], V[3], V[4] if stochastic else None, n)
         return fit(n, decay * V[0] + dt * h, decay * V[1] + dt * grad_h, decay * V[2] + dt * H, None)
 
     def terminal_fit() -> tuple[Tensor, dict]:
@@ -223,7 +233,8 @@ def solve_value(
 
     setup_seconds = time.perf_counter() - start
     weights, diag = _backward_pass(problem, (basis.n_features,), terminal_fit, step_fit, settings, callback, X, method)
-    policy = ValuePolicy(basis, weights, problem.control_matrix, problem.control_cost, dt)
+    domain = (X.amin(0), X.amax(0)) if settings.clamp_to_domain else None
+    policy = ValuePolicy(basis, weights, problem.control_matrix, problem.control_cost, dt, domain=domain)
     return Solution(
         policy=policy,
         diagnostics=diag,
