@@ -5,8 +5,9 @@ time grows with the number of centres k and the state dimension d (issue 6; the 
 
 1. For each experiment config (default: every configs/*.yaml without "sweep" or "noisy" in its name), each
    backward pass of ``runner.SOLVERS`` at three centre grids (the config's own, and n - 4, n + 4 per axis with
-   the kernel width scaled to the spacing, as the runner's sweep does): average reward over the config's
-   starts, solve and evaluation seconds, divergence (step and cause) or trajectories that blow up.
+   the kernel width scaled to the spacing, as the runner's sweep does), and eq. 13 with m >= K collocation
+   points at the config's grid: average reward over the config's starts, solve and evaluation seconds,
+   divergence (step and cause) or trajectories that blow up.
 2. The optimality gap of every method (the solvers at the config's grid and the config's baselines) against
    the grid-DP reference at two resolutions (deterministic 2-D problems only).
 3. Solve time against k (configs/lqr.yaml's problem, n x n centres = collocation points, 50 steps) and against
@@ -112,6 +113,8 @@ def experiment(name: str, dp_nodes: list[int], writer) -> dict:
         per_axis = [n or int(g) for g in c.grid]
         dense = grid(list(c.low), list(c.high), [math.ceil(a * L ** (1 / basis.dim)) for a in per_axis], dtype=F64)
         for label, solver, dense_points in VARIANTS:
+            if dense_points and n is not None:
+                continue  # m >= K points cost the most: at the config's own grid only
             pts = dense if dense_points else points
             row = run_solver(solver, problem, basis, pts, settings, starts, e.samples, e.seed) | {"solver": label}
             row["grid"] = n0 if n is None else n
@@ -365,7 +368,7 @@ def plot(report: dict, path: Path) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--configs", nargs="*", default=None)
-    parser.add_argument("--dp-nodes", nargs=2, type=int, default=[81, 121], help="nodes per axis of the two DPs")
+    parser.add_argument("--dp-nodes", nargs=2, type=int, default=[61, 101], help="nodes per axis of the two DPs")
     parser.add_argument("--quick", action="store_true", help="tiny scaling runs and coarse DP, to check the script")
     args = parser.parse_args()
     torch.set_num_threads(1)
