@@ -3,7 +3,7 @@ time grows with the number of centres k and the state dimension d (issue 6; the 
 
     python benchmarks/compare_solvers.py [--configs lqr point_mass_u ...] [--dp-nodes 61 121] [--quick]
 
-1. For each experiment config (default: every configs/*.yaml without "sweep" or "noisy" in its name), each
+1. For each experiment config (default: those of EXPERIMENTS that exist in configs/), each
    backward pass of ``runner.SOLVERS`` at three centre grids (the config's own, and n - 4, n + 4 per axis with
    the kernel width scaled to the spacing, as the runner's sweep does), and eq. 13 with m >= K collocation
    points at the config's grid: average reward over the config's starts, solve and evaluation seconds,
@@ -49,6 +49,9 @@ from torchgc.solver import DivergenceError, SolverSettings, _Design  # noqa: E40
 from torchgc.systems import build_problem, system_config  # noqa: E402
 
 F64 = torch.float64
+# The experiments' own configs (variants of them, sweeps and noisy versions are left out for run time);
+# those present in configs/ are run.
+EXPERIMENTS = ("lqr", "point_mass_u", "point_mass_moving", "pendulum", "arm_2dof")
 RESULTS = ROOT / "benchmarks" / "results"
 SHORT = {
     "gradient_collocation": "GC",
@@ -373,9 +376,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     begin = time.perf_counter()
-    names = args.configs or sorted(
-        p.stem for p in (ROOT / "configs").glob("*.yaml") if "sweep" not in p.stem and "noisy" not in p.stem
-    )
+    names = args.configs or [n for n in EXPERIMENTS if (ROOT / "configs" / f"{n}.yaml").is_file()]
     dp_nodes = [21, 31] if args.quick else args.dp_nodes
     # torch.func's first transform in a process imports and compiles for seconds: keep it out of the timings.
     timed_solve(
