@@ -4,10 +4,10 @@ time grows with the number of centres k and the state dimension d (issue 6; the 
     python benchmarks/compare_solvers.py [--configs lqr point_mass_u ...] [--dp-nodes 61 121] [--quick]
 
 1. For each experiment config (default: those of EXPERIMENTS that exist in configs/), each
-   backward pass of ``runner.SOLVERS`` at three centre grids (the config's own, and n - 4, n + 4 per axis with
-   the kernel width scaled to the spacing, as the runner's sweep does), and eq. 13 with m >= K collocation
-   points at the config's grid: average reward over the config's starts, solve and evaluation seconds,
-   divergence (step and cause) or trajectories that blow up.
+   backward pass of ``runner.SOLVERS`` at the config's centre grid n and at n - 4 (and n + 4 when n <= 9) per
+   axis, the kernel width scaled to the spacing as the runner's sweep does, and eq. 13 with m >= K collocation
+   points at the config's grid (where K <= DENSE_MAX_FEATURES): average reward over the config's starts,
+   solve and evaluation seconds, divergence (step and cause) or trajectories that blow up.
 2. The optimality gap of every method (the solvers at the config's grid and the config's baselines) against
    the grid-DP reference at two resolutions (deterministic 2-D problems only).
 3. Solve time against k (configs/lqr.yaml's problem, n x n centres = collocation points, 50 steps) and against
@@ -51,7 +51,8 @@ from torchgc.systems import build_problem, system_config  # noqa: E402
 F64 = torch.float64
 # The experiments' own configs (variants of them, sweeps and noisy versions are left out for run time);
 # those present in configs/ are run.
-EXPERIMENTS = ("lqr", "point_mass_u", "point_mass_moving", "pendulum", "arm_2dof")
+EXPERIMENTS = ("lqr", "point_mass_u", "pendulum", "arm_2dof")
+DENSE_MAX_FEATURES = 1100  # eq. 13 with m >= K points only where K = k L is at most this (its cost grows as K^3)
 RESULTS = ROOT / "benchmarks" / "results"
 SHORT = {
     "gradient_collocation": "GC",
@@ -108,7 +109,8 @@ def experiment(name: str, dp_nodes: list[int], writer) -> dict:
     results: dict[str, MethodResult] = {}
     solutions = {}
     c = cfg.solver.centres
-    for n in (max(3, n0 - 4), None, n0 + 4):
+    # three grids where they are cheap, the config's and a coarser one for the 21 x 21 configs (run time)
+    for n in (max(3, n0 - 4), None, n0 + 4) if n0 <= 9 else (n0 - 4, None):
         basis, points = _basis(cfg, F64, torch.device("cpu"), n)
         # eq. 13 has one row per point for L = 1 + d + d(d+1)/2 unknowns per centre: also run it with m >= K
         # points, a grid L^(1/d) times denser per axis over the centres' box
@@ -116,8 +118,8 @@ def experiment(name: str, dp_nodes: list[int], writer) -> dict:
         per_axis = [n or int(g) for g in c.grid]
         dense = grid(list(c.low), list(c.high), [math.ceil(a * L ** (1 / basis.dim)) for a in per_axis], dtype=F64)
         for label, solver, dense_points in VARIANTS:
-            if dense_points and n is not None:
-                continue  # m >= K points cost the most: at the config's own grid only
+            if dense_points and (n is not None or basis.n_centres * L > DENSE_MAX_FEATURES):
+                continue  # m >= K points cost the most: at the config's own grid only, and not for large K
             pts = dense if dense_points else points
             row = run_solver(solver, problem, basis, pts, settings, starts, e.samples, e.seed) | {"solver": label}
             row["grid"] = n0 if n is None else n
@@ -297,7 +299,12 @@ def markdown(report: dict) -> str:
             )
         lines.append("")
     for axis, title, rows, fits in (
-        ("k", "Solve time against the number of centres k (LQ, d = 2, 50 steps)", report["scaling_k"], report["fit_k"]),
+        (
+            "k",
+            "Solve time against the number of centres k (LQ of configs/lqr.yaml, d = 2, 50 steps)",
+            report["scaling_k"],
+            report["fit_k"],
+        ),
         ("d", "Solve time against the state dimension d (LQ, k = 64, 50 steps)", report["scaling_d"], report["fit_d"]),
     ):
         lines += [f"## {title}", "", f"| {axis} | solver | setup s | solve s | status |", "|---|---|---|---|---|"]
@@ -390,7 +397,7 @@ def main() -> None:
         writer.close()
     print("== scaling", flush=True)
     repeats = 1 if args.quick else 2
-    rows_k = scaling_k([5, 7] if args.quick else [5, 7, 9, 11, 13, 15, 17], repeats)
+    rows_k = scaling_k([5, 7] if args.quick else [5, 7, 9, 11, 13, 15], repeats)
     rows_d = scaling_d([2, 3] if args.quick else [2, 3, 4, 5], 64, repeats)
     rows_r = scaling_regression([2, 3] if args.quick else [2, 3, 4, 5, 6], 64, repeats)
     report = {

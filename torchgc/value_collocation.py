@@ -158,6 +158,11 @@ def solve_value(
     if residual not in ("hjb", "derivatives"):
         raise ValueError(f"solve_value: residual must be 'hjb' or 'derivatives', got {residual!r}")
     settings = settings or SolverSettings()
+    if settings.targets != "eulerian":
+        raise ValueError(
+            "solve_value: value collocation implements the Eulerian targets of eq. 13 only, got solver.targets="
+            f"{settings.targets!r}; set solver.targets: eulerian"
+        )
     start = time.perf_counter()
     if basis.degree == 1:
         basis = MixtureBasis(basis.centres, basis.precision, degree=2)
