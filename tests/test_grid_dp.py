@@ -27,17 +27,16 @@ def cubic_gradient(x):
     return torch.stack([3 * x1**2 - 2 * x2**2 + x1 * x2, -4 * x1 * x2 + 1 + 0.5 * x1**2], dim=-1)
 
 
-def test_spline_reproduces_cubics_including_extrapolation():
+def test_spline_reproduces_cubics_and_holds_the_boundary_value_outside():
     spline = CubicSpline2D([-1.0, -2.0], [2.0, 1.0], [9, 11], F64, "cpu")
     patches = spline.patches(spline.coefficients(cubic(spline.nodes).reshape(9, 11)))
-    # partly outside, by up to one cell (0.3 on both axes)
-    x = torch.rand(200, 2, dtype=F64, generator=torch.Generator().manual_seed(1)) * 3.6 - torch.tensor([1.3, 2.3])
+    x = torch.rand(200, 2, dtype=F64, generator=torch.Generator().manual_seed(1)) * 3 - torch.tensor([1.0, 2.0])
     value, gradient = spline(patches, x)
     torch.testing.assert_close(value, cubic(x), rtol=0, atol=1e-10)
     torch.testing.assert_close(gradient, cubic_gradient(x), rtol=0, atol=1e-9)
-    far = torch.tensor([[50.0, 0.0], [1e30, -1e30]], dtype=F64)
-    edge = torch.tensor([[2.375, 0.0], [2.375, -2.3]], dtype=F64)  # one cell (h = 0.375, 0.3) out
-    torch.testing.assert_close(spline(patches, far, False)[0], spline(patches, edge, False)[0])
+    outside = torch.tensor([[50.0, 0.0], [1e30, -1e30], [-3.0, 0.5]], dtype=F64)
+    on_boundary = torch.tensor([[2.0, 0.0], [2.0, -2.0], [-1.0, 0.5]], dtype=F64)
+    torch.testing.assert_close(spline(patches, outside, False)[0], cubic(on_boundary), rtol=0, atol=1e-10)
 
 
 def test_spline_error_falls_as_h_to_the_fourth():
@@ -67,8 +66,9 @@ def test_dp_matches_riccati_on_lq(lq):
     assert abs(ours.avg_reward - exact) < 1e-3 * abs(exact)
     # DP optimises the discrete problem that rollout simulates; Riccati is the Euler step of the continuous one.
     assert ours.avg_reward >= exact - 1e-12
-    # Its value estimate is the return its own greedy policy collects.
-    torch.testing.assert_close(dp.value(0, starts), ours.returns[0], rtol=1e-8, atol=1e-10)
+    # Its value estimate is the return its own greedy policy collects (to the interpolation error that the
+    # clamped boundary, where the quadratic is held constant, sends inwards).
+    torch.testing.assert_close(dp.value(0, starts), ours.returns[0], rtol=1e-3, atol=1e-6)
 
 
 def test_backup_maximiser_beats_a_dense_control_search(lq):

@@ -13,8 +13,8 @@ explicit Euler step, same left-point reward, same discount), up to the interpola
 Interpolation: a not-a-knot cubic B-spline per axis (the coefficients are a fixed linear map of the values,
 (n + 2, n), factored once), so cubic polynomials, and hence linear-quadratic values, are reproduced exactly,
 and smooth values to O(h^4) (linear interpolation smears V by O(h^2) per step, O(h^2 / dt) over a horizon).
-Up to one cell outside the grid the boundary cells' cubics extrapolate, beyond it V is held constant: choose
-the grid to contain the trajectories (the grid_dp method reports the share of states outside it).
+Outside the grid V is held at its value on the boundary (queries are clamped onto the grid): choose the grid
+to contain the trajectories (the grid_dp method reports the share of states outside it).
 
 Maximisation over the unbounded control: the maximiser satisfies q u = b' grad I[V](x'), x' the next state.
 Candidates u = q^{-1} b' p come from p = the spline gradient at x and every combination of backward,
@@ -112,10 +112,10 @@ class CubicSpline2D:
     def __call__(self, patches: Tensor, x: Tensor, gradient: bool = True) -> tuple[Tensor, Tensor | None]:
         """The spline with cell ``patches`` (from ``patches``) and, when ``gradient``, its gradient at x (P, 2):
         (P,), (P, 2) or None."""
-        # Up to one cell beyond the grid the boundary cells' cubics extrapolate; further out the query is
-        # clamped there (V constant along the outward normal), so that controls that throw the state far away
-        # score finitely (and badly) instead of overflowing the cubic.
-        u = ((x - self.low) / self.h).clamp(min=-1.0).minimum(self._last_cell.to(x.dtype) + 2.0)
+        # Queries outside the grid are clamped onto it (V held at its boundary value along the outward normal):
+        # extrapolating the boundary cells' cubics made the backup unstable where the flow enters the grid
+        # (the pendulum's V reached 1e16 within 100 steps), and far-flung candidate controls would overflow.
+        u = ((x - self.low) / self.h).clamp(min=0.0).minimum(self._last_cell.to(x.dtype) + 1.0)
         cell = torch.minimum(torch.floor(u).long().clamp_min(0), self._last_cell)
         f = u - cell.to(x.dtype)
         w1, dw1 = _bspline_weights(f[:, 0], gradient)
