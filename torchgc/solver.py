@@ -105,6 +105,8 @@ class Solution:
     ``diagnostics`` holds (N+1,) tensors indexed by step n: ``residual`` (relative residual of the value
     and Jacobian rows), ``weight_norm``, ``max_hessian_eigenvalue`` (before the clamp) and
     ``clamped_fraction`` (share of collocation points whose target Hessian was clamped).
+    ``condition_number`` is that of the ridge-regularised fit (the square root of the normal matrix's, with
+    the ridge added), ``effective_rank`` the number of design directions the ridge does not suppress.
     """
 
     policy: FeedbackPolicy
@@ -127,7 +129,9 @@ class _Design:
         evals, evecs = torch.linalg.eigh(normal)
         top = evals[-1]
         rho = settings.ridge * top
-        self.condition_number = float(torch.sqrt(top / evals[0].clamp_min(torch.finfo(top.dtype).tiny)))
+        # The conditioning of what is solved: the ridge-regularised normal equations. The design itself is
+        # often rank-deficient (wide kernels), where its own condition number is infinite.
+        self.condition_number = float(torch.sqrt((top + rho) / (evals[0].clamp_min(0.0) + rho)))
         self.effective_rank = int((evals > max(float(rho), float(top) * torch.finfo(top.dtype).eps)).sum())
         if settings.factorization == "cached":
             self.solve_matrix = (evecs / (evals + rho)) @ (evecs.mT @ self.A.mT)  # (K, R)
