@@ -137,3 +137,16 @@ def test_batched_equals_one_at_a_time_and_rejects_a_wrong_batch():
             torch.testing.assert_close(controller.control_at_step(n, x), controller(t, x), rtol=0, atol=0)
     with pytest.raises(ValueError, match="controls for 2 starts"):
         batched.open_loop()(torch.zeros(3, dtype=torch.float64), starts[[0, 1, 0]])
+
+
+def test_regularisation_engages_where_quu_is_indefinite_and_nothing_is_claimed():
+    # A terminal reward growing with |x| makes the cost concave: Quu = dt R + fu' Vxx fu < 0 near T, so the
+    # Cholesky factorisation fails and mu must rise until Quu + mu s I is positive definite. The problem has no
+    # minimum, so no start may be reported converged, and everything must stay finite.
+    problem = build_problem("linear", dict(LQR, Qf=[[-1e4, 0.0], [0.0, -1e4]]))
+    starts = torch.tensor([[1.0, 0.0], [0.0, -1.0]], dtype=torch.float64)
+    result = ilqr(problem, starts, ILQRSettings(max_iterations=5))
+    assert (result.regularisation > 0).all()
+    assert not result.converged.any()
+    assert torch.isfinite(result.controls).all() and torch.isfinite(result.gains).all()
+    assert (result.cost < ilqr(problem, starts, ILQRSettings(max_iterations=1)).cost).all()  # still descending
