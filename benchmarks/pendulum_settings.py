@@ -44,7 +44,7 @@ def main() -> None:
         runs = [
             (config_c, {"hessian_clamp": k, "curvature_weight": w, "jacobian_weight": j})
             for k, w, j in ((1.0, 0.2, 0.5), (10.0, 0.1, 0.3), (100.0, 0.1, 0.3), (30.0, 0.05, 0.3), (30.0, 0.2, 0.3))
-        ]
+        ] + [(config_c, {"targets": "semi_lagrangian", "hessian_clamp": k}) for k in (30.0, 50.0)]
     else:
         runs = [(scale, {}) for scale in (1.2, 1.4, 1.6, 1.8, 2.0, 2.2, 2.4)]
     print("| c | settings | avg reward | solve s |\n|---|---|---|---|")
