@@ -23,6 +23,7 @@ SYSTEMS: dict[str, str] = {
     "linear": "torchgc.systems.linear",
     "point_mass": "torchgc.systems.point_mass",
     "pendulum": "torchgc.systems.pendulum",
+    "planar_arm": "torchgc.systems.planar_arm",
 }
 
 
