@@ -10,4 +10,5 @@ problem:
 solver:
   clamp_to_domain: true   # a start on the wall at the domain's corner leaves the box; see docs/CONFIG.md
 methods:
+  potential_field: {}     # the weight grids of point_mass_u.yaml; g at the bumps' positions at each time
   frozen_obstacles: {}

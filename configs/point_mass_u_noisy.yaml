@@ -7,3 +7,6 @@ problem:
 evaluation:
   samples: 64
   seed: 0
+methods:
+  potential_field:        # the weight grids of point_mass_u.yaml
+    search_samples: 4     # draws per start in the search (357 weight pairs); the winner is reported with 64
