@@ -18,7 +18,7 @@ from torch import Tensor, nn
 
 from .basis import MixtureBasis
 
-__all__ = ["FeedbackPolicy", "GradientPolicy", "load_policy"]
+__all__ = ["FeedbackPolicy", "MixturePolicy", "GradientPolicy", "load_policy"]
 
 _FORMAT = "torchgc.policy/1"
 
@@ -66,19 +66,20 @@ class FeedbackPolicy(nn.Module):
         return self._control_law(x, self.value_gradient_at_step(n, x))
 
 
-class GradientPolicy(FeedbackPolicy):
-    """The gradient-collocation policy: p_n(x) = Phi(x) @ weights[n].
+class MixturePolicy(FeedbackPolicy):
+    """Base of the policies whose model is a MixtureBasis with one weight set per step: their storage, the
+    optional domain clamp, and the file format of ``save``/``load_policy``.
 
     Args:
-        basis: the mixture basis (degree 1).
-        weights: (N + 1, K, d), one fit per time step t_n = n dt.
+        basis: the mixture basis.
+        weights: (N + 1, ...) one fit per time step t_n = n dt (the shape is the subclass's to check).
         control_matrix, control_cost, dt: as for FeedbackPolicy.
         system: optional ``{"name": ..., "config": {...}}`` naming the system in the registry, stored on
             save so that ``load_policy`` can rebuild b(x) without the caller passing it.
         domain: optional ``(low, high)``, each (d,): the model is evaluated at x clamped to this box, so that
-            outside the region it was fitted on p is held at its value on the boundary. The local linear
-            models extrapolate with weights no fit constrains there; on scenario A2 a trajectory that left
-            the box grew to 1e137 within 80 steps.
+            outside the region it was fitted on it is held at its value on the boundary. The local models
+            extrapolate with weights no fit constrains there; on scenario A2 a trajectory that left the box
+            grew to 1e137 within 80 steps.
     """
 
     def __init__(
@@ -91,11 +92,7 @@ class GradientPolicy(FeedbackPolicy):
         system: dict[str, Any] | None = None,
         domain: tuple[Tensor, Tensor] | None = None,
     ):
-        if weights.ndim != 3 or weights.shape[1:] != (basis.n_features, basis.dim):
-            raise ValueError(
-                f"GradientPolicy: weights must have shape (N+1, {basis.n_features}, {basis.dim}), "
-                f"got {tuple(weights.shape)}"
-            )
+        self._check(basis, weights)
         super().__init__(control_matrix, control_cost, dt, weights.shape[0] - 1)
         self.basis = basis
         self.system = system
@@ -103,22 +100,18 @@ class GradientPolicy(FeedbackPolicy):
         self.register_buffer("domain_low", None if domain is None else domain[0])
         self.register_buffer("domain_high", None if domain is None else domain[1])
 
+    @staticmethod
+    def _check(basis: MixtureBasis, weights: Tensor) -> None:
+        """Raise ValueError unless ``weights`` fit ``basis`` (each subclass's model has its own shape)."""
+        raise NotImplementedError
+
     def _in_domain(self, x: Tensor) -> Tensor:
         if self.domain_low is None:
             return x
         return torch.maximum(torch.minimum(x, self.domain_high), self.domain_low)
 
-    def value_gradient(self, t: Tensor, x: Tensor) -> Tensor:
-        """p(t, x): (B, d)."""
-        w = self.weights[self.step_index(t)]  # (B, K, d)
-        return torch.einsum("bk,bkd->bd", self.basis.features(self._in_domain(x)), w)
-
-    def value_gradient_at_step(self, n: int, x: Tensor) -> Tensor:
-        # One shared weight matrix instead of a (B, K, d) gather: the rollout's hot path.
-        return self.basis(self._in_domain(x), self.weights[min(max(n, 0), self.n_steps)])
-
     def save(self, path: str | Path) -> None:
-        """Write tensors and metadata; reload with ``load_policy``."""
+        """Write tensors and metadata; reload with ``load_policy`` (the basis degree names the class)."""
         torch.save(
             {
                 "format": _FORMAT,
@@ -133,6 +126,28 @@ class GradientPolicy(FeedbackPolicy):
             },
             path,
         )
+
+
+class GradientPolicy(MixturePolicy):
+    """The gradient-collocation policy: p_n(x) = Phi(x) @ weights[n], weights (N + 1, K, d); the other
+    arguments as for MixturePolicy."""
+
+    @staticmethod
+    def _check(basis: MixtureBasis, weights: Tensor) -> None:
+        if weights.ndim != 3 or weights.shape[1:] != (basis.n_features, basis.dim):
+            raise ValueError(
+                f"GradientPolicy: weights must have shape (N+1, {basis.n_features}, {basis.dim}), "
+                f"got {tuple(weights.shape)}"
+            )
+
+    def value_gradient(self, t: Tensor, x: Tensor) -> Tensor:
+        """p(t, x): (B, d)."""
+        w = self.weights[self.step_index(t)]  # (B, K, d)
+        return torch.einsum("bk,bkd->bd", self.basis.features(self._in_domain(x)), w)
+
+    def value_gradient_at_step(self, n: int, x: Tensor) -> Tensor:
+        # One shared weight matrix instead of a (B, K, d) gather: the rollout's hot path.
+        return self.basis(self._in_domain(x), self.weights[min(max(n, 0), self.n_steps)])
 
 
 def load_policy(

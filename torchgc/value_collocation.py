@@ -37,7 +37,7 @@ from torch import Tensor
 
 from .basis import MixtureBasis
 from .derivatives import jet
-from .policy import FeedbackPolicy, GradientPolicy
+from .policy import MixturePolicy
 from .problem import Problem
 from .solver import (
     DivergenceError,
@@ -55,13 +55,13 @@ __all__ = ["ValuePolicy", "solve_value"]
 Residual = Literal["hjb", "derivatives"]
 
 
-class ValuePolicy(FeedbackPolicy):
+class ValuePolicy(MixturePolicy):
     """The value-collocation policy: v_n(x) = Phi(x) @ weights[n], p = grad v in closed form.
 
     Args:
         basis: the mixture basis, degree 2.
         weights: (N + 1, K), one fit per time step t_n = n dt.
-        control_matrix, control_cost, dt, system, domain: as for GradientPolicy (``domain`` clamps x before the
+        control_matrix, control_cost, dt, system, domain: as for MixturePolicy (``domain`` clamps x before the
             model is evaluated, holding v and p at their values on the box's boundary).
 
     With alpha_k = softmax_k(-(x - mu_k)' S (x - mu_k)) and the local quadratic l_k(x) = c_k + b_k' e + e' Q_k e,
@@ -69,27 +69,16 @@ class ValuePolicy(FeedbackPolicy):
     s_k = -2 S e: plain tensor arithmetic, so the policy exports like the gradient policy.
     """
 
-    def __init__(
-        self,
-        basis: MixtureBasis,
-        weights: Tensor,
-        control_matrix: Callable[[Tensor], Tensor],
-        control_cost: Tensor,
-        dt: float,
-        system: dict[str, Any] | None = None,
-        domain: tuple[Tensor, Tensor] | None = None,
-    ):
+    @staticmethod
+    def _check(basis: MixtureBasis, weights: Tensor) -> None:
         if basis.degree != 2 or weights.ndim != 2 or weights.shape[1] != basis.n_features:
             raise ValueError(
                 f"ValuePolicy: needs a degree-2 basis and weights of shape (N+1, {basis.n_features}), got degree "
                 f"{basis.degree} and weights {tuple(weights.shape)}"
             )
-        super().__init__(control_matrix, control_cost, dt, weights.shape[0] - 1)
-        self.basis = basis
-        self.system = system
-        self.register_buffer("weights", weights)
-        self.register_buffer("domain_low", None if domain is None else domain[0])
-        self.register_buffer("domain_high", None if domain is None else domain[1])
+
+    def __init__(self, basis: MixtureBasis, weights: Tensor, *args: Any, **kwargs: Any):
+        super().__init__(basis, weights, *args, **kwargs)
         d = basis.dim
         # pair p = (i, j), i <= j, of the local features -> its symmetric matrix, so that the product
         # coefficient c_p e_i e_j equals e' (c_p pair_matrix[p]) e.
@@ -100,22 +89,14 @@ class ValuePolicy(FeedbackPolicy):
             pair[p, j, i] += 0.5
         self.register_buffer("pair_matrix", pair, persistent=False)
 
-    # The gradient policy's file format: the basis degree (2) tells ``torchgc.load_policy`` to rebuild this class.
-    save = GradientPolicy.save
-
-    def _clamped(self, x: Tensor) -> Tensor:
-        if self.domain_low is None:
-            return x
-        return torch.maximum(torch.minimum(x, self.domain_high), self.domain_low)
-
     def value(self, t: Tensor, x: Tensor) -> Tensor:
         """v(t, x): (B,)."""
-        x = self._clamped(x)
+        x = self._in_domain(x)
         return (self.basis.features(x) * self.weights[self.step_index(t)]).sum(-1)
 
     def value_gradient(self, t: Tensor, x: Tensor) -> Tensor:
         """p(t, x) = grad_x v: (B, d)."""
-        x = self._clamped(x)
+        x = self._in_domain(x)
         d, k = self.basis.dim, self.basis.n_centres
         w = self.weights[self.step_index(t)].reshape(x.shape[0], k, -1)  # (B, k, L)
         c, b = w[..., 0], w[..., 1 : 1 + d]
