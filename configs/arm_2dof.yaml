@@ -34,4 +34,8 @@ solver:
   jacobian_weight: 0.25
 evaluation:
   starts: {low: [0.0, 0.0], high: [3.141592653589793, 3.141592653589793], grid: [15, 15]}
-methods: {}
+methods:
+  potential_field:                      # u = grad(w_o g + w_g g_T), best pair of a grid search (SCENARIOS B)
+    obstacle_weights: {low: -10, high: 2, per_decade: 2, zero: true}   # {0} U {10^(k/2): k = -10..2}
+    goal_weights: {low: -6, high: 2, per_decade: 2, zero: false}       # {10^(k/2): k = -6..2}
+    max_rows: 1024                      # rows at once (whole pairs); per row 20% cheaper than 4096 here

@@ -1,4 +1,5 @@
-"""configs/arm_2dof.yaml through the real entry point on a tiny budget: arm metrics, figures, sweep."""
+"""configs/arm_2dof.yaml through the real entry point on a tiny budget: both methods' arm metrics, figures,
+sweep."""
 
 import json
 import subprocess
@@ -16,8 +17,7 @@ def test_arm_run_writes_contacts_figures_and_sweep(tmp_path):
     tiny = ["problem.horizon=0.1", "solver.centres.grid=[7,7]", "evaluation.starts.grid=[3,3]", "solver.sweep=[5,7]"]
     out = subprocess.run(
         [sys.executable, "train.py", "--no-progress", "--config", "configs/arm_2dof.yaml", "--run-dir", str(run_dir)]
-        + tiny
-        + ["methods={}"],
+        + tiny,
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -25,10 +25,12 @@ def test_arm_run_writes_contacts_figures_and_sweep(tmp_path):
     )
     assert out.returncode == 0, out.stderr
     metrics = json.loads((run_dir / "metrics.json").read_text())
-    gc = metrics["methods"]["gradient_collocation"]
-    for key in ("contact_fraction", "penalty_fraction", "touching_trajectories", "min_clearance", "fk_seconds"):
-        assert key in gc, key
-    assert gc["fk_configurations"] == 9 * 11
+    for method in ("gradient_collocation", "potential_field"):
+        m = metrics["methods"][method]
+        for key in ("contact_fraction", "penalty_fraction", "touching_trajectories", "min_clearance", "fk_seconds"):
+            assert key in m, (method, key)
+        assert m["fk_configurations"] == 9 * 11
+    assert len(metrics["methods"]["potential_field"]["search"]["avg_rewards"]) == 14  # w_o: {0} U 13 powers
     assert [row["grid"] for row in metrics["sweep"]] == [[5, 5], [7, 7]]
     figures = ("arm_world_and_landscape", "arm_trajectories", "arm_sweep")
     for name in figures:
