@@ -19,6 +19,7 @@ METHODS: dict[str, str] = {
     "riccati": "torchgc.experiment.methods.riccati",
     "ilqr": "torchgc.experiment.methods.ilqr",
     "potential_field": "torchgc.experiment.methods.potential_field",
+    "grid_dp": "torchgc.experiment.methods.grid_dp",
     "frozen_obstacles": "torchgc.experiment.methods.frozen_obstacles",
 }
 
