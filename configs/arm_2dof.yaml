@@ -1,5 +1,9 @@
 # Scenario B of SCENARIOS.md (paper VII-B, Figs. 1, 3, 4): a kinematic planar 2-link arm (l1 = l2 = 1,
 # from torchgc/assets/planar_arm_2dof.urdf) among two obstacles, 500 segment centres along the links.
+# Measured (this machine, float64, issue 8): GC -11.273; best potential field -10.729 at w_o = 1e-3,
+# w_g = 0.1 (the full 14 x 9 search: about 30 CPU-minutes, 84 minutes wall on the shared 2 cores), so GC does
+# not beat the potential field here. GC: 2 of the 196 trajectories that start clear touch an obstacle
+# (clearance < 1); 29 starts begin inside one.
 name: arm_2dof
 seed: 0
 problem:
