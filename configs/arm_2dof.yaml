@@ -39,7 +39,11 @@ solver:
 evaluation:
   starts: {low: [0.0, 0.0], high: [3.141592653589793, 3.141592653589793], grid: [15, 15]}
 methods:
-  potential_field:                      # u = grad(w_o g + w_g g_T), best pair of a grid search (SCENARIOS B)
-    obstacle_weights: {low: -10, high: 2, per_decade: 2, zero: true}   # {0} U {10^(k/2): k = -10..2}
-    goal_weights: {low: -6, high: 2, per_decade: 2, zero: false}       # {10^(k/2): k = -6..2}
+  # The potential field at the winner of SCENARIOS B's full 14 x 9 weight search (w_o = 10^(-6/2) = 1e-3,
+  # w_g = 10^(-2/2) = 0.1; measured: -10.729). The search itself, about 30 CPU-minutes here, is
+  # configs/arm_2dof_potential_field_search.yaml; this config re-evaluates its winner so that the default
+  # run stays under a minute.
+  potential_field:
+    obstacle_weights: {low: -6, high: -6, per_decade: 2, zero: false}
+    goal_weights: {low: -2, high: -2, per_decade: 2, zero: false}
     max_rows: 1024                      # rows at once (whole pairs); per row 20% cheaper than 4096 here

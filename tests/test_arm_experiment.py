@@ -1,5 +1,5 @@
-"""configs/arm_2dof.yaml through the real entry point on a tiny budget: both methods' arm metrics, figures,
-sweep."""
+"""The arm configs through the real entry point on a tiny budget: both methods' arm metrics, the full weight
+search, figures, sweep."""
 
 import json
 import subprocess
@@ -16,7 +16,15 @@ def test_arm_run_writes_contacts_figures_and_sweep(tmp_path):
     run_dir = tmp_path / "run"
     tiny = ["problem.horizon=0.1", "solver.centres.grid=[7,7]", "evaluation.starts.grid=[3,3]", "solver.sweep=[5,7]"]
     out = subprocess.run(
-        [sys.executable, "train.py", "--no-progress", "--config", "configs/arm_2dof.yaml", "--run-dir", str(run_dir)]
+        [
+            sys.executable,
+            "train.py",
+            "--no-progress",
+            "--config",
+            "configs/arm_2dof_potential_field_search.yaml",
+            "--run-dir",
+            str(run_dir),
+        ]
         + tiny,
         cwd=ROOT,
         capture_output=True,
@@ -32,6 +40,8 @@ def test_arm_run_writes_contacts_figures_and_sweep(tmp_path):
         assert m["fk_configurations"] == 9 * 11
     assert len(metrics["methods"]["potential_field"]["search"]["avg_rewards"]) == 14  # w_o: {0} U 13 powers
     assert [row["grid"] for row in metrics["sweep"]] == [[5, 5], [7, 7]]
+    default = load_config(ROOT / "configs" / "arm_2dof.yaml").methods.potential_field
+    assert (default.obstacle_weights.low, default.goal_weights.low) == (-6, -2)  # the search's winner
     figures = ("arm_world_and_landscape", "arm_trajectories", "arm_sweep")
     for name in figures:
         assert (run_dir / f"{name}.png").stat().st_size > 10_000, name
