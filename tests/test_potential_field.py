@@ -75,24 +75,13 @@ def test_noisy_search_reports_the_winner_with_the_evaluation_draws():
     overrides = ["problem.horizon=0.2", "problem.diffusion=[[0.5,0.0],[0.0,0.5]]"]
     _, _, problem, _, _ = config_problem("point_mass_u", overrides)
     starts = grid([-1.0, 1.0], [4.0, 5.0], [2, 2], dtype=f64)
-    result = search(
-        problem,
-        starts,
-        torch.tensor([0.0, 0.1], dtype=f64),
-        torch.tensor([0.3], dtype=f64),
-        samples=2,
-        seed=1,
-        evaluation_samples=8,
-    )
+
+    def noisy_search():
+        weights = torch.tensor([0.0, 0.1], dtype=f64), torch.tensor([0.3], dtype=f64)
+        return search(problem, starts, *weights, samples=2, seed=1, evaluation_samples=8)
+
+    result = noisy_search()
     assert torch.isfinite(result.avg_rewards).all()
     assert result.evaluation.returns.shape == (8, 4) and result.evaluation.stderr > 0
-    again = search(
-        problem,
-        starts,
-        torch.tensor([0.0, 0.1], dtype=f64),
-        torch.tensor([0.3], dtype=f64),
-        samples=2,
-        seed=1,
-        evaluation_samples=8,
-    )
+    again = noisy_search()
     torch.testing.assert_close(again.avg_rewards, result.avg_rewards, rtol=0, atol=0)  # seeded: repeatable

@@ -329,6 +329,33 @@ def _backward_pass(
     return weights, diag
 
 
+def _solution(
+    policy_class: type,
+    problem: Problem,
+    basis: MixtureBasis,
+    X: Tensor,
+    weights: Tensor,
+    diagnostics: dict[str, Tensor],
+    design: _Design,
+    settings: SolverSettings,
+    start: float,
+    setup_seconds: float,
+) -> Solution:
+    """The Solution of a finished backward pass (gradient or value collocation): its policy and figures."""
+    domain = (X.amin(0), X.amax(0)) if settings.clamp_to_domain else None
+    policy = policy_class(basis, weights, problem.control_matrix, problem.control_cost, problem.dt, domain=domain)
+    return Solution(
+        policy=policy,
+        diagnostics=diagnostics,
+        condition_number=design.condition_number,
+        effective_rank=design.effective_rank,
+        n_parameters=weights[0].numel(),
+        solve_seconds=time.perf_counter() - start,
+        setup_seconds=setup_seconds,
+        settings=settings,
+    )
+
+
 def solve(
     problem: Problem,
     basis: MixtureBasis,
@@ -415,15 +442,4 @@ def solve(
     weights, diag = _backward_pass(
         problem, (basis.n_features, d), terminal_fit, step_fit, settings, callback, X, method
     )
-    domain = (X.amin(0), X.amax(0)) if settings.clamp_to_domain else None
-    policy = GradientPolicy(basis, weights, problem.control_matrix, problem.control_cost, dt, domain=domain)
-    return Solution(
-        policy=policy,
-        diagnostics=diag,
-        condition_number=design.condition_number,
-        effective_rank=design.effective_rank,
-        n_parameters=basis.n_features * d,
-        solve_seconds=time.perf_counter() - start,
-        setup_seconds=setup_seconds,
-        settings=settings,
-    )
+    return _solution(GradientPolicy, problem, basis, X, weights, diag, design, settings, start, setup_seconds)

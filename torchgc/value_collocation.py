@@ -48,6 +48,7 @@ from .solver import (
     _clamped_hessian,
     _Design,
     _HJBTerms,
+    _solution,
 )
 
 __all__ = ["ValuePolicy", "solve_value"]
@@ -219,15 +220,4 @@ def solve_value(
 
     setup_seconds = time.perf_counter() - start
     weights, diag = _backward_pass(problem, (basis.n_features,), terminal_fit, step_fit, settings, callback, X, method)
-    domain = (X.amin(0), X.amax(0)) if settings.clamp_to_domain else None
-    policy = ValuePolicy(basis, weights, problem.control_matrix, problem.control_cost, dt, domain=domain)
-    return Solution(
-        policy=policy,
-        diagnostics=diag,
-        condition_number=design.condition_number,
-        effective_rank=design.effective_rank,
-        n_parameters=basis.n_features,
-        solve_seconds=time.perf_counter() - start,
-        setup_seconds=setup_seconds,
-        settings=settings,
-    )
+    return _solution(ValuePolicy, problem, basis, X, weights, diag, design, settings, start, setup_seconds)

@@ -54,7 +54,7 @@ def _grid(g: DictConfig, dtype, dev, n: int | None = None) -> torch.Tensor:
     return grid(list(g.low), list(g.high), counts, dtype=dtype, device=dev)
 
 
-def _basis(cfg: DictConfig, dtype, dev, n: int | None = None) -> tuple[MixtureBasis, torch.Tensor]:
+def basis_and_points(cfg: DictConfig, dtype, dev, n: int | None = None) -> tuple[MixtureBasis, torch.Tensor]:
     """The basis and collocation points of the solver block, or of an n^d grid for the sweep."""
     s = cfg.solver
     centres = _grid(s.centres, dtype, dev, n)
@@ -102,7 +102,7 @@ def _summaries(cfg: DictConfig, sys_cfg: Any, problem, result: MethodResult) -> 
 def _sweep(ctx: RunContext, dtype, dev) -> list[dict[str, Any]]:
     rows = []
     for n in tqdm(list(ctx.cfg.solver.sweep), desc="resolution sweep"):
-        basis, points = _basis(ctx.cfg, dtype, dev, n)
+        basis, points = basis_and_points(ctx.cfg, dtype, dev, n)
         row: dict[str, Any] = {"grid": [n] * ctx.problem.state_dim}
         try:
             sol = _solve(ctx.cfg, ctx.problem, basis, points, progress=False)
@@ -149,7 +149,7 @@ def run(cfg: DictConfig, run_dir: str | Path, progress: bool = True) -> dict[str
     except KeyError as e:
         raise ConfigError(f"config key 'problem.system': {e.args[0]}") from None
     problem = build_problem(system, sys_cfg, dtype=dtype, device=dev)
-    basis, points = _basis(cfg, dtype, dev)
+    basis, points = basis_and_points(cfg, dtype, dev)
     starts = _grid(cfg.evaluation.starts, dtype, dev)
     if starts.shape[1] != problem.state_dim or basis.dim != problem.state_dim:
         raise ConfigError(

@@ -25,11 +25,10 @@ def run(ctx: RunContext, config: Config) -> MethodResult:
         ctx.system_config, obstacles=[dataclasses.replace(o, velocity=None) for o in lines]
     )
     frozen = build_problem(ctx.cfg.problem.system, frozen_cfg, ctx.problem.dtype, ctx.problem.device)
-    basis = ctx.solution.policy.basis
-    # The collocation points of the main solve are the basis centres unless the config names others.
-    from ..runner import SOLVERS, _basis
+    # The main solve's basis and collocation points (imported here: the runner imports the methods).
+    from ..runner import SOLVERS, basis_and_points
 
-    _, points = _basis(ctx.cfg, ctx.problem.dtype, ctx.problem.device)
+    basis, points = basis_and_points(ctx.cfg, ctx.problem.dtype, ctx.problem.device)
     solution = SOLVERS[ctx.cfg.solver.method](frozen, basis, points, solver_settings(ctx.cfg.solver), None)
     ev = evaluate(ctx.problem, solution.policy, ctx.starts, ctx.samples, ctx.seed)
     metrics = {
