@@ -1,6 +1,9 @@
 # Scenario A of SCENARIOS.md (paper VII-A): a kinematic point mass and a sideways U opening towards -x1.
 name: point_mass_u
 seed: 0
+# Both cores: the potential-field search (63,206 trajectories) is most of the run and parallelises (measured,
+# quiet machine: whole run 29.7 s on one thread, 23.7 s on two).
+threads: 2
 problem:
   system: point_mass
   goal: [8.0, 3.0]

@@ -43,6 +43,23 @@ def test_time_dependence_must_be_declared(lq):
     solve(dataclasses.replace(moving, reward_depends_on_time=True), basis)
 
 
+def test_reward_gradients_closed_form_or_reverse_mode():
+    _, _, problem, basis, _ = config_problem("point_mass_moving", ["problem.horizon=0.05"])
+    x = torch.rand(50, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 12 - 3
+    t = torch.full((50,), 1.3, dtype=torch.float64)
+    closed = problem.reward_gradients(t, x)
+    plain = dataclasses.replace(problem, state_reward_gradient=None, terminal_reward_gradient=None)
+    reverse = plain.reward_gradients(t, x)
+    # Each reward's own gradient, not their sum: both are taken in one call when neither has a closed form.
+    assert (reverse[0] - reverse[1]).abs().max() > 1.0
+    for a, b in zip(closed, reverse):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+    # A wrong closed form is caught before a solve uses the problem.
+    wrong = dataclasses.replace(problem, terminal_reward_gradient=lambda y: 2 * problem.terminal_reward_gradient(y))
+    with pytest.raises(ProblemShapeError, match="terminal_reward_gradient differs from the reverse-mode"):
+        solve(wrong, basis)
+
+
 def test_invalid_problem_parameters(lq):
     problem, _ = lq
     with pytest.raises(ProblemShapeError, match="positive definite"):

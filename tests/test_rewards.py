@@ -48,6 +48,22 @@ def test_obstacle_values_match_the_direct_formula(moving):
     assert obs.moving == moving
 
 
+@pytest.mark.parametrize("moving", [False, True])
+def test_closed_form_gradients_match_reverse_mode(moving):
+    obs, _ = random_obstacles(moving)
+    g = torch.Generator().manual_seed(5)
+    points = (3 * torch.randn(40, 7, 2, generator=g, dtype=f64)).requires_grad_(True)
+    t = torch.rand(40, generator=g, dtype=f64) * 5
+    (reference,) = torch.autograd.grad(obs(t, points).sum(), points)
+    assert reference.abs().max() > 0.1
+    torch.testing.assert_close(obs.gradient(t, points.detach()), reference, rtol=1e-10, atol=1e-12)
+    weight = torch.tensor([[3.0, 1.0], [0.5, 2.0]], dtype=f64)  # not symmetric: both halves count
+    goal = QuadraticGoal(torch.tensor([1.0, -2.0], dtype=f64), weight)
+    ends = points[:, 0].detach().requires_grad_(True)
+    (reference,) = torch.autograd.grad(goal(ends).sum(), ends)
+    torch.testing.assert_close(goal.gradient(ends.detach()), reference, rtol=1e-12, atol=1e-12)
+
+
 def central_differences(f, x: torch.Tensor, h: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-row gradient (B, d) and Hessian (B, d, d) of a row-wise f: (B, d) -> (B,) by central differences."""
     d = x.shape[1]

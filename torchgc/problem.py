@@ -25,8 +25,8 @@ only. That is what lets torchgc take per-row derivatives of them with forward-mo
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import torch
 from torch import Tensor
@@ -38,7 +38,7 @@ class ProblemShapeError(ValueError):
     """A problem callable returned a tensor of the wrong shape, dtype or device."""
 
 
-@dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True)
 class Problem:
     """A finite-horizon, control-affine diffusion with quadratic control cost.
 
@@ -55,6 +55,9 @@ class Problem:
         discount: the discount time constant tau, or None for no discounting.
         reward_depends_on_time: True when g_t changes with t (moving obstacles). When False the solver
             evaluates g once; ``check`` verifies the claim.
+        state_reward_gradient, terminal_reward_gradient: optional closed forms of grad_x g_t(x) and
+            grad_x g_T(x), ``(B,),(B, d) -> (B, d)`` and ``(B, d) -> (B, d)``, for controllers that need them
+            at every step (``reward_gradients``); reverse mode when None. ``check`` compares them with it.
         name: for messages and logs.
     """
 
@@ -69,6 +72,8 @@ class Problem:
     diffusion: Callable[[Tensor], Tensor] | None = None
     discount: float | None = None
     reward_depends_on_time: bool = False
+    state_reward_gradient: Callable[[Tensor, Tensor], Tensor] | None = None
+    terminal_reward_gradient: Callable[[Tensor], Tensor] | None = None
     name: str = "problem"
 
     def __post_init__(self) -> None:
@@ -122,6 +127,20 @@ class Problem:
         """r_t(x, u) = g_t(x) - 1/2 u' q u, shape (B,)."""
         return self.state_reward(t, x) - 0.5 * ((u @ self.control_cost) * u).sum(-1)
 
+    def reward_gradients(self, t: Tensor, x: Tensor) -> tuple[Tensor, Tensor]:
+        """grad_x g_t(x) and grad_x g_T(x), each (B, d): the closed forms where given, else reverse mode
+        (the rewards are row-independent, so the gradient of their sum is the per-row gradient)."""
+        grads = [
+            None if self.state_reward_gradient is None else self.state_reward_gradient(t, x),
+            None if self.terminal_reward_gradient is None else self.terminal_reward_gradient(x),
+        ]
+        rewards = (lambda y: self.state_reward(t, y), self.terminal_reward)
+        with torch.enable_grad():
+            for i in (i for i, g in enumerate(grads) if g is None):
+                y = x.detach().requires_grad_(True)
+                grads[i] = torch.autograd.grad(rewards[i](y).sum(), y)[0]
+        return grads[0], grads[1]
+
     def check(self, x: Tensor) -> None:
         """Evaluate every callable on the batch ``x`` and raise ProblemShapeError naming the first callable
         whose output has the wrong shape, dtype or device, or is not finite."""
@@ -159,6 +178,7 @@ class Problem:
                 )
             if not torch.isfinite(out).all():
                 raise ProblemShapeError(f"{self.name}: {fn} returned non-finite values on the given states")
+        self._check_gradients(t0, x)
         if not self.reward_depends_on_time:
             tT = torch.full_like(t0, self.horizon)
             for t in (tT, 0.5 * tT):
@@ -167,6 +187,30 @@ class Problem:
                         f"{self.name}: state_reward changes with t but reward_depends_on_time is False; "
                         "set reward_depends_on_time=True"
                     )
+
+    def _check_gradients(self, t: Tensor, x: Tensor) -> None:
+        """The closed-form reward gradients, if any, against reverse mode on the batch x."""
+        given = {
+            "state_reward_gradient": self.state_reward_gradient,
+            "terminal_reward_gradient": self.terminal_reward_gradient,
+        }
+        if not any(given.values()):
+            return
+        closed = self.reward_gradients(t, x)
+        reference = dataclasses.replace(self, state_reward_gradient=None, terminal_reward_gradient=None)
+        for (fn, g), out, ref in zip(given.items(), closed, reference.reward_gradients(t, x)):
+            if g is None:
+                continue
+            if tuple(out.shape) != tuple(x.shape):
+                raise ProblemShapeError(
+                    f"{self.name}: {fn} returned shape {tuple(out.shape)}, expected {tuple(x.shape)}"
+                )
+            scale = float(ref.abs().max()) + 1e-30
+            if not torch.allclose(out, ref, rtol=1e-6, atol=1e-9 * scale):
+                raise ProblemShapeError(
+                    f"{self.name}: {fn} differs from the reverse-mode gradient of its reward by up to "
+                    f"{float((out - ref).abs().max()):.3g} (largest entry {scale:.3g}); fix it or leave it None"
+                )
 
 
 def time_grid(problem: Problem) -> Tensor:

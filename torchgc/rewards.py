@@ -108,6 +108,22 @@ class GaussianObstacles:
         # more than the exponentials.
         return -(self.bumps(t, points) @ self.alphas).mean(dim=1)
 
+    def gradient(self, t: Tensor, points: Tensor) -> Tensor:
+        """dg / dp_j for points (B, z, w): (B, z, w), in closed form from the exponent's coefficients.
+
+        Controllers that need the gradient at every step (the potential field) avoid a reverse-mode pass,
+        which cost more than the reward itself.
+        """
+        w = points.shape[-1]
+        p = points - self.origin
+        weighted = self.bumps(t, points) * self.alphas  # (B, z, n)
+        C = self.neg_coefficients  # rows: vec(p p'), p, 1 [, t p, t, t^2]
+        quadratic = (weighted @ C[: w * w].mT).unflatten(-1, (w, w))
+        slope = ((quadratic + quadratic.mT) @ p[..., None]).squeeze(-1) + weighted @ C[w * w : w * w + w].mT
+        if self.moving:
+            slope = slope + t[:, None, None] * (weighted @ C[w * w + w + 1 : w * w + 2 * w + 1].mT)
+        return -slope / points.shape[-2]
+
 
 class QuadraticGoal:
     """g_T = -(p - target)' Lambda (p - target) for end points p: (B, w) -> (B,)."""
@@ -122,6 +138,10 @@ class QuadraticGoal:
     def __call__(self, points: Tensor) -> Tensor:
         e = points - self.target
         return -((e @ self.weight) * e).sum(-1)
+
+    def gradient(self, points: Tensor) -> Tensor:
+        """d g_T / dp: (B, w)."""
+        return -(points - self.target) @ (self.weight + self.weight.mT)
 
 
 class BoundaryPenalty:

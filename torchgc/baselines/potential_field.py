@@ -49,18 +49,11 @@ class PotentialField:
         self.obstacle_weight = obstacle_weight
         self.goal_weight = goal_weight
 
-    def potential(self, t: Tensor, x: Tensor) -> Tensor:
-        """w_o g_t(x) + w_g g_T(x): (B,)."""
-        return self.obstacle_weight * self.problem.state_reward(t, x) + self.goal_weight * self.problem.terminal_reward(
-            x
-        )
-
     def __call__(self, t: Tensor, x: Tensor) -> Tensor:
-        # The rewards are row-independent, so the gradient of their sum is the per-row gradient. Reverse mode
-        # costs one backward for any d, and works through pytorch-kinematics (first derivatives only).
-        with torch.enable_grad():
-            x = x.detach().requires_grad_(True)
-            return torch.autograd.grad(self.potential(t, x).sum(), x)[0]
+        grad_g, grad_g_T = self.problem.reward_gradients(t, x)
+        f = dict(dtype=x.dtype, device=x.device)
+        w_o, w_g = (torch.as_tensor(w, **f)[..., None] for w in (self.obstacle_weight, self.goal_weight))
+        return w_o * grad_g + w_g * grad_g_T
 
 
 @dataclass

@@ -84,6 +84,10 @@ def build(config: Config, dtype=torch.float64, device="cpu") -> Problem:
         dt=config.dt,
         discount=config.discount,
         reward_depends_on_time=obs is not None and obs.moving,
+        state_reward_gradient=(lambda t, x: obs.gradient(t, x[:, None, :])[:, 0])
+        if obs is not None
+        else (lambda t, x: torch.zeros_like(x)),
+        terminal_reward_gradient=goal.gradient,
         name="point_mass",
     )
 
