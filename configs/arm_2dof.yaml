@@ -36,6 +36,10 @@ solver:
   # Hessian each step, so the default clamp at 1 flattens them; at 30 the pass overshoots, at 100 it diverges
   hessian_clamp: 10.0
   jacobian_weight: 0.25
+  curvature_weight: 0.2
+  # With kernels this narrow neighbouring local models barely overlap and the agreement rows change little
+  # (measured over S h^2 in {2, 4, 6}, weights 0.01-0.1: at best equal, -11.28 at 0.01 here); off.
+  agreement_weight: 0.0
 evaluation:
   starts: {low: [0.0, 0.0], high: [3.141592653589793, 3.141592653589793], grid: [15, 15]}
 methods:

@@ -38,6 +38,9 @@ solver:
   hessian_clamp: 30.0
   curvature_weight: 0.1
   jacobian_weight: 0.3
+  # Neighbour-agreement rows (added later, measured with the settings above): 0 / 0.01 / 0.02 / 0.05 gave
+  # -15.39 / -15.34 / -15.05 / -15.78.
+  agreement_weight: 0.02
 evaluation:
   starts: {low: [-3.141592653589793, -5.0], high: [9.42477796076938, 5.0], grid: [21, 21]}
 methods:

@@ -9,6 +9,14 @@ problem:
     - {start: [3.0, -3.0], alpha: 150.0, covariance: [[0.5, 0.0], [0.0, 0.5]], velocity: [0.0, 2.4]}
 solver:
   clamp_to_domain: true   # a start on the wall at the domain's corner leaves the box; see docs/CONFIG.md
+  # Scenario A's stabilisation (the defaults) diverges here at step 369: the wall lies on the collocation column
+  # x1 = 3. Best of 240 measured combinations of agreement (0.01-0.2), curvature (0.1-0.4), clamp (0-3) and
+  # Jacobian weight (0.25-1): -147.6 at these; -151.3 at clamp 0.3, -216.5 at agreement 0.01, the rest worse or
+  # diverged. Without agreement rows (curvature 0.2, clamp 1): -280.9.
+  agreement_weight: 0.02
+  curvature_weight: 0.1
+  hessian_clamp: 1.0
+  jacobian_weight: 0.5
 methods:
   potential_field: {}     # the weight grids of point_mass_u.yaml; g at the bumps' positions at each time
   frozen_obstacles: {}

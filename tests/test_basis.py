@@ -40,6 +40,36 @@ def test_model_reproduces_linear_fields_and_is_finite_far_away():
     assert torch.allclose(basis(x, W).squeeze(-1), 1.7 + x @ w)
 
 
+def test_neighbour_agreement_vanishes_exactly_on_affine_fields():
+    centres = grid([0.0, 0.0], [2.0, 1.0], [3, 2], dtype=torch.float64)  # spacing 1 in both axes
+    basis = MixtureBasis(centres, torch.eye(2, dtype=torch.float64))
+    D = basis.neighbour_agreement()
+    # 3x2 grid: 7 axis-aligned and 4 diagonal neighbour pairs, each one value row and d = 2 slope rows
+    assert D.shape == (11 * 3, basis.n_features)
+    A, c = torch.tensor([[0.3, -2.0], [1.5, 0.7]], dtype=torch.float64), torch.tensor([1.7, -0.4], dtype=torch.float64)
+    affine = torch.cat([(c + centres @ A.mT)[:, None, :], A.mT.expand(6, 2, 2)], 1).reshape(-1, 2)  # (K, 2)
+    assert (D @ affine).abs().max() < 1e-13
+    # Centre 2, (1, 0), has 5 neighbours: offsetting its model's value is seen by exactly their 5 value rows,
+    # changing its slope by exactly their 5 slope rows, as slope change times the spacing.
+    for entry, size, rows in (((2, 0, 0), 1.0, 5), ((2, 2, 1), 2.0, 5)):
+        bent = affine.reshape(6, 3, 2).clone()
+        bent[entry] += size
+        residual = (D @ bent.reshape(-1, 2)).abs()
+        assert residual.max() == pytest.approx(size) and int((residual > 1e-12).sum()) >= rows
+        assert int((residual > size - 1e-9).sum()) == rows
+    # Local quadratic models: values, gradients and Hessians at the midpoints; a global quadratic agrees.
+    quadratic = MixtureBasis(centres, torch.eye(2, dtype=torch.float64), degree=2)
+    Dq = quadratic.neighbour_agreement()
+    assert Dq.shape == (11 * (1 + 2 + 4), quadratic.n_features)
+    Q = torch.tensor([[2.0, 0.5], [0.5, -1.0]], dtype=torch.float64)
+    v = lambda x: 0.3 + x @ torch.tensor([1.0, -2.0], dtype=torch.float64) + 0.5 * ((x @ Q) * x).sum(-1)  # noqa: E731
+    grad = centres @ Q + torch.tensor([1.0, -2.0], dtype=torch.float64)
+    # local coordinates: v(mu_k) + grad_k.(x - mu_k) + 1/2 (x - mu_k)' Q (x - mu_k); features [1, dx, dx_r dx_c]
+    local = torch.cat([v(centres)[:, None], grad, torch.tensor([1.0, 0.5, -0.5]).to(Q).expand(6, 3)], 1)
+    assert (Dq @ local.reshape(-1, 1)).abs().max() < 1e-12
+    assert (Dq @ torch.randn(quadratic.n_features, 1, dtype=torch.float64)).abs().max() > 0.1
+
+
 def test_bad_precision_is_rejected():
     with pytest.raises(ValueError, match="symmetric positive definite"):
         MixtureBasis(torch.zeros(3, 2), -torch.eye(2))

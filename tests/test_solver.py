@@ -22,10 +22,14 @@ def max_relative_gradient_error(policy, reference, problem, x):
     return err
 
 
-@pytest.mark.parametrize("overrides", [[], ["problem.discount=1.5"]], ids=["undiscounted", "discounted"])
-def test_lq_matches_riccati_at_every_step(overrides):
+@pytest.mark.parametrize(
+    "overrides, settings",
+    [([], {}), (["problem.discount=1.5"], {}), ([], {"agreement_weight": 0.5, "hessian_clamp": 5.0})],
+    ids=["undiscounted", "discounted", "strong-agreement"],
+)
+def test_lq_matches_riccati_at_every_step(overrides, settings):
     _, sys_cfg, problem, basis, starts = config_problem("lqr", overrides)
-    solution = solve(problem, basis)
+    solution = solve(problem, basis, settings=SolverSettings(**settings))
     exact = linear_riccati_policy(problem, sys_cfg)
     assert max_relative_gradient_error(solution.policy, exact, problem, starts) < 1e-6
     assert max_relative_gradient_error(solution.policy, exact, problem, basis.centres) < 1e-6
@@ -89,6 +93,17 @@ def test_non_finite_targets_stop_the_pass():
     )
     with pytest.raises(DivergenceError, match="non-finite targets"):
         solve(bad, basis)
+
+
+def test_neighbour_agreement_removes_the_cancelling_combinations():
+    """On scenario A's 13x13 grid the value and Jacobian rows leave 90 of 507 directions to the ridge; the
+    agreement rows determine them, and the weights stay small."""
+    _, _, problem, basis, _ = config_problem("point_mass_u", ["problem.horizon=0.1"])
+    plain = solve(problem, basis, settings=SolverSettings(agreement_weight=0.0))
+    agreeing = solve(problem, basis)  # the default agreement weight
+    assert plain.effective_rank < 0.9 * basis.n_features
+    assert agreeing.effective_rank == basis.n_features
+    assert agreeing.diagnostics["weight_norm"].max() < 1e-2 * plain.diagnostics["weight_norm"].max()
 
 
 def test_u_shaped_obstacle_every_start_reaches_the_goal():

@@ -91,14 +91,48 @@ class MixtureBasis(nn.Module):
         logits = 2.0 * (x @ Smu.mT) - (Smu * self.centres).sum(-1)
         return torch.softmax(logits, dim=-1)
 
-    def features(self, x: Tensor) -> Tensor:
-        """Phi(x): (B, K)."""
-        alpha = self.responsibilities(x)
-        diff = x[:, None, :] - self.centres
+    def neighbour_agreement(self) -> Tensor:
+        """A (R, K) matrix D with D @ W = 0 when neighbouring local models agree.
+
+        Centres closer than 1.5 times the median nearest-neighbour spacing h are neighbours (on a grid: the
+        8-neighbourhood in 2-D). Per pair, rows compare the two local models at the midpoint: their values,
+        and their derivatives up to the features' degree, the n-th times h^n so that every row is in units
+        of the model's values. Every global polynomial of the features' degree satisfies D @ W = 0, so a
+        penalty on it leaves linear-quadratic problems exact; it removes the combinations of overlapping
+        kernels that cancel at the collocation points.
+        """
+        mu = self.centres
+        k, d = mu.shape
+        if k < 2:
+            raise ValueError("MixtureBasis.neighbour_agreement: needs at least two centres")
+        dist = (mu[:, None] - mu[None]).norm(dim=-1)  # not cdist: its matmul form is inexact for equal points
+        h = dist.fill_diagonal_(torch.inf).amin(1).median()
+        i, j = torch.nonzero(torch.triu(dist <= 1.5 * h, diagonal=1), as_tuple=True)
+        mid, P, L = 0.5 * (mu[i] + mu[j]), len(i), self.n_local_features
+        rows = []
+        for n, (di, dj) in enumerate(
+            zip(jet(self._local, mid - mu[i], self.degree), jet(self._local, mid - mu[j], self.degree))
+        ):
+            # (P, L, *(d,) * n): local features and their n-th derivatives, derivative axes moved to rows
+            di, dj = (t.reshape(P, L, -1).transpose(1, 2) * h**n for t in (di, dj))
+            block = mu.new_zeros(P, di.shape[1], k, L)
+            pairs = torch.arange(P, device=mu.device)
+            block[pairs, :, i] = di
+            block[pairs, :, j] = -dj
+            rows.append(block.reshape(-1, k * L))
+        return torch.cat(rows)
+
+    def _local(self, diff: Tensor) -> Tensor:
+        """phi(x - mu_k) for rows of differences (..., d): (..., n_local_features)."""
         local = [torch.ones_like(diff[..., :1]), diff]
         if self.degree == 2:
             local.append(diff[..., self._pair_rows] * diff[..., self._pair_cols])
-        phi = torch.cat(local, dim=-1)
+        return torch.cat(local, dim=-1)
+
+    def features(self, x: Tensor) -> Tensor:
+        """Phi(x): (B, K)."""
+        alpha = self.responsibilities(x)
+        phi = self._local(x[:, None, :] - self.centres)
         return (alpha[..., None] * phi).reshape(x.shape[0], -1)
 
     def features_jet(self, x: Tensor, order: int) -> list[Tensor]:

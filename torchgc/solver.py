@@ -15,16 +15,21 @@ Step (s = t + dt, p_s known), SPEC section 2:
     h(x)   = g_s(x) + 1/2 p_s' M p_s + a' p_s + 1/2 Tr[D J_ps]
     grad h = J_ps' f + N,   f = a + M p_s (the optimal flow),   N = g1 + 1/2 p_s' dM p_s + J_a' p_s + noise
     semi-Lagrangian variant (targets="semi_lagrangian"):  F(x) = p_s(x + dt f) - dt/tau p_s(x) + dt N(x)
-    fit    p_t(X) ~ F(X),   J_pt(X) ~ J_F(X),   and  w_c * d2 p_t(X) ~ 0   (curvature rows)
+    fit    p_t(X) ~ F(X),   J_pt(X) ~ J_F(X),   w_c * d2 p_t(X) ~ 0   (curvature rows)
+           and  w_a * D W_t ~ 0   (neighbouring local models agree: MixtureBasis.neighbour_agreement)
 
-The design matrix [Phi; w_j dPhi; w_c d2Phi] at the fixed points is the same at every step, so it is
+The design matrix [Phi; w_j dPhi; w_c d2Phi; w_a D] at the fixed points is the same at every step, so it is
 factored once (a ridge-regularised eigendecomposition of its normal matrix) and each step is a handful of
 einsums and one matrix product.
 
-Stabilisation (SPEC section 7): the fitted field's curvature is penalised (curvature_weight) and the
+Stabilisation (SPEC section 7): the fitted field's curvature is penalised (curvature_weight), neighbouring
+local models are pulled together (agreement_weight, the smoothness prior SPEC section 7 suggests), and the
 eigenvalues of the symmetrised target Jacobian, the value Hessian, are clamped from above
-(hessian_clamp). Both leave linear-quadratic problems exact: their p is linear and their value Hessian
-negative definite.
+(hessian_clamp). All three leave linear-quadratic problems exact: their p is linear (every local model the
+same affine function) and their value Hessian negative definite. With overlapping kernels and m = k the
+value and Jacobian rows leave combinations of neighbouring models that cancel at the points (effective rank
+417 of 507 on scenario A); grown by the advection term they are what diverges, and the agreement rows
+remove them (full rank, weight norm 2e3 instead of 5e6 there).
 """
 
 from __future__ import annotations
@@ -58,6 +63,10 @@ class DivergenceError(RuntimeError):
 class SolverSettings:
     """Settings of the backward pass.
 
+    The stabilisers' defaults were chosen by measured average reward on scenario A over 369 combinations of
+    agreement, curvature and Jacobian weights and clamp levels (benchmarks/point_mass_settings.py): -31.7
+    against -37.1 without the agreement rows (curvature 0.2, clamp 1).
+
     Args:
         ridge: Tikhonov regularisation, relative to the largest eigenvalue of the normal matrix.
         jacobian_weight: weight of the Jacobian rows against the value rows.
@@ -75,21 +84,26 @@ class SolverSettings:
             points each step but no second derivatives of the fitted field in the advection.
         clamp_to_domain: the returned policy evaluates its model at x clamped to the bounding box of the
             collocation points (GradientPolicy's ``domain``), holding p constant outside the fitted region.
+        agreement_weight: weight of the rows that pull neighbouring local models together (their values
+            and derivatives at the midpoint, MixtureBasis.neighbour_agreement); 0 disables them.
     """
 
     ridge: float = 1e-12
     jacobian_weight: float = 0.5
-    curvature_weight: float = 0.2
-    hessian_clamp: float | None = 1.0
+    curvature_weight: float = 0.15
+    hessian_clamp: float | None = 5.0
     max_growth: float = 1e6
     max_residual: float = 0.9
     factorization: str = "cached"
     targets: str = "eulerian"
     clamp_to_domain: bool = False
+    agreement_weight: float = 0.02
 
     def __post_init__(self) -> None:
-        if self.ridge < 0 or self.jacobian_weight <= 0 or self.curvature_weight < 0:
-            raise ValueError("SolverSettings: ridge and curvature_weight must be >= 0, jacobian_weight > 0")
+        if self.ridge < 0 or self.jacobian_weight <= 0 or self.curvature_weight < 0 or self.agreement_weight < 0:
+            raise ValueError(
+                "SolverSettings: ridge, curvature_weight and agreement_weight must be >= 0, jacobian_weight > 0"
+            )
         if self.factorization not in ("cached", "lstsq"):
             raise ValueError(f"SolverSettings: factorization must be 'cached' or 'lstsq', got {self.factorization!r}")
         if self.targets not in ("eulerian", "semi_lagrangian"):
@@ -395,6 +409,8 @@ def solve(
     blocks = [Phi[0], settings.jacobian_weight * Phi[1].reshape(m * d, -1)]
     if settings.curvature_weight > 0:
         blocks.append(settings.curvature_weight * Phi[2][:, rows, cols].reshape(m * len(rows), -1))
+    if settings.agreement_weight > 0:
+        blocks.append(settings.agreement_weight * basis.neighbour_agreement())
     design = _Design(blocks, settings)
     n_target_rows = m * (1 + d)
     zeros_curv = X.new_zeros(design.A.shape[0] - n_target_rows, d)

@@ -16,10 +16,11 @@ Two fits, selected by ``residual``:
                    the value-model counterpart of gradient collocation's rows
 
 Both add the solver's curvature rows (w_c times the third derivatives of v, i.e. the second derivatives of
-grad v, pulled to 0) when settings.curvature_weight > 0, and the "derivatives" fit clamps the target
+grad v, pulled to 0) when settings.curvature_weight > 0 and its neighbour-agreement rows (neighbouring local
+quadratic models agree at the midpoints) when settings.agreement_weight > 0, and the "derivatives" fit clamps the target
 Hessian like gradient collocation (settings.hessian_clamp), so the two methods are compared with the same
-stabilisation. On a linear-quadratic problem v is quadratic, its third derivatives vanish and its Hessian is
-negative definite, so neither changes the exact answer.
+stabilisation. On a linear-quadratic problem v is quadratic (every local model the same), its third
+derivatives vanish and its Hessian is negative definite, so none of them changes the exact answer.
 
 The "hjb" fit has m rows for K = k L unknowns: with the collocation points at the centres it is
 underdetermined (L = 6 times for d = 2), and only the ridge picks a solution. It needs m >= K points.
@@ -175,6 +176,8 @@ def solve_value(
     if curvature:
         third = Phi[3][:, triples[:, 0], triples[:, 1], triples[:, 2]]
         blocks.append(settings.curvature_weight * third.reshape(m * len(triples), -1))
+    if settings.agreement_weight > 0:
+        blocks.append(settings.agreement_weight * basis.neighbour_agreement())
     design = _Design(blocks, settings)
     n_target_rows = m * (1 + d + len(rows)) if derivatives else m
     zeros_curv = X.new_zeros(design.A.shape[0] - n_target_rows)
