@@ -43,7 +43,7 @@ from torchgc.experiment.config import load_config, solver_settings  # noqa: E402
 from torchgc.experiment.context import MethodResult, RunContext  # noqa: E402
 from torchgc.experiment.methods import grid_dp as grid_dp_method  # noqa: E402
 from torchgc.experiment.methods import run_method  # noqa: E402
-from torchgc.experiment.runner import SOLVERS, _basis  # noqa: E402
+from torchgc.experiment.runner import SOLVERS, basis_and_points  # noqa: E402
 from torchgc.rollout import evaluate  # noqa: E402
 from torchgc.solver import DivergenceError, SolverSettings, _Design  # noqa: E402
 from torchgc.systems import build_problem, system_config  # noqa: E402
@@ -111,7 +111,7 @@ def experiment(name: str, dp_nodes: list[int], writer) -> dict:
     c = cfg.solver.centres
     # three grids where they are cheap, the config's and a coarser one for the 21 x 21 configs (run time)
     for n in (max(3, n0 - 4), None, n0 + 4) if n0 <= 9 else (n0 - 4, None):
-        basis, points = _basis(cfg, F64, torch.device("cpu"), n)
+        basis, points = basis_and_points(cfg, F64, torch.device("cpu"), n)
         # eq. 13 has one row per point for L = 1 + d + d(d+1)/2 unknowns per centre: also run it with m >= K
         # points, a grid L^(1/d) times denser per axis over the centres' box
         L = 1 + basis.dim + basis.dim * (basis.dim + 1) // 2
@@ -175,7 +175,7 @@ def scaling_k(grids: list[int], repeats: int) -> list[dict]:
     problem = build_problem("linear", system_config("linear", cfg.problem), dtype=F64)
     rows = []
     for n in grids:
-        basis, _ = _basis(cfg, F64, torch.device("cpu"), n)
+        basis, _ = basis_and_points(cfg, F64, torch.device("cpu"), n)
         for name in SOLVERS:
             row = best_of(repeats, name, problem, basis) | {"solver": name, "k": n * n}
             rows.append(row)

@@ -1,16 +1,19 @@
 """Gradient collocation's stabilisation settings side by side on scenario A (configs/point_mass_u.yaml).
 
-    python benchmarks/point_mass_settings.py [--variants JSON]
+    python benchmarks/point_mass_settings.py [--variants JSON | --grid]
 
-Each variant is a dict of SolverSettings fields over the defaults; the default list is the table of issue 3
-(Hessian clamp level against ridge, curvature and Jacobian row weights, the semi-Lagrangian targets). Prints
-one markdown row per variant: average reward over the 13x13 starts, starts ending within 0.5 of the goal,
-the worst start's return, solve and evaluation seconds (wall clock; noisy on a shared machine).
+Each variant is a dict of SolverSettings fields over the defaults; the default list varies one stabiliser at
+a time about the defaults (and holds the earlier default without agreement rows, and the semi-Lagrangian
+targets). ``--grid`` runs the 369 combinations the defaults were chosen from (agreement, curvature and
+Jacobian weights against the clamp level; results/point_mass_settings.md). Prints one markdown row per
+variant: average reward over the 13x13 starts, starts ending within 0.5 of the goal, the worst start's
+return, solve and evaluation seconds (wall clock; noisy on a shared machine).
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 from pathlib import Path
@@ -28,18 +31,30 @@ from torchgc.systems import build_problem, system_config  # noqa: E402
 from torchgc.systems.point_mass import summarize  # noqa: E402
 
 VARIANTS = (
-    [{}, {"targets": "semi_lagrangian"}]
-    + [{"hessian_clamp": c, "ridge": r} for c in (1.0, 0.3, 0.0) for r in (1e-12, 1e-10, 1e-8, 1e-6)]
-    + [{"hessian_clamp": 3.0}, {"hessian_clamp": 10.0}]
-    + [{"curvature_weight": w} for w in (0.1, 0.15, 0.3, 0.4)]
-    + [{"jacobian_weight": w} for w in (0.25, 0.4, 0.6, 1.0)]
+    [{}, {"agreement_weight": 0.0, "curvature_weight": 0.2, "hessian_clamp": 1.0}, {"targets": "semi_lagrangian"}]
+    + [{"agreement_weight": w} for w in (0.0, 0.01, 0.03, 0.05)]
+    + [{"curvature_weight": w} for w in (0.1, 0.2)]
+    + [{"hessian_clamp": c} for c in (1.0, 3.0, 10.0)]
+    + [{"jacobian_weight": w} for w in (0.4, 0.6)]
+    + [{"ridge": r} for r in (1e-10, 1e-8, 1e-6)]
 )
+# (agreement, curvature, clamp, Jacobian weight): a coarse pass, then a finer one about its best.
+GRID = [
+    dict(agreement_weight=a, curvature_weight=c, hessian_clamp=k, jacobian_weight=j)
+    for axes in (
+        ((0.003, 0.01, 0.02, 0.03, 0.05), (0.0, 0.05, 0.1, 0.2, 0.3), (0.3, 1.0, 3.0), (0.25, 0.5, 1.0)),
+        ((0.02, 0.03, 0.05, 0.1), (0.1, 0.15, 0.2), (3.0, 5.0, 10.0, 30.0), (0.4, 0.5, 0.6)),
+    )
+    for a, c, k, j in itertools.product(*axes)
+]
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--variants", type=json.loads, default=VARIANTS, help="JSON list of SolverSettings dicts")
+    parser.add_argument("--grid", action="store_true", help="the 369 combinations the defaults were chosen from")
     args = parser.parse_args()
+    variants = GRID if args.grid else args.variants
     torch.set_num_threads(1)
     cfg = load_config(ROOT / "configs" / "point_mass_u.yaml")
     sys_cfg = system_config("point_mass", cfg.problem)
@@ -50,7 +65,7 @@ def main() -> None:
     starts = grid(e.low, e.high, e.grid, **f64)
     print("| settings | avg reward | within 0.5 of goal | worst return | solve s | eval s |")
     print("|---|---|---|---|---|---|")
-    for variant in args.variants:
+    for variant in variants:
         try:
             sol = solve(problem, basis, settings=SolverSettings(**variant))
         except DivergenceError as err:
