@@ -32,8 +32,9 @@ solver:
   # Jacobian 0.3, semi-Lagrangian targets gave -14.51 (Eulerian -15.39) and clamp 20 / 30 / 50 / 70 / 100 then
   # gave -16.58 / -14.51 / -14.09 / -14.44 / -15.71; curvature 0.05 / 0.15 gave -16.41 / -16.96.
   # clamp_to_domain: true was worse (-17.70 against -16.27, Eulerian, c = 1.6).
-  # The default stays Eulerian with clamp 30 (-15.39) for the run time: semi-Lagrangian targets solve about 2.5x
-  # slower and took the whole run to 59-66 s on the shared 2 cores (target < 60 s). For the better policy:
+  # The default stays Eulerian with clamp 30 (-15.39; -15.05 with the agreement rows below) for the run time:
+  # semi-Lagrangian targets solve about 2.5x slower and took the whole run to 59-66 s on the shared 2 cores
+  # (target < 60 s). For the better policy:
   #   python train.py --config configs/pendulum.yaml solver.targets=semi_lagrangian solver.hessian_clamp=50
   hessian_clamp: 30.0
   curvature_weight: 0.1

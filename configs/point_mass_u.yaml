@@ -19,6 +19,9 @@ problem:
 solver:
   centres: {low: [-3.0, -3.0], high: [9.0, 9.0], grid: [13, 13]}   # = collocation points (the paper's)
   precision: [[0.4, 0.0], [0.0, 0.4]]                              # S = I / 2.5
+  # Stabilisation: the library defaults (agreement 0.02, curvature 0.15, clamp 5, Jacobian weight 0.5), chosen
+  # on this config from 369 measured combinations (benchmarks/results/point_mass_settings.md): -31.73,
+  # 169/169 starts reach the goal; without the agreement rows (curvature 0.2, clamp 1) -37.13.
 evaluation:
   starts: {low: [-3.0, -3.0], high: [9.0, 9.0], grid: [13, 13]}
 methods:
