@@ -109,14 +109,11 @@ class MixtureBasis(nn.Module):
         h = dist.fill_diagonal_(torch.inf).amin(1).median()
         i, j = torch.nonzero(torch.triu(dist <= 1.5 * h, diagonal=1), as_tuple=True)
         mid, P, L = 0.5 * (mu[i] + mu[j]), len(i), self.n_local_features
-        rows = []
-        for n, (di, dj) in enumerate(
-            zip(jet(self._local, mid - mu[i], self.degree), jet(self._local, mid - mu[j], self.degree))
-        ):
-            # (P, L, *(d,) * n): local features and their n-th derivatives, derivative axes moved to rows
-            di, dj = (t.reshape(P, L, -1).transpose(1, 2) * h**n for t in (di, dj))
+        pairs, rows = torch.arange(P, device=mu.device), []
+        jets = [jet(self._local, mid - mu[c], self.degree) for c in (i, j)]  # entry n: (P, L, *(d,) * n)
+        for n, (di, dj) in enumerate(zip(*jets)):
+            di, dj = (t.reshape(P, L, -1).transpose(1, 2) * h**n for t in (di, dj))  # derivative axes to rows
             block = mu.new_zeros(P, di.shape[1], k, L)
-            pairs = torch.arange(P, device=mu.device)
             block[pairs, :, i] = di
             block[pairs, :, j] = -dj
             rows.append(block.reshape(-1, k * L))

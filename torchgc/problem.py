@@ -178,7 +178,7 @@ class Problem:
                 )
             if not torch.isfinite(out).all():
                 raise ProblemShapeError(f"{self.name}: {fn} returned non-finite values on the given states")
-        self._check_gradients(t0, x)
+        self._check_gradients(torch.full_like(t0, 0.5 * self.horizon), x)  # mid-horizon: moving terms count
         if not self.reward_depends_on_time:
             tT = torch.full_like(t0, self.horizon)
             for t in (tT, 0.5 * tT):

@@ -17,13 +17,15 @@ Two fits, selected by ``residual``:
 
 Both add the solver's curvature rows (w_c times the third derivatives of v, i.e. the second derivatives of
 grad v, pulled to 0) when settings.curvature_weight > 0 and its neighbour-agreement rows (neighbouring local
-quadratic models agree at the midpoints) when settings.agreement_weight > 0, and the "derivatives" fit clamps the target
-Hessian like gradient collocation (settings.hessian_clamp), so the two methods are compared with the same
-stabilisation. On a linear-quadratic problem v is quadratic (every local model the same), its third
-derivatives vanish and its Hessian is negative definite, so none of them changes the exact answer.
+quadratic models agree at the midpoints) when settings.agreement_weight > 0, and the "derivatives" fit
+clamps the target Hessian like gradient collocation (settings.hessian_clamp), so the two methods are
+compared with the same stabilisation. On a linear-quadratic problem v is quadratic (every local model the
+same), its third derivatives vanish and its Hessian is negative definite, so none of them changes the exact
+answer.
 
 The "hjb" fit has m rows for K = k L unknowns: with the collocation points at the centres it is
-underdetermined (L = 6 times for d = 2), and only the ridge picks a solution. It needs m >= K points.
+underdetermined (L = 6 times for d = 2). Without agreement rows only the ridge picks a solution and it needs
+m >= K points; with them it is exact on LQ at m = k (benchmarks/results/compare_solvers.md).
 """
 
 from __future__ import annotations
