@@ -25,7 +25,8 @@ solver:
   # semi-Lagrangian targets (clamp 50). c = 1.8: within 0.25 of the best and in the middle of the plateau.
   precision: [[4.5594532639052, 0.0], [0.0, 7.2]]
   # Stabilisation, also chosen by measured average reward (Eulerian, c = 1.6 unless said): the defaults then
-  # (clamp 1, curvature 0.2, Jacobian 0.5, no agreement rows) gave -36.8, since the clamp removes positive curvature this value really has;
+  # (clamp 1, curvature 0.2, Jacobian 0.5, no agreement rows) gave -36.8, since the clamp removes positive
+  # curvature this value really has;
   # clamp 10 / 30 / 50 / 100 gave -27.4 / -20.6 / -22.5 / -29.3, no clamp diverged (step 36); then curvature
   # 0.05 / 0.08 / 0.1 / 0.12 / 0.15 / 0.4 gave -19584 / -54.4 / -16.27 / -17.17 / -18.66 / -29.2, and Jacobian
   # weight 0.1 / 0.2 / 0.3 / 0.5 / 1.0 gave divergence / -15.70 / -15.92 / -16.27 / -24.99. At c = 1.8 with
