@@ -1,9 +1,9 @@
 # Scenario B of SCENARIOS.md (paper VII-B, Figs. 1, 3, 4): a kinematic planar 2-link arm (l1 = l2 = 1,
 # from torchgc/assets/planar_arm_2dof.urdf) among two obstacles, 500 segment centres along the links.
-# Measured (this machine, float64, issue 8): GC -11.273; best potential field -10.729 at w_o = 1e-3,
-# w_g = 0.1 (the full 14 x 9 search: about 30 CPU-minutes, 84 minutes wall on the shared 2 cores), so GC does
-# not beat the potential field here. GC: 2 of the 196 trajectories that start clear touch an obstacle
-# (clearance < 1); 29 starts begin inside one.
+# Measured (this machine, float64, issue 8): GC -10.602; best potential field -10.729 at w_o = 1e-3,
+# w_g = 0.1 (the full 14 x 9 search: about 30 CPU-minutes, 84 minutes wall on the shared 2 cores): GC is
+# 1.01x better, far from the 1.5x asked (grid-DP optimum -5.41). None of GC's 196 trajectories that start
+# clear touches an obstacle (clearance < 1; the potential field's: 32); 29 starts begin inside one.
 name: arm_2dof
 seed: 0
 problem:
@@ -40,6 +40,12 @@ solver:
   # With kernels this narrow neighbouring local models barely overlap and the agreement rows change little
   # (measured over S h^2 in {2, 4, 6}, weights 0.01-0.1: at best equal, -11.28 at 0.01 here); off.
   agreement_weight: 0.0
+  # The joint-limit walls (width 0.15) and the obstacles (about 0.2 rad wide in joint space) are no wider
+  # than the spacing 0.157, so the points alias them (a limit wall is seen at slope 150 by the edge column,
+  # 5 by the next). Filtering g by a Gaussian of std 0.05 in the targets: -10.602 and no touching trajectory,
+  # against -11.273 and 2 without; measured at 0.03-0.06 x clamp 7-12: 0.04-0.06 at clamp 10 all keep clear
+  # (-10.55 .. -10.60), 0.03 touches (2), 0.08 grazes (13 at clearance 0.9998).
+  reward_smoothing: [0.05]
 evaluation:
   starts: {low: [0.0, 0.0], high: [3.141592653589793, 3.141592653589793], grid: [15, 15]}
 methods:

@@ -7,7 +7,7 @@ import torch
 
 from torchgc.baselines.riccati import linear_riccati_policy
 from torchgc.rollout import evaluate
-from torchgc.solver import DivergenceError, SolverSettings, solve
+from torchgc.solver import DivergenceError, SolverSettings, gaussian_quadrature, solve
 from torchgc.systems import build_problem
 
 from .helpers import config_problem
@@ -24,8 +24,14 @@ def max_relative_gradient_error(policy, reference, problem, x):
 
 @pytest.mark.parametrize(
     "overrides, settings",
-    [([], {}), (["problem.discount=1.5"], {}), ([], {"agreement_weight": 0.5, "hessian_clamp": 5.0})],
-    ids=["undiscounted", "discounted", "strong-agreement"],
+    [
+        ([], {}),
+        (["problem.discount=1.5"], {}),
+        ([], {"agreement_weight": 0.5, "hessian_clamp": 5.0}),
+        # a filtered quadratic reward keeps its gradient and Hessian: LQ stays exact
+        ([], {"reward_smoothing": [0.3, 0.1]}),
+    ],
+    ids=["undiscounted", "discounted", "strong-agreement", "reward-smoothing"],
 )
 def test_lq_matches_riccati_at_every_step(overrides, settings):
     _, sys_cfg, problem, basis, starts = config_problem("lqr", overrides)
@@ -114,3 +120,32 @@ def test_u_shaped_obstacle_every_start_reaches_the_goal():
     ev = evaluate(problem, solution.policy, starts)
     goal = torch.tensor(cfg.problem.goal, dtype=torch.float64)
     assert ((ev.final_states - goal).norm(dim=1) < 0.5).all()
+
+
+def test_gaussian_quadrature_matches_closed_form_expectations():
+    std = torch.tensor([0.3, 0.7], dtype=torch.float64)
+    nodes, weights = gaussian_quadrature(std, 3)
+    assert nodes.shape == (9, 2) and abs(float(weights.sum()) - 1.0) < 1e-14
+    # three nodes integrate degree 5 exactly: E[z1^4] = 3 std1^4, E[z1^2 z2^2] = std1^2 std2^2
+    assert abs(float((weights * nodes[:, 0] ** 4).sum()) - 3 * 0.3**4) < 1e-14
+    assert abs(float((weights * nodes[:, 0] ** 2 * nodes[:, 1] ** 2).sum()) - 0.3**2 * 0.7**2) < 1e-14
+    # a Gaussian bump exp(-|x - mu|^2 / s) filtered by N(0, std^2): prod_i sqrt(s / (s + 2 std_i^2))
+    # exp(-(x_i - mu_i)^2 / (s + 2 std_i^2)); the rule converges to it (error 5e-3, 4e-7, 1e-13 at 5, 20, 40 nodes)
+    s, x, mu = 0.5, torch.tensor([0.2, -0.1], dtype=torch.float64), torch.tensor([0.5, 0.3], dtype=torch.float64)
+    exact = torch.prod(torch.sqrt(s / (s + 2 * std**2)) * torch.exp(-((x - mu) ** 2) / (s + 2 * std**2)))
+    nodes, weights = gaussian_quadrature(std, 40)
+    quad = (weights * torch.exp(-((x + nodes - mu) ** 2).sum(-1) / s)).sum()
+    assert abs(float(quad - exact)) < 1e-12
+
+
+def test_reward_smoothing_filters_the_targets_of_a_narrow_obstacle():
+    _, _, problem, basis, starts = config_problem("point_mass_u")
+    raw = solve(problem, basis)
+    smooth = solve(problem, basis, settings=SolverSettings(reward_smoothing=[0.3]))
+    # the U's bumps are 0.25 apart: filtering changes the targets, so the fit, but not the goal-seeking
+    assert float((smooth.policy.weights[0] - raw.policy.weights[0]).norm()) > 1e-3
+    assert evaluate(problem, smooth.policy, starts).avg_reward > -40
+    with pytest.raises(ValueError, match="reward_smoothing"):
+        SolverSettings(reward_smoothing=[-0.1])
+    with pytest.raises(ValueError, match="reward_smoothing"):
+        solve(problem, basis, settings=SolverSettings(reward_smoothing=[0.1, 0.1, 0.1]))

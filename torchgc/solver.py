@@ -17,6 +17,7 @@ Step (s = t + dt, p_s known), SPEC section 2:
     semi-Lagrangian variant (targets="semi_lagrangian"):  F(x) = p_s(x + dt f) - dt/tau p_s(x) + dt N(x)
     fit    p_t(X) ~ F(X),   J_pt(X) ~ J_F(X),   w_c * d2 p_t(X) ~ 0   (curvature rows)
            and  w_a * D W_t ~ 0   (neighbouring local models agree: MixtureBasis.neighbour_agreement)
+    g1, g2 may be those of the state reward filtered by a Gaussian (reward_smoothing, below)
 
 The design matrix [Phi; w_j dPhi; w_c d2Phi; w_a D] at the fixed points is the same at every step, so it is
 factored once (a ridge-regularised eigendecomposition of its normal matrix) and each step is a handful of
@@ -30,6 +31,13 @@ same affine function) and their value Hessian negative definite. With overlappin
 value and Jacobian rows leave combinations of neighbouring models that cancel at the points (effective rank
 417 of 507 on scenario A); grown by the advection term they are what diverges, and the agreement rows
 remove them (full rank, weight norm 2e3 instead of 5e6 there).
+
+Reward smoothing (reward_smoothing): the targets sample g at the collocation points, so a feature narrower than
+their spacing aliases. The arm's joint-limit wall (width 0.15 against spacing 0.157) is seen by the edge
+column at slope 150 and by the next column at slope 5. Filtering g with a Gaussian of standard deviation
+below the spacing before sampling it spreads the wall over both columns. The evaluation and every other
+method keep the true reward. The filter is Gauss-Hermite quadrature (n nodes per dimension, exact for
+polynomials up to degree 2n - 1), so a quadratic reward's gradient and Hessian, and LQ solutions, are unchanged.
 """
 
 from __future__ import annotations
@@ -46,7 +54,7 @@ from .derivatives import jet
 from .policy import FeedbackPolicy, GradientPolicy
 from .problem import Problem, ProblemShapeError
 
-__all__ = ["SolverSettings", "Solution", "DivergenceError", "solve"]
+__all__ = ["SolverSettings", "Solution", "DivergenceError", "gaussian_quadrature", "solve"]
 
 
 class DivergenceError(RuntimeError):
@@ -86,6 +94,10 @@ class SolverSettings:
             collocation points (GradientPolicy's ``domain``), holding p constant outside the fitted region.
         agreement_weight: weight of the rows that pull neighbouring local models together (their values
             and derivatives at the midpoint, MixtureBasis.neighbour_agreement); 0 disables them.
+        reward_smoothing: standard deviations (one per state dimension, or one for all) of the Gaussian
+            filter applied to the state reward g in the targets (module docstring); None: the raw reward.
+        reward_smoothing_nodes: Gauss-Hermite nodes per dimension of that filter: the reward's derivatives
+            are evaluated nodes^d times as often.
     """
 
     ridge: float = 1e-12
@@ -98,6 +110,8 @@ class SolverSettings:
     targets: str = "eulerian"
     clamp_to_domain: bool = False
     agreement_weight: float = 0.02
+    reward_smoothing: list[float] | None = None
+    reward_smoothing_nodes: int = 3
 
     def __post_init__(self) -> None:
         if self.ridge < 0 or self.jacobian_weight <= 0 or self.curvature_weight < 0 or self.agreement_weight < 0:
@@ -110,6 +124,13 @@ class SolverSettings:
             raise ValueError(f"SolverSettings: targets must be 'eulerian' or 'semi_lagrangian', got {self.targets!r}")
         if self.max_growth <= 1 or not 0 < self.max_residual:
             raise ValueError("SolverSettings: max_growth must be > 1 and max_residual > 0")
+        if self.reward_smoothing is not None and (len(self.reward_smoothing) == 0 or min(self.reward_smoothing) < 0):
+            raise ValueError(
+                f"SolverSettings: reward_smoothing must be None or a non-empty list of standard deviations >= 0, "
+                f"got {self.reward_smoothing!r}"
+            )
+        if self.reward_smoothing_nodes < 1:
+            raise ValueError(f"SolverSettings: reward_smoothing_nodes must be >= 1, got {self.reward_smoothing_nodes}")
 
 
 @dataclass
@@ -180,16 +201,32 @@ class _Design:
         return W, info
 
 
+def gaussian_quadrature(std: Tensor, n: int) -> tuple[Tensor, Tensor]:
+    """Nodes (n^d, d) and weights (n^d,) of the tensor-product Gauss-Hermite rule for E[f(x + z)],
+    z ~ N(0, diag(std^2)): exact for polynomials of degree up to 2n - 1 in each coordinate.
+
+    The one-dimensional rule comes from the eigendecomposition of the probabilists' Hermite Jacobi matrix
+    (Golub-Welsch), so dtype and device follow ``std``.
+    """
+    off = torch.arange(1, n, dtype=std.dtype, device=std.device).sqrt()
+    nodes_1d, vecs = torch.linalg.eigh(torch.diag(off, 1) + torch.diag(off, -1))
+    weights_1d = vecs[0] ** 2
+    d = std.shape[0]
+    nodes = torch.cartesian_prod(*[nodes_1d] * d).reshape(-1, d) * std
+    weights = torch.cartesian_prod(*[weights_1d] * d).reshape(-1, d).prod(-1)
+    return nodes, weights
+
+
 class _HJBTerms:
     """The problem's terms at fixed collocation points X (m, d), and the Hamiltonian
 
         h(x) = g_s(x) + 1/2 p' M p + a' p + 1/2 Tr[D J_p]
 
     with its x-derivatives, as contractions of p = grad v and its derivatives P0..P3 at X (module notation).
-    Time-invariant terms are evaluated once.
+    Time-invariant terms are evaluated once; the state reward's, filtered when settings.reward_smoothing is set.
     """
 
-    def __init__(self, problem: Problem, X: Tensor):
+    def __init__(self, problem: Problem, X: Tensor, settings: SolverSettings):
         self.problem, self.X = problem, X
         self.stochastic = problem.stochastic
         m, d = X.shape
@@ -202,11 +239,25 @@ class _HJBTerms:
         if self.stochastic:
             self.D0, self.D1, self.D2 = jet(lambda x: problem.diffusion(x) @ problem.diffusion(x).mT, X, 2)
 
+        nodes, node_weights = X.new_zeros(1, d), X.new_ones(1)
+        if settings.reward_smoothing is not None:
+            std = torch.as_tensor(settings.reward_smoothing, dtype=X.dtype, device=X.device)
+            if std.shape[0] not in (1, d):
+                raise ProblemShapeError(
+                    f"solver.reward_smoothing: one standard deviation or one per state dimension ({d}), "
+                    f"got {len(settings.reward_smoothing)}"
+                )
+            nodes, node_weights = gaussian_quadrature(std.expand(d), settings.reward_smoothing_nodes)
+
         def reward_jets(times: Tensor) -> list[Tensor]:
-            """g, its gradient and Hessian at (s, X) for each s in times: (T, m), (T, m, d), (T, m, d, d)."""
-            ts, xs = times.repeat_interleave(m), X.repeat(times.shape[0], 1)
-            g0, g1, g2 = jet(lambda x: problem.state_reward(ts, x), xs, 2)
-            return [g0.reshape(-1, m), g1.reshape(-1, m, d), g2.reshape(-1, m, d, d)]
+            """g, its gradient and Hessian at (s, X) for each s in times: (T, m), (T, m, d), (T, m, d, d),
+            each the quadrature-weighted mean over the filter's nodes."""
+            ts = times.repeat_interleave(m)
+            jets = [0.0, 0.0, 0.0]
+            for node, weight in zip(nodes, node_weights):
+                parts = jet(lambda x: problem.state_reward(ts, x), (X + node).repeat(times.shape[0], 1), 2)
+                jets = [acc + weight * part for acc, part in zip(jets, parts)]
+            return [jets[0].reshape(-1, m), jets[1].reshape(-1, m, d), jets[2].reshape(-1, m, d, d)]
 
         if problem.reward_depends_on_time:
             # Row n holds g at s = t_{n+1}, the time the fit of step n reads; times are batched in chunks of
@@ -414,7 +465,7 @@ def solve(
     design = _Design(blocks, settings)
     n_target_rows = m * (1 + d)
     zeros_curv = X.new_zeros(design.A.shape[0] - n_target_rows, d)
-    terms = _HJBTerms(problem, X)
+    terms = _HJBTerms(problem, X, settings)
     # Basis values and derivatives stacked, so that one product gives p, J_p, d2 p (and d3 p) at X.
     n_rows = 1 + d + d * d + (d**3 if stochastic else 0)
     Phi_stack = torch.cat([Phi[0][:, None], Phi[1]] + [P.reshape(m, d**k, -1) for k, P in enumerate(Phi) if k >= 2], 1)

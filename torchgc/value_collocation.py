@@ -183,7 +183,7 @@ def solve_value(
     design = _Design(blocks, settings)
     n_target_rows = m * (1 + d + len(rows)) if derivatives else m
     zeros_curv = X.new_zeros(design.A.shape[0] - n_target_rows)
-    terms = _HJBTerms(problem, X)
+    terms = _HJBTerms(problem, X, settings)
 
     def fit(n: int, T0: Tensor, T1: Tensor | None, T2: Tensor | None, hessian: Tensor) -> tuple[Tensor, dict]:
         """Fit v_n to the target's value T0 (m,) and, for "derivatives", gradient T1 and Hessian T2; ``hessian``
