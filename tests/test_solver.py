@@ -7,7 +7,7 @@ import torch
 
 from torchgc.baselines.riccati import linear_riccati_policy
 from torchgc.rollout import evaluate
-from torchgc.solver import DivergenceError, SolverSettings, gaussian_quadrature, solve
+from torchgc.solver import DivergenceError, SolverSettings, _HJBTerms, gaussian_quadrature, solve
 from torchgc.systems import build_problem
 
 from .helpers import config_problem
@@ -136,6 +136,25 @@ def test_gaussian_quadrature_matches_closed_form_expectations():
     nodes, weights = gaussian_quadrature(std, 40)
     quad = (weights * torch.exp(-((x + nodes - mu) ** 2).sum(-1) / s)).sum()
     assert abs(float(quad - exact)) < 1e-12
+
+
+def test_reward_smoothing_gives_the_filtered_bump_in_the_targets():
+    # One bump -150 exp(-|x - mu|^2 / 0.5): filtered by N(0, std^2 I) in 2-D it is
+    # -150 c exp(-|x - mu|^2 / (0.5 + 2 std^2)), c = 0.5 / (0.5 + 2 std^2); its gradient and Hessian follow.
+    bump = "[{start: [3.0, 3.0], alpha: 150.0, covariance: [[0.5, 0.0], [0.0, 0.5]]}]"
+    _, _, problem, basis, _ = config_problem("point_mass_u", [f"problem.obstacles={bump}"])
+    std, X, mu = 0.3, basis.centres, torch.tensor([3.0, 3.0], dtype=torch.float64)
+    w = 0.5 + 2 * std**2
+    r = X - mu
+    g = -150 * (0.5 / w) * torch.exp(-(r**2).sum(-1) / w)
+    grad = g[:, None] * (-2 * r / w)
+    hess = g[:, None, None] * (4 * r[:, :, None] * r[:, None, :] / w**2 - 2 * torch.eye(2, dtype=X.dtype) / w)
+    terms = _HJBTerms(problem, X, SolverSettings(reward_smoothing=[std], reward_smoothing_nodes=30))
+    g0, g1, g2 = terms.reward(0)
+    scale = float(g.abs().max())
+    assert float((g0 - g).abs().max()) < 1e-8 * scale
+    assert float((g1 - grad).abs().max()) < 1e-8 * scale
+    assert float((g2 - hess).abs().max()) < 1e-8 * scale
 
 
 def test_reward_smoothing_filters_the_targets_of_a_narrow_obstacle():
