@@ -44,7 +44,7 @@ solver:
   # than the spacing 0.157, so the points alias them (a limit wall is seen at slope 150 by the edge column,
   # 5 by the next). Filtering g by a Gaussian of std 0.05 in the targets: -10.602 and no touching trajectory,
   # against -11.273 and 2 without; measured at 0.03-0.06 x clamp 7-12: 0.04-0.06 at clamp 10 all keep clear
-  # (-10.55 .. -10.60), 0.03 touches (2), 0.08 grazes (13 at clearance 0.9998).
+  # (-10.55 .. -10.60), 0.03 touches (2), 0.08 (5 nodes) grazes (13 at clearance 0.9998).
   reward_smoothing: [0.05]
 evaluation:
   starts: {low: [0.0, 0.0], high: [3.141592653589793, 3.141592653589793], grid: [15, 15]}
