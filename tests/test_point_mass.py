@@ -73,3 +73,6 @@ def test_run_reports_both_methods_with_the_point_mass_figures(tmp_path):
     assert pf["weights"]["obstacle"] in pf["search"]["obstacle_weights"]
     for name in ("reward_map", "trajectories", "value_gradient", "potential_field_search", "fit_diagnostics"):
         assert (run_dir / f"{name}.png").is_file(), name
+    assert (run_dir / "hessian_clamp_map.png").stat().st_size > 10_000
+    clamp = metrics["solver"]["clamp_removed"]
+    assert clamp["max"] <= clamp["total"] and len(clamp["at"]) == 2

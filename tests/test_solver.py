@@ -7,7 +7,7 @@ import torch
 
 from torchgc.baselines.riccati import linear_riccati_policy
 from torchgc.rollout import evaluate
-from torchgc.solver import DivergenceError, SolverSettings, _HJBTerms, gaussian_quadrature, solve
+from torchgc.solver import DivergenceError, SolverSettings, _clamped_hessian, _HJBTerms, gaussian_quadrature, solve
 from torchgc.systems import build_problem
 
 from .helpers import config_problem
@@ -41,6 +41,8 @@ def test_lq_matches_riccati_at_every_step(overrides, settings):
     assert max_relative_gradient_error(solution.policy, exact, problem, basis.centres) < 1e-6
     gc, ric = evaluate(problem, solution.policy, starts), evaluate(problem, exact, starts)
     assert abs(gc.avg_reward - ric.avg_reward) < 1e-4 * abs(ric.avg_reward)
+    # the LQ value Hessian is negative definite: the clamp never acts
+    assert torch.equal(solution.clamp_removed, torch.zeros(basis.n_centres, dtype=torch.float64))
 
 
 def test_lq_with_additive_noise():
@@ -168,3 +170,29 @@ def test_reward_smoothing_filters_the_targets_of_a_narrow_obstacle():
         SolverSettings(reward_smoothing=[-0.1])
     with pytest.raises(ValueError, match="reward_smoothing"):
         solve(problem, basis, settings=SolverSettings(reward_smoothing=[0.1, 0.1, 0.1]))
+
+
+def test_clamp_reports_what_it_removes_from_each_point():
+    U = torch.linalg.qr(torch.randn(3, 2, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(0)))[0]
+    evals = torch.tensor([[-3.0, 0.5], [0.5, 4.0], [2.0, 7.0]], dtype=torch.float64)
+    J = (U * evals[:, None, :]) @ U.mT
+    clamped, info = _clamped_hessian(J, SolverSettings(hessian_clamp=1.0))
+    assert torch.allclose(info["clamp_removed"], torch.tensor([0.0, 3.0, 7.0], dtype=torch.float64), atol=1e-12)
+    assert torch.allclose(torch.linalg.eigvalsh(clamped), evals.clamp_max(1.0), atol=1e-12)
+    assert info["clamped_fraction"] == 2 / 3
+    _, unclamped = _clamped_hessian(J, SolverSettings(hessian_clamp=None))
+    assert not unclamped["clamp_removed"].any()
+
+
+def test_clamp_acts_on_the_ridge_of_an_obstacle_centred_on_a_collocation_point():
+    """A bump's centre is a trough of v (a kink where escapes to either side part): its target Hessian is
+    positive there, and that point is where the clamp removes most."""
+    bump = "{start: [3.0, 3.0], alpha: 150.0, covariance: [[0.5, 0.0], [0.0, 0.5]]}"
+    _, _, problem, basis, _ = config_problem("point_mass_u", [f"problem.obstacles=[{bump}]", "problem.horizon=0.2"])
+    solution = solve(problem, basis)
+    removed = solution.clamp_removed
+    assert removed.shape == (basis.n_centres,) and torch.equal(solution.collocation_points, basis.centres)
+    assert solution.collocation_points[removed.argmax()].tolist() == [3.0, 3.0]
+    far = (basis.centres - torch.tensor([3.0, 3.0], dtype=torch.float64)).norm(dim=1) > 4
+    assert removed[far].max() < 1e-3 * removed.max()
+    assert (solution.diagnostics["clamped_fraction"] > 0).any()

@@ -142,10 +142,15 @@ class Solution:
     ``clamped_fraction`` (share of collocation points whose target Hessian was clamped).
     ``condition_number`` is that of the ridge-regularised fit (the square root of the normal matrix's, with
     the ridge added), ``effective_rank`` the number of design directions the ridge does not suppress.
+    ``clamp_removed`` (m,) sums over the pass what the Hessian clamp took off the target Hessian's
+    eigenvalues at each of the ``collocation_points`` (m, d): it marks where the stabiliser changed the
+    problem (None when no fit clamps, as value collocation without derivative rows).
     """
 
     policy: FeedbackPolicy
     diagnostics: dict[str, Tensor]
+    collocation_points: Tensor
+    clamp_removed: Tensor | None
     condition_number: float
     effective_rank: int
     n_parameters: int
@@ -321,15 +326,19 @@ class _HJBTerms:
         return grad_h, H
 
 
-def _clamped_hessian(J: Tensor, settings: SolverSettings) -> tuple[Tensor, dict[str, float]]:
-    """The symmetrised target Hessian (m, d, d) with its eigenvalues clamped at settings.hessian_clamp."""
+def _clamped_hessian(J: Tensor, settings: SolverSettings) -> tuple[Tensor, dict]:
+    """The symmetrised target Hessian (m, d, d) with its eigenvalues clamped at settings.hessian_clamp.
+
+    info["clamp_removed"] (m,) is what the clamp took off each point's eigenvalues, sum_k max(0, e_k - clamp).
+    """
     Js = 0.5 * (J + J.mT)
     evals, evecs = torch.linalg.eigh(Js)
     top = evals[:, -1]
-    info = {"max_hessian_eigenvalue": float(top.max()), "clamped_fraction": 0.0}
+    info = {"max_hessian_eigenvalue": float(top.max()), "clamped_fraction": 0.0, "clamp_removed": torch.zeros_like(top)}
     if settings.hessian_clamp is not None:
         over = top > settings.hessian_clamp
         info["clamped_fraction"] = float(over.to(J.dtype).mean())
+        info["clamp_removed"] = (evals - settings.hessian_clamp).clamp_min(0.0).sum(-1)
         Js = (evecs * evals.clamp_max(settings.hessian_clamp)[:, None, :]) @ evecs.mT
     return Js, info
 
@@ -361,7 +370,8 @@ def _backward_pass(
     """Run the fits from n = N down to 0, watch the weights for divergence, collect diagnostics.
 
     ``step_fit(n, W_next)`` returns the weights at t_n from those at t_{n+1}. Returns the weights
-    (N+1, *weight_shape) and the (N+1,) diagnostics.
+    (N+1, *weight_shape), the (N+1,) diagnostics and the per-point sum over the fits of info["clamp_removed"]
+    (None when the fits report none).
     """
     N, dt = problem.n_steps, problem.dt
     weights = like.new_empty(N + 1, *weight_shape)
@@ -369,6 +379,7 @@ def _backward_pass(
         key: torch.zeros(N + 1, dtype=torch.float64)
         for key in ("residual", "weight_norm", "max_hessian_eigenvalue", "clamped_fraction")
     }
+    clamp_removed = None
     W, info = terminal_fit()
     reference_norm = info["weight_norm"]
     for n in range(N, -1, -1):
@@ -387,11 +398,14 @@ def _backward_pass(
                     method,
                 )
         weights[n] = W
+        removed = info.pop("clamp_removed", None)
+        if removed is not None:
+            clamp_removed = removed if clamp_removed is None else clamp_removed + removed
         for key, value in info.items():
             diag[key][n] = value
         if callback is not None:
             callback(n, info)
-    return weights, diag
+    return weights, diag, clamp_removed
 
 
 def _solution(
@@ -401,6 +415,7 @@ def _solution(
     X: Tensor,
     weights: Tensor,
     diagnostics: dict[str, Tensor],
+    clamp_removed: Tensor | None,
     design: _Design,
     settings: SolverSettings,
     start: float,
@@ -412,6 +427,8 @@ def _solution(
     return Solution(
         policy=policy,
         diagnostics=diagnostics,
+        collocation_points=X,
+        clamp_removed=clamp_removed,
         condition_number=design.condition_number,
         effective_rank=design.effective_rank,
         n_parameters=weights[0].numel(),
@@ -506,7 +523,7 @@ def solve(
         return fit(problem.n_steps, g_T[1], g_T[2])
 
     setup_seconds = time.perf_counter() - start
-    weights, diag = _backward_pass(
+    weights, diag, removed = _backward_pass(
         problem, (basis.n_features, d), terminal_fit, step_fit, settings, callback, X, method
     )
-    return _solution(GradientPolicy, problem, basis, X, weights, diag, design, settings, start, setup_seconds)
+    return _solution(GradientPolicy, problem, basis, X, weights, diag, removed, design, settings, start, setup_seconds)

@@ -224,5 +224,7 @@ def solve_value(
         return fit(problem.n_steps, g[0], g[1], g[2], g[2])
 
     setup_seconds = time.perf_counter() - start
-    weights, diag = _backward_pass(problem, (basis.n_features,), terminal_fit, step_fit, settings, callback, X, method)
-    return _solution(ValuePolicy, problem, basis, X, weights, diag, design, settings, start, setup_seconds)
+    weights, diag, removed = _backward_pass(
+        problem, (basis.n_features,), terminal_fit, step_fit, settings, callback, X, method
+    )
+    return _solution(ValuePolicy, problem, basis, X, weights, diag, removed, design, settings, start, setup_seconds)

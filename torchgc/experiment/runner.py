@@ -222,6 +222,13 @@ def run(cfg: DictConfig, run_dir: str | Path, progress: bool = True) -> dict[str
             "condition_number": solution.condition_number,
             "effective_rank": solution.effective_rank,
         }
+        if solution.clamp_removed is not None:
+            top = int(solution.clamp_removed.argmax())
+            metrics["solver"]["clamp_removed"] = {
+                "total": float(solution.clamp_removed.sum()),
+                "max": float(solution.clamp_removed[top]),
+                "at": solution.collocation_points[top].tolist(),
+            }
         if cfg.solver.sweep:
             ctx.sweep = metrics["sweep"] = _sweep(ctx, dtype, dev)
         for name, fig in run_figures(ctx, ctx.results).items():

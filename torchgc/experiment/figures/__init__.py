@@ -13,6 +13,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
+from matplotlib.colors import LogNorm  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 from ..context import MethodResult, RunContext  # noqa: E402
@@ -48,6 +49,37 @@ def fit_diagnostics(ctx: RunContext) -> Figure:
     return fig
 
 
+def hessian_clamp_map(ctx: RunContext) -> Figure:
+    """For 2-D states: what the Hessian clamp removed at each collocation point over the pass (Solution.
+    clamp_removed), over the state reward at t = 0: where the stabiliser, not the problem, shaped the fit."""
+    X = ctx.solution.collocation_points.cpu()
+    removed = ctx.solution.clamp_removed.cpu()
+    fig, ax = plt.subplots(figsize=(6.4, 6.4))
+    lo, hi = X.amin(0), X.amax(0)
+    g1, g2 = torch.meshgrid(torch.linspace(lo[0], hi[0], 81), torch.linspace(lo[1], hi[1], 81), indexing="ij")
+    pts = torch.stack([g1.flatten(), g2.flatten()], -1).to(ctx.starts)
+    with torch.no_grad():
+        g = ctx.problem.state_reward(torch.zeros_like(pts[:, 0]), pts).reshape(81, 81).cpu()
+    if g.max() > g.min():
+        cs = ax.contourf(g1, g2, g, levels=30, cmap="Greys_r")
+        fig.colorbar(cs, ax=ax, label="state reward g(0, x)", location="bottom", fraction=0.05, pad=0.12)
+    acted = removed > 0
+    ax.scatter(*X[~acted].T, s=12, facecolors="none", edgecolors="tab:blue", lw=0.6, label="never clamped")
+    if acted.any():
+        sc = ax.scatter(*X[acted].T, c=removed[acted], s=28, cmap="autumn_r", norm=LogNorm(), edgecolors="k", lw=0.3)
+        fig.colorbar(sc, ax=ax, label="eigenvalue mass removed, summed over steps")
+        top = int(removed.argmax())
+        title = f"Hessian clamp: most removed at {tuple(round(v, 3) for v in X[top].tolist())} ({removed[top]:.3g})"
+    else:
+        title = "Hessian clamp: never active"
+    ax.set_title(title, fontsize=10)
+    ax.set_xlabel("x1")
+    ax.set_ylabel("x2")
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
 def state_trajectories(ctx: RunContext, results: dict[str, MethodResult]) -> Figure:
     """For 2-D states: each method's trajectories from every start, with the t = 0 value-gradient field."""
     methods = [(n, r) for n, r in results.items() if r.evaluation is not None]
@@ -73,6 +105,8 @@ def state_trajectories(ctx: RunContext, results: dict[str, MethodResult]) -> Fig
 
 def run_figures(ctx: RunContext, results: dict[str, MethodResult]) -> dict[str, Figure]:
     figs = {"fit_diagnostics": fit_diagnostics(ctx)}
+    if ctx.problem.state_dim == 2 and ctx.solution.clamp_removed is not None:
+        figs["hessian_clamp_map"] = hessian_clamp_map(ctx)
     system = ctx.cfg.problem.system
     if system in SYSTEM_FIGURES:
         figs.update(importlib.import_module(SYSTEM_FIGURES[system]).figures(ctx, results))
