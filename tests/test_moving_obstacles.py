@@ -11,14 +11,15 @@ from PIL import Image
 
 from torchgc.baselines.potential_field import PotentialField
 from torchgc.basis import MixtureBasis, grid
-from torchgc.experiment.config import solver_settings
+from torchgc.experiment.config import ConfigError, load_config, solver_settings
 from torchgc.experiment.context import MethodResult, RunContext
 from torchgc.experiment.figures import point_mass as figures
+from torchgc.experiment.runner import run
 from torchgc.rollout import Evaluation, Trajectories, evaluate
 from torchgc.solver import solve
 from torchgc.systems.point_mass import Config, ObstacleLine, build, summarize
 
-from .helpers import config_problem
+from .helpers import ROOT, config_problem
 
 f64 = torch.float64
 START, VELOCITY = [0.0, -2.0], [0.0, 2.0]  # one bump, centred at (0, -2 + 2 t)
@@ -123,3 +124,42 @@ def test_figures_draw_moving_frames_and_noisy_draws(tmp_path, monkeypatch, name)
         assert all(r.metrics["stderr"] > 0 for r in results.values())
     for fig in pictures.values():
         plt.close(fig)
+
+
+def test_reference_config_reports_the_frozen_and_the_moving_optimum(tmp_path, monkeypatch):
+    """configs/point_mass_moving_reference.yaml on a tiny budget: the frozen-bump DP runs under its own name
+    (methods.<name>.method), is scored on the moving problem with the clearance figures, and the DP of the
+    moving problem, which knows where the bump is, does at least as well."""
+    monkeypatch.setattr(figures, "RESOLUTION", 21)
+    monkeypatch.setattr(figures, "GIF_FRAMES", 2)
+    monkeypatch.setattr(figures, "GIF_RESOLUTION", 11)
+    few = "{low: -1, high: 0, per_decade: 1, zero: true}"
+    overrides = [
+        "problem.horizon=0.5",
+        "evaluation.starts.grid=[4,4]",
+        f"methods.potential_field.obstacle_weights={few}",
+        f"methods.potential_field.goal_weights={few}",
+        "methods.grid_dp.n=[31,31]",
+        "methods.frozen_grid_dp.grid_dp.n=[31,31]",
+    ]
+    cfg = load_config(ROOT / "configs" / "point_mass_moving_reference.yaml", overrides)
+    metrics = run(cfg, tmp_path / "run", progress=False)["methods"]
+    assert list(metrics) == ["gradient_collocation", "potential_field", "frozen_obstacles", "frozen_grid_dp", "grid_dp"]
+    frozen, moving = metrics["frozen_grid_dp"], metrics["grid_dp"]
+    assert {"min_moving_obstacle_distance", "moving_touch_fraction"} <= frozen.keys()
+    assert moving["gap"]["frozen_grid_dp"] == pytest.approx(moving["avg_reward"] - frozen["avg_reward"])
+    assert moving["avg_reward"] >= frozen["avg_reward"] - 1e-3 * abs(moving["avg_reward"])
+
+
+def test_method_aliases_and_the_frozen_solver_are_checked(tmp_path):
+    cfg = load_config(
+        ROOT / "configs" / "point_mass_moving.yaml",
+        ["problem.horizon=0.1", "solver.centres.grid=[5,5]", "evaluation.starts.grid=[2,2]", "methods={}"],
+    )
+    for methods, message in (
+        ("{extra: {method: nonsense}}", "methods.extra.method': unknown method 'nonsense'"),
+        ("{frozen_obstacles: {solver: ilqr}}", "methods.frozen_obstacles.solver': 'main' or 'grid_dp'"),
+    ):
+        bad = load_config(None, [f"methods={methods}"], base=cfg)
+        with pytest.raises(ConfigError, match=message):
+            run(bad, tmp_path / methods.split(":")[0].strip("{"), progress=False)

@@ -1,7 +1,8 @@
 """Methods reported beside the main solution, found by name from a config's ``methods:`` mapping.
 
 Each entry is a module with ``Config`` (a dataclass: the keys of ``methods.<name>:``) and
-``run(ctx: RunContext, config) -> MethodResult``.
+``run(ctx: RunContext, config) -> MethodResult``. An entry whose options hold ``method: <registered name>``
+runs that method under its own name, so that one method can be reported twice with different options.
 """
 
 from __future__ import annotations
@@ -25,11 +26,14 @@ METHODS: dict[str, str] = {
 
 
 def run_method(name: str, options: Any, ctx: RunContext) -> MethodResult:
-    if name not in METHODS:
-        raise ConfigError(f"config key 'methods.{name}': unknown method; known methods: {', '.join(sorted(METHODS))}")
-    module = importlib.import_module(METHODS[name])
+    options = OmegaConf.to_container(options) if OmegaConf.is_config(options) else dict(options or {})
+    key = f"methods.{name}" + (".method" if "method" in options else "")
+    method = options.pop("method", name)
+    if method not in METHODS:
+        raise ConfigError(f"config key '{key}': unknown method {method!r}; known methods: {', '.join(sorted(METHODS))}")
+    module = importlib.import_module(METHODS[method])
     try:
-        merged = OmegaConf.merge(OmegaConf.structured(module.Config), options or {})
+        merged = OmegaConf.merge(OmegaConf.structured(module.Config), options)
         config = OmegaConf.to_object(merged)
     except OmegaConfBaseException as e:
         raise ConfigError(

@@ -1,40 +1,54 @@
 """The control for a moving-obstacle problem solved as if every obstacle stayed at its t = 0 position,
-evaluated on the real, moving problem: what ignoring the motion costs (systems with ``obstacles`` lines)."""
+evaluated on the real, moving problem: what ignoring the motion costs (systems with ``obstacles`` lines).
+
+``solver: main`` solves the frozen problem with the run's own solver, basis and collocation points;
+``solver: grid_dp`` with the grid DP reference (2-D, deterministic), whose options ``grid_dp`` takes: what an
+optimal policy that ignores the motion costs.
+"""
 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from ...rollout import evaluate
 from ...systems import build_problem
 from ..config import ConfigError, solver_settings
 from ..context import MethodResult, RunContext
+from . import grid_dp
 
 
 @dataclass
 class Config:
-    pass
+    solver: str = "main"  # "main" (the run's solver) or "grid_dp"
+    grid_dp: grid_dp.Config = field(default_factory=grid_dp.Config)  # used with solver: grid_dp
 
 
 def run(ctx: RunContext, config: Config) -> MethodResult:
     lines = getattr(ctx.system_config, "obstacles", None)
     if not lines or not any(line.velocity for line in lines):
         raise ConfigError("config key 'methods.frozen_obstacles': the problem has no moving obstacles")
+    if config.solver not in ("main", "grid_dp"):
+        raise ConfigError(f"config key 'methods.frozen_obstacles.solver': 'main' or 'grid_dp', got {config.solver!r}")
     frozen_cfg = dataclasses.replace(
         ctx.system_config, obstacles=[dataclasses.replace(o, velocity=None) for o in lines]
     )
     frozen = build_problem(ctx.cfg.problem.system, frozen_cfg, ctx.problem.dtype, ctx.problem.device)
-    # The main solve's basis and collocation points (imported here: the runner imports the methods).
-    from ..runner import SOLVERS, basis_and_points
+    if config.solver == "grid_dp":
+        dp, _ = grid_dp.solve(ctx, frozen, config.grid_dp, "methods.frozen_obstacles.grid_dp")
+        policy, solve_seconds = dp.policy, dp.solve_seconds
+    else:
+        # The main solve's basis and collocation points (imported here: the runner imports the methods).
+        from ..runner import SOLVERS, basis_and_points
 
-    basis, points = basis_and_points(ctx.cfg, ctx.problem.dtype, ctx.problem.device)
-    solution = SOLVERS[ctx.cfg.solver.method](frozen, basis, points, solver_settings(ctx.cfg.solver), None)
-    ev = evaluate(ctx.problem, solution.policy, ctx.starts, ctx.samples, ctx.seed)
+        basis, points = basis_and_points(ctx.cfg, ctx.problem.dtype, ctx.problem.device)
+        solution = SOLVERS[ctx.cfg.solver.method](frozen, basis, points, solver_settings(ctx.cfg.solver), None)
+        policy, solve_seconds = solution.policy, solution.solve_seconds
+    ev = evaluate(ctx.problem, policy, ctx.starts, ctx.samples, ctx.seed)
     metrics = {
         "avg_reward": ev.avg_reward,
         "stderr": ev.stderr,
-        "solve_seconds": solution.solve_seconds,
+        "solve_seconds": solve_seconds,
         "eval_seconds": ev.seconds,
     }
-    return MethodResult(metrics, ev, solution.policy)
+    return MethodResult(metrics, ev, policy)

@@ -11,7 +11,8 @@ from dataclasses import dataclass
 
 import torch
 
-from ...baselines.grid_dp import solve_grid_dp
+from ...baselines.grid_dp import GridDP, solve_grid_dp
+from ...problem import Problem
 from ...rollout import evaluate
 from ..config import ConfigError
 from ..context import MethodResult, RunContext
@@ -36,20 +37,26 @@ def domain(ctx: RunContext, config: Config) -> tuple[list[float], list[float], l
     return list(low), list(high), list(config.n or [121, 121])
 
 
-def run(ctx: RunContext, config: Config) -> MethodResult:
-    p = ctx.problem
-    if p.state_dim != 2 or p.stochastic:
+def solve(ctx: RunContext, problem: Problem, config: Config, key: str = "methods.grid_dp") -> tuple[GridDP, list]:
+    """The DP of ``problem`` (the run's, or a variant of it) on the grid of ``config``; returns it and
+    [low, high, n]. Errors name the config key ``key``."""
+    if problem.state_dim != 2 or problem.stochastic:
         raise ConfigError(
-            f"config key 'methods.grid_dp': the grid DP reference needs a deterministic 2-D problem; "
-            f"{ctx.cfg.problem.system!r} has state dimension {p.state_dim}"
-            + (" and noise" if p.stochastic else "")
-            + "; remove grid_dp from methods"
+            f"config key '{key}': the grid DP reference needs a deterministic 2-D problem; "
+            f"{ctx.cfg.problem.system!r} has state dimension {problem.state_dim}"
+            + (" and noise" if problem.stochastic else "")
+            + "; remove it from methods"
         )
     low, high, n = domain(ctx, config)
     try:
-        dp = solve_grid_dp(p, low, high, n, config.iterations)
+        return solve_grid_dp(problem, low, high, n, config.iterations), [low, high, n]
     except ValueError as e:
-        raise ConfigError(f"config key 'methods.grid_dp': {e}") from None
+        raise ConfigError(f"config key '{key}': {e}") from None
+
+
+def run(ctx: RunContext, config: Config) -> MethodResult:
+    p = ctx.problem
+    dp, (low, high, n) = solve(ctx, p, config)
     ev = evaluate(p, dp.policy, ctx.starts, ctx.samples, ctx.seed)
     states = ev.trajectories.states
     lo_t, hi_t = torch.tensor(low).to(states), torch.tensor(high).to(states)
