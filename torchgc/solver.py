@@ -144,7 +144,7 @@ class Solution:
     the ridge added), ``effective_rank`` the number of design directions the ridge does not suppress.
     ``clamp_removed`` (m,) sums over the pass what the Hessian clamp took off the target Hessian's
     eigenvalues at each of the ``collocation_points`` (m, d): it marks where the stabiliser changed the
-    problem (None when no fit clamps, as value collocation without derivative rows).
+    problem (None when the fits have no clamp step: value collocation without derivative rows).
     """
 
     policy: FeedbackPolicy
