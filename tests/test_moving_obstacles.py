@@ -159,6 +159,7 @@ def test_method_aliases_and_the_frozen_solver_are_checked(tmp_path):
     for methods, message in (
         ("{extra: {method: nonsense}}", "methods.extra.method': unknown method 'nonsense'"),
         ("{frozen_obstacles: {solver: ilqr}}", "methods.frozen_obstacles.solver': 'main' or 'grid_dp'"),
+        ("{frozen_dp: {method: frozen_obstacles, solver: ilqr}}", "methods.frozen_dp.solver': 'main' or 'grid_dp'"),
     ):
         bad = load_config(None, [f"methods={methods}"], base=cfg)
         with pytest.raises(ConfigError, match=message):

@@ -39,4 +39,10 @@ def run_method(name: str, options: Any, ctx: RunContext) -> MethodResult:
         raise ConfigError(
             f"config key 'methods.{name}.{getattr(e, 'full_key', '')}': {str(e).splitlines()[0]}"
         ) from None
-    return module.run(ctx, config)
+    try:
+        return module.run(ctx, config)
+    except ConfigError as e:
+        if method == name:
+            raise
+        # The modules name their own keys (methods.<method>...); an aliased entry's key is methods.<name>.
+        raise ConfigError(str(e).replace(f"'methods.{method}", f"'methods.{name}", 1)) from None
