@@ -4,7 +4,7 @@ time grows with the number of centres k and the state dimension d (issue 6; the 
     python benchmarks/compare_solvers.py [--configs lqr point_mass_u ...] [--dp-nodes 61 121] [--quick]
 
 1. For each experiment config (default: those of EXPERIMENTS that exist in configs/), each
-   backward pass of ``runner.SOLVERS`` at the config's centre grid n and at n - 4 (and n + 4 when n <= 9) per
+   backward pass of ``torchgc.solver.SOLVERS`` at the config's centre grid n and at n - 4 (and n + 4 when n <= 9) per
    axis, the kernel width scaled to the spacing as the runner's sweep does, and eq. 13 with m >= K collocation
    points at the config's grid (where K <= DENSE_MAX_FEATURES): average reward over the config's starts,
    solve and evaluation seconds, divergence (step and cause) or trajectories that blow up.
@@ -38,14 +38,15 @@ sys.path.insert(0, str(ROOT))
 
 from torch.utils.tensorboard import SummaryWriter  # noqa: E402
 
+from torchgc._collocation import Design  # noqa: E402
 from torchgc.basis import MixtureBasis, grid  # noqa: E402
+from torchgc.experiment.build import basis_and_points, solver_problem  # noqa: E402
 from torchgc.experiment.config import load_config, solver_settings  # noqa: E402
 from torchgc.experiment.context import MethodResult, RunContext  # noqa: E402
 from torchgc.experiment.methods import grid_dp as grid_dp_method  # noqa: E402
 from torchgc.experiment.methods import run_method  # noqa: E402
-from torchgc.experiment.runner import SOLVERS, basis_and_points  # noqa: E402
 from torchgc.rollout import evaluate  # noqa: E402
-from torchgc.solver import DivergenceError, SolverSettings, _Design  # noqa: E402
+from torchgc.solver import SOLVERS, DivergenceError, SolverSettings, solve  # noqa: E402
 from torchgc.systems import build_problem, system_config  # noqa: E402
 
 F64 = torch.float64
@@ -60,7 +61,7 @@ SHORT = {
     "value_collocation_dense": "VC (eq. 13, m >= K)",
     "value_collocation_derivatives": "VC (Sec. V)",
 }
-# (label, runner.SOLVERS entry, collocation points dense enough for eq. 13) of the per-experiment runs
+# (label, torchgc.solver.SOLVERS entry, collocation points dense enough for eq. 13) of the per-experiment runs
 VARIANTS = [
     ("gradient_collocation", "gradient_collocation", False),
     ("value_collocation", "value_collocation", False),
@@ -69,15 +70,16 @@ VARIANTS = [
 ]
 
 
-def run_solver(name, problem, basis, points, settings, starts, samples, seed) -> dict:
-    """One solve and its evaluation; divergence and blown-up trajectories are results, not errors."""
+def run_solver(name, problem, basis, points, settings, starts, samples, seed, solved=None) -> dict:
+    """One solve (of ``solved``, the problem as the solver block transforms it; default ``problem``) and its
+    evaluation on ``problem``; divergence and blown-up trajectories are results, not errors."""
     row: dict = {
         "solver": name,
         "n_centres": basis.n_centres,
         "n_points": basis.n_centres if points is None else len(points),
     }
     try:
-        sol = SOLVERS[name](problem, basis, points, settings, None)
+        sol = solve(solved or problem, basis, points, settings, method=name)
     except DivergenceError as e:
         return row | {"status": f"diverged at step {e.step}", "cause": e.cause}
     ev = evaluate(problem, sol.policy, starts, samples, seed)
@@ -102,7 +104,7 @@ def experiment(name: str, dp_nodes: list[int], writer) -> dict:
     problem = build_problem(cfg.problem.system, sys_cfg, dtype=F64)
     e = cfg.evaluation
     starts = grid(list(e.starts.low), list(e.starts.high), list(e.starts.grid), dtype=F64)
-    settings = solver_settings(cfg.solver)
+    settings, solved = solver_settings(cfg.solver), solver_problem(cfg, problem)
     n0 = int(cfg.solver.centres.grid[0])
     out: dict = {"config": name, "system": cfg.problem.system, "grids": [], "methods": {}, "dp": []}
     print(f"== {name}: {problem.n_steps} steps, d = {problem.state_dim}", flush=True)
@@ -121,7 +123,9 @@ def experiment(name: str, dp_nodes: list[int], writer) -> dict:
             if dense_points and (n is not None or basis.n_centres * L > DENSE_MAX_FEATURES):
                 continue  # m >= K points cost the most: at the config's own grid only, and not for large K
             pts = dense if dense_points else points
-            row = run_solver(solver, problem, basis, pts, settings, starts, e.samples, e.seed) | {"solver": label}
+            row = run_solver(solver, problem, basis, pts, settings, starts, e.samples, e.seed, solved) | {
+                "solver": label
+            }
             row["grid"] = n0 if n is None else n
             sol, ev = row.pop("_solution", None), row.pop("_evaluation", None)
             out["grids"].append(row)
@@ -164,7 +168,7 @@ def best_of(repeats: int, name: str, problem, basis) -> dict:
 
 def timed_solve(name, problem, basis) -> dict:
     try:
-        sol = SOLVERS[name](problem, basis, None, SolverSettings(), None)
+        sol = solve(problem, basis, method=name)
     except DivergenceError as e:
         return {"status": f"diverged at step {e.step}"}
     return {"status": "ok", "solve_seconds": sol.solve_seconds, "setup_seconds": sol.setup_seconds}
@@ -221,7 +225,7 @@ def scaling_regression(dims: list[int], k: int, repeats: int) -> list[dict]:
             times = []
             for _ in range(repeats):
                 begin = time.perf_counter()
-                _Design([A], SolverSettings())
+                Design([A], R, SolverSettings())
                 times.append(time.perf_counter() - begin)
             rows.append(
                 {"solver": name, "d": d, "k": k, "rows": R, "columns": K, "seconds": min(times), "status": "ok"}

@@ -21,9 +21,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from torchgc.basis import MixtureBasis, grid  # noqa: E402
-from torchgc.experiment.config import load_config, solver_settings  # noqa: E402
+from torchgc.experiment.build import solve_config  # noqa: E402
+from torchgc.experiment.config import load_config  # noqa: E402
 from torchgc.rollout import evaluate  # noqa: E402
-from torchgc.solver import solve  # noqa: E402
 from torchgc.systems import build_problem, system_config  # noqa: E402
 from torchgc.systems.point_mass import summarize  # noqa: E402
 
@@ -40,7 +40,7 @@ def main(n: int, precision: float | None) -> None:
     centres = grid([-3.0, -3.0], [9.0, 9.0], [n, n], **f64)
     points = grid([-3.0 + h / 2] * 2, [9.0 - h / 2] * 2, [n - 1, n - 1], **f64)
     basis = MixtureBasis(centres, torch.eye(2, **f64) * (0.4 / h**2 if precision is None else precision))
-    solution = solve(problem, basis, points, solver_settings(cfg.solver))
+    solution = solve_config(cfg, problem, basis, points)
     ev = evaluate(problem, solution.policy, starts)
     summary = {k: round(v, 4) for k, v in summarize(sys_cfg, problem, ev).items()}
     print(f"n = {n}: average reward {ev.avg_reward:.4f}, solve {solution.solve_seconds:.1f} s, {summary}")

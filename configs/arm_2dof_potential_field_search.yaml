@@ -1,6 +1,5 @@
-# Scenario B with the potential field's full weight search of SCENARIOS B: w_o in {0} U {10^(k/2): k = -10..2},
-# w_g in {10^(k/2): k = -6..2}, every pair from every start. Measured: best w_o = 1e-3, w_g = 0.1, average
-# reward -10.729 (the pair configs/arm_2dof.yaml re-evaluates); about 30 CPU-minutes on this 2-core machine.
+# Scenario B with the potential field's full weight search: w_o in {0} U {10^(k/2): k = -10..2},
+# w_g in {10^(k/2): k = -6..2}, every pair from every start; configs/arm_2dof.yaml re-evaluates its winner.
 extends: arm_2dof.yaml
 name: arm_2dof_potential_field_search
 methods:

@@ -1,4 +1,4 @@
-# Scenario A2 of SCENARIOS.md: no U; a wall at x1 = 3 with a gate (2 < x2 < 4 left open) and one bump moving
+# Scenario A2 of docs/scenarios.md: no U; a wall at x1 = 3 with a gate (2 < x2 < 4 left open) and one bump moving
 # up the wall, centred at (3, -3 + 2.4 t): it passes the gate at about t = 2.5. Everything else as A.
 extends: point_mass_u.yaml
 name: point_mass_moving
@@ -9,10 +9,8 @@ problem:
     - {start: [3.0, -3.0], alpha: 150.0, covariance: [[0.5, 0.0], [0.0, 0.5]], velocity: [0.0, 2.4]}
 solver:
   clamp_to_domain: true   # a start on the wall at the domain's corner leaves the box; see docs/CONFIG.md
-  # Scenario A's stabilisation (the defaults) diverges here at step 369: the wall lies on the collocation column
-  # x1 = 3. Best of 240 measured combinations of agreement (0.01-0.2), curvature (0.1-0.4), clamp (0-3) and
-  # Jacobian weight (0.25-1): -147.6 at these; -151.3 at clamp 0.3, -216.5 at agreement 0.01, the rest worse or
-  # diverged. Without agreement rows (curvature 0.2, clamp 1): -280.9.
+  # Scenario A's stabilisation (the defaults) diverges here: the wall lies on the collocation column x1 = 3,
+  # where v has a kink; the best of a measured grid of stabilisers (README, "Where gradient collocation loses").
   agreement_weight: 0.02
   curvature_weight: 0.1
   hessian_clamp: 1.0

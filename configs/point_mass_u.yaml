@@ -1,8 +1,8 @@
-# Scenario A of SCENARIOS.md (paper VII-A): a kinematic point mass and a sideways U opening towards -x1.
+# Scenario A of docs/scenarios.md (paper VII-A): a kinematic point mass and a sideways U opening towards -x1.
 name: point_mass_u
 seed: 0
-# Both cores: the potential-field search (63,206 trajectories) is most of the run and parallelises (measured,
-# quiet machine: whole run 29.7 s on one thread, 23.7 s on two).
+# Both cores: the potential-field search (every weight pair from every start) is most of the run and
+# parallelises.
 threads: 2
 problem:
   system: point_mass
@@ -19,13 +19,11 @@ problem:
 solver:
   centres: {low: [-3.0, -3.0], high: [9.0, 9.0], grid: [13, 13]}   # = collocation points (the paper's)
   precision: [[0.4, 0.0], [0.0, 0.4]]                              # S = I / 2.5
-  # Stabilisation: the library defaults (agreement 0.02, curvature 0.15, clamp 5, Jacobian weight 0.5), chosen
-  # on this config from 369 measured combinations (benchmarks/results/point_mass_settings.md): -31.73,
-  # 169/169 starts reach the goal; without the agreement rows (curvature 0.2, clamp 1) -37.13.
+  # Stabilisation: the library defaults (benchmarks/results/point_mass_settings.md has the measured grid).
 evaluation:
   starts: {low: [-3.0, -3.0], high: [9.0, 9.0], grid: [13, 13]}
 methods:
-  potential_field:                      # u = grad(w_o g + w_g g_T), best pair of a grid search (SCENARIOS A)
+  potential_field:                      # u = grad(w_o g + w_g g_T), best pair of a grid search (docs/scenarios.md)
     obstacle_weights: {low: -12, high: 8, per_decade: 4, zero: true}   # {0} U {10^(k/4): k = -12..8}
     goal_weights: {low: -12, high: 4, per_decade: 4, zero: false}      # {10^(k/4): k = -12..4}
     max_rows: 4096                      # trajectories simulated at once (chunks of whole weight pairs)

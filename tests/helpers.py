@@ -21,3 +21,23 @@ def config_problem(name: str, overrides=()):
     basis = MixtureBasis(grid(s.centres.low, s.centres.high, s.centres.grid, **f64), torch.tensor(s.precision, **f64))
     starts = grid(e.low, e.high, e.grid, **f64)
     return cfg, sys_cfg, problem, basis, starts
+
+
+def run_capturing_figures(cfg, run_dir, monkeypatch):
+    """runner.run, also returning the figures it drew (name -> matplotlib Figure), to check their content."""
+    from torchgc.experiment import runner
+
+    drawn = {}
+
+    def capture(ctx, results):
+        drawn.update(runner_figures(ctx, results))
+        return drawn
+
+    runner_figures = runner.run_figures
+    monkeypatch.setattr(runner, "run_figures", capture)
+    return runner.run(cfg, run_dir, progress=False), drawn
+
+
+def white_lines(ax) -> list:
+    """The trajectory lines of a figure axis (drawn in white over the reward map), one per start."""
+    return [line for line in ax.get_lines() if line.get_color() == "w" and line.get_linestyle() == "-"]

@@ -1,37 +1,20 @@
-"""The arm configs through the real entry point on a tiny budget: both methods' arm metrics, the full weight
+"""The arm configs through the runner on a tiny budget: both methods' arm metrics, the full weight
 search, figures, sweep."""
 
 import json
-import subprocess
-import sys
 
 from tensorboard.backend.event_processing.event_accumulator import STORE_EVERYTHING_SIZE_GUIDANCE, EventAccumulator
 
 from torchgc.experiment.config import load_config
 
-from .helpers import ROOT
+from .helpers import ROOT, run_capturing_figures
 
 
-def test_arm_run_writes_contacts_figures_and_sweep(tmp_path):
+def test_arm_run_writes_contacts_figures_and_sweep(tmp_path, monkeypatch):
     run_dir = tmp_path / "run"
     tiny = ["problem.horizon=0.1", "solver.centres.grid=[7,7]", "evaluation.starts.grid=[3,3]", "solver.sweep=[5,7]"]
-    out = subprocess.run(
-        [
-            sys.executable,
-            "train.py",
-            "--no-progress",
-            "--config",
-            "configs/arm_2dof_potential_field_search.yaml",
-            "--run-dir",
-            str(run_dir),
-        ]
-        + tiny,
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert out.returncode == 0, out.stderr
+    cfg = load_config(ROOT / "configs" / "arm_2dof_potential_field_search.yaml", tiny)
+    _, drawn = run_capturing_figures(cfg, run_dir, monkeypatch)
     metrics = json.loads((run_dir / "metrics.json").read_text())
     for method in ("gradient_collocation", "potential_field"):
         m = metrics["methods"][method]
@@ -44,7 +27,17 @@ def test_arm_run_writes_contacts_figures_and_sweep(tmp_path):
     assert (default.obstacle_weights.low, default.goal_weights.low) == (-6, -2)  # the search's winner
     figures = ("arm_world_and_landscape", "arm_trajectories", "arm_sweep")
     for name in figures:
-        assert (run_dir / f"{name}.png").stat().st_size > 10_000, name
+        assert (run_dir / f"{name}.png").is_file(), name
+    # the sweep figure plots the sweep's rewards against its grids; the landscape one trajectory per start
+    sweep_line = drawn["arm_sweep"].axes[0].get_lines()[0]
+    assert list(sweep_line.get_xdata()) == [5, 7]
+    assert list(sweep_line.get_ydata()) == [row["avg_reward"] for row in metrics["sweep"]]
+    landscape = drawn["arm_world_and_landscape"].axes[1]
+    paths = [line for line in landscape.get_lines() if line.get_color() == "tab:orange"]
+    assert len(paths) == 9 and landscape.get_xlabel() == "theta1 [rad]"
+    firsts = sorted(tuple(round(v, 9) for v in line.get_xydata()[0]) for line in paths)
+    h = 3.141592653589793 / 2
+    assert firsts == sorted((round(a * h, 9), round(b * h, 9)) for a in range(3) for b in range(3))
     events = EventAccumulator(str(run_dir), size_guidance=STORE_EVERYTHING_SIZE_GUIDANCE)
     events.Reload()
     assert {f"fig/{name}" for name in figures} <= set(events.Tags()["images"])

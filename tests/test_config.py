@@ -1,9 +1,11 @@
 import pytest
+import torch
 
 from torchgc.experiment.config import ConfigError, load_config
 from torchgc.systems import system_config
 
-from .helpers import ROOT
+from . import problems
+from .helpers import ROOT, config_problem
 
 LQR = ROOT / "configs" / "lqr.yaml"
 
@@ -43,3 +45,24 @@ def test_problem_block_is_validated_by_its_system():
 def test_scientific_notation_is_a_float():
     cfg = load_config(LQR, ["solver.ridge=1e-9"])
     assert cfg.solver.ridge == 1e-9
+
+
+@pytest.mark.parametrize(
+    "name, scenario",
+    [
+        ("lqr", problems.lqr),
+        ("point_mass_u", problems.point_mass),
+        ("point_mass_moving", problems.moving_wall),
+        ("pendulum", problems.pendulum),
+    ],
+)
+def test_configs_are_the_documented_scenarios(name, scenario):
+    """Each experiment config poses the problem of docs/scenarios.md (built in code in tests/problems.py) and
+    evaluates it on that start grid; the solver block is the config's own choice."""
+    cfg, sys_cfg, problem, _, starts = config_problem(name)
+    case = scenario()
+    assert sys_cfg == case.config
+    assert torch.equal(starts, case.starts)
+    x = case.starts
+    t = torch.full((x.shape[0],), 0.5 * problem.horizon, dtype=x.dtype)
+    assert torch.equal(problem.state_reward(t, x), case.problem.state_reward(t, x))

@@ -4,20 +4,7 @@ iterations and convergence, and the pendulum figures written."""
 import json
 import math
 
-from .helpers import config_problem
 from .test_train import train
-
-
-def test_config_is_scenario_c():
-    cfg, sys_cfg, problem, basis, starts = config_problem("pendulum")
-    assert (sys_cfg.inertia, sys_cfg.mass, sys_cfg.length, sys_cfg.gravity, sys_cfg.friction) == (1, 1, 1, 9.81, 0.4)
-    assert (sys_cfg.angle_weight, sys_cfg.speed_weight, sys_cfg.goal_angle) == (5.0, 1.0, math.pi)
-    assert (problem.horizon, problem.dt, problem.discount, float(problem.control_cost)) == (2.0, 0.01, None, 1.0)
-    # 21x21 centres = collocation points = starts over theta in [-pi, 3 pi], thetadot in [-5, 5]
-    assert cfg.solver.collocation_points is None
-    assert basis.centres.shape == (441, 2) and (basis.centres == starts).all()
-    assert starts[0].tolist() == [-math.pi, -5.0] and starts[-1].tolist() == [3 * math.pi, 5.0]
-    assert "ilqr" in cfg.methods
 
 
 def test_train_reports_gc_and_ilqr_with_figures(tmp_path):

@@ -69,7 +69,7 @@ def closed_form_rewards(theta, z=500):
             * (torch.einsum("bzcj,bzce,bzek->bjk", J, hess_p, J) + torch.einsum("bzc,bzcjk->bjk", grad_p, H))
             / z
         )
-    for edge in (-0.2, PI + 0.2):  # the joint limits as SCENARIOS B writes them
+    for edge in (-0.2, PI + 0.2):  # the joint limits as docs/scenarios.md B writes them
         y = theta - edge
         b = torch.exp(-((y / 0.15) ** 2))
         g = g - 50 * b.sum(-1)

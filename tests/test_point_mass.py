@@ -3,25 +3,27 @@ and the full pipeline, train.py with both methods and the point-mass figures, on
 
 import json
 
+import numpy as np
 import pytest
 import torch
+from matplotlib.collections import PathCollection
 
 from torchgc.baselines.potential_field import search, weight_grid
 from torchgc.basis import grid
 from torchgc.experiment.config import load_config
-from torchgc.experiment.runner import run
 from torchgc.rollout import evaluate
 from torchgc.solver import solve
 from torchgc.systems.point_mass import summarize
 
-from .helpers import ROOT, config_problem
+from . import problems
+from .helpers import ROOT, run_capturing_figures, white_lines
 
 INSIDE_U = [2.0, 4.0]  # between the arms (x2 = -0.5, 6.5), in front of the base (x1 = 5.5), off the U's axis
 
 
 @pytest.fixture(scope="module")
 def scenario_a():
-    _, sys_cfg, problem, basis, _ = config_problem("point_mass_u")
+    sys_cfg, problem, basis, _ = problems.point_mass()
     return sys_cfg, problem, solve(problem, basis)
 
 
@@ -49,7 +51,7 @@ def test_gc_leaves_the_u_and_the_potential_field_stays_trapped(scenario_a):
     assert gc.avg_reward > pf.avg_reward
 
 
-def test_run_reports_both_methods_with_the_point_mass_figures(tmp_path):
+def test_run_reports_both_methods_with_the_point_mass_figures(tmp_path, monkeypatch):
     # In process (the runner behind train.py; tests/test_train.py runs the script itself), on a tiny budget.
     cfg = load_config(
         ROOT / "configs" / "point_mass_u.yaml",
@@ -62,7 +64,7 @@ def test_run_reports_both_methods_with_the_point_mass_figures(tmp_path):
         ],
     )
     run_dir = tmp_path / "run"
-    metrics = run(cfg, run_dir, progress=False)
+    metrics, figures = run_capturing_figures(cfg, run_dir, monkeypatch)
     assert json.loads((run_dir / "metrics.json").read_text())["methods"].keys() == metrics["methods"].keys()
     gc, pf = metrics["methods"]["gradient_collocation"], metrics["methods"]["potential_field"]
     for m in (gc, pf):
@@ -71,8 +73,29 @@ def test_run_reports_both_methods_with_the_point_mass_figures(tmp_path):
     assert table.shape == (4, 2)
     assert pf["avg_reward"] == pytest.approx(float(table.max()), rel=1e-9)
     assert pf["weights"]["obstacle"] in pf["search"]["obstacle_weights"]
-    for name in ("reward_map", "trajectories", "value_gradient", "potential_field_search", "fit_diagnostics"):
+    names = {"reward_map", "trajectories", "value_gradient", "potential_field_search", "fit_diagnostics"}
+    assert names | {"hessian_clamp_map"} == set(figures)
+    for name in figures:
         assert (run_dir / f"{name}.png").is_file(), name
-    assert (run_dir / "hessian_clamp_map.png").stat().st_size > 10_000
     clamp = metrics["solver"]["clamp_removed"]
     assert clamp["max"] <= clamp["total"] and len(clamp["at"]) == 2
+    # the clamp map shows every collocation point once, coloured by what the clamp removed there
+    ax = figures["hessian_clamp_map"].axes[0]
+    scatters = [c for c in ax.collections if isinstance(c, PathCollection)]
+    offsets = torch.cat([torch.tensor(np.asarray(c.get_offsets())) for c in scatters])
+    assert offsets.shape == (49, 2) and offsets.abs().max() <= 9
+    colours = [c.get_array() for c in scatters if c.get_array() is not None]
+    if colours:
+        assert float(max(colours[0])) == pytest.approx(clamp["max"], rel=1e-9)
+    assert ax.get_xlabel() == "x1" and ax.get_ylabel() == "x2"
+    # one trajectory line per start for each method, starting at the starts
+    panels = figures["trajectories"].axes[:2]
+    for ax, name in zip(panels, ("gradient_collocation", "potential_field")):
+        lines = white_lines(ax)
+        assert len(lines) == 16 and name in ax.get_title()
+        first = torch.tensor([line.get_xydata()[0] for line in lines], dtype=torch.float64)
+        starts = torch.tensor([[a, b] for a in (-3.0, 1.0, 5.0, 9.0) for b in (-3.0, 1.0, 5.0, 9.0)])
+        assert torch.allclose(first, starts.to(first))
+    # the search figure is the table of every pair's average reward
+    image = figures["potential_field_search"].axes[0].images[0].get_array()
+    assert image.shape == (4, 2) and float(-image.max()) == pytest.approx(float(table.min()), rel=1e-9)

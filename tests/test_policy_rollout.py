@@ -6,13 +6,14 @@ import torch
 from torchgc.policy import load_policy
 from torchgc.rollout import evaluate, rollout
 from torchgc.solver import solve
+from torchgc.systems import load_system_policy
 
-from .helpers import config_problem
+from . import problems
 
 
 @pytest.fixture(scope="module")
 def lq_solution():
-    cfg, sys_cfg, problem, basis, starts = config_problem("lqr", ["problem.horizon=0.5"])
+    sys_cfg, problem, basis, starts = problems.lqr(horizon=0.5)
     return sys_cfg, problem, solve(problem, basis), starts
 
 
@@ -30,12 +31,13 @@ def test_save_and_load_reproduce_the_policy(lq_solution, tmp_path):
 
     solution.policy.system = {"name": "linear", "config": config_dict(sys_cfg)}
     solution.policy.save(tmp_path / "policy.pt")
-    loaded = load_policy(tmp_path / "policy.pt")
-    t = torch.rand(starts.shape[0], dtype=torch.float64) * problem.horizon
+    loaded = load_system_policy(tmp_path / "policy.pt")
+    t = torch.rand(starts.shape[0], dtype=torch.float64, generator=torch.Generator().manual_seed(0)) * problem.horizon
     assert torch.equal(loaded(t, starts), solution.policy(t, starts))
+    assert torch.equal(load_policy(tmp_path / "policy.pt", problem.control_matrix)(t, starts), loaded(t, starts))
     with pytest.raises(ValueError, match="not a torchgc policy"):
         torch.save({"weights": 1}, tmp_path / "other.pt")
-        load_policy(tmp_path / "other.pt")
+        load_policy(tmp_path / "other.pt", problem.control_matrix)
 
 
 def test_rollout_fast_path_equals_the_generic_call(lq_solution):
@@ -62,7 +64,7 @@ def test_rollout_is_explicit_euler_with_left_point_rewards(lq_solution):
 
 
 def test_noisy_evaluation_is_seeded_and_reports_its_standard_error():
-    _, _, problem, _, starts = config_problem("lqr", ["problem.horizon=0.2", "problem.C=[[0.5],[0.5]]"])
+    _, problem, _, starts = problems.lqr(horizon=0.2, C=[[0.5], [0.5]])
     zero = lambda t, x: x.new_zeros(x.shape[0], 1)
     a, b = evaluate(problem, zero, starts, samples=8, seed=1), evaluate(problem, zero, starts, samples=8, seed=1)
     assert a.avg_reward == b.avg_reward and a.returns.shape == (8, starts.shape[0])

@@ -12,13 +12,13 @@ from torchgc.rollout import evaluate
 from torchgc.systems import build_problem
 from torchgc.systems.point_mass import obstacles as point_mass_obstacles
 
-from .helpers import config_problem
+from . import problems
 
 f64 = torch.float64
 
 
 def test_control_is_the_weighted_reward_gradient():
-    _, sys_cfg, problem, _, _ = config_problem("point_mass_u")
+    sys_cfg, problem, _, _ = problems.point_mass()
     x = torch.rand(30, 2, generator=torch.Generator().manual_seed(0), dtype=f64) * 12 - 3
     t = torch.zeros(30, dtype=f64)
     w_o, w_g = torch.rand(30, dtype=f64), 0.3
@@ -33,7 +33,7 @@ def test_control_is_the_weighted_reward_gradient():
 
 
 def test_vectorised_search_equals_a_loop_of_evaluations():
-    _, _, problem, _, _ = config_problem("point_mass_u", ["problem.horizon=0.3"])
+    _, problem, _, _ = problems.point_mass(horizon=0.3)
     starts = grid([-1.0, 1.0], [4.0, 5.0], [3, 2], dtype=f64)
     w_o, w_g = torch.tensor([0.0, 0.1, 1.0], dtype=f64), torch.tensor([0.03, 0.3], dtype=f64)
     # max_rows below one pair's rows still simulates a pair at a time; 10 rows put pairs 2 to a chunk, with a
@@ -72,8 +72,7 @@ def test_potential_field_rejects_a_non_kinematic_system():
 
 
 def test_noisy_search_reports_the_winner_with_the_evaluation_draws():
-    overrides = ["problem.horizon=0.2", "problem.diffusion=[[0.5,0.0],[0.0,0.5]]"]
-    _, _, problem, _, _ = config_problem("point_mass_u", overrides)
+    _, problem, _, _ = problems.point_mass(horizon=0.2, diffusion=[[0.5, 0.0], [0.0, 0.5]])
     starts = grid([-1.0, 1.0], [4.0, 5.0], [2, 2], dtype=f64)
 
     def noisy_search():

@@ -6,12 +6,12 @@ import torch
 from torchgc.problem import ProblemShapeError
 from torchgc.solver import solve
 
-from .helpers import config_problem
+from . import problems
 
 
 @pytest.fixture(scope="module")
 def lq():
-    _, _, problem, basis, _ = config_problem("lqr", ["problem.horizon=0.05"])
+    _, problem, basis, _ = problems.lqr(horizon=0.05)
     return problem, basis
 
 
@@ -44,7 +44,7 @@ def test_time_dependence_must_be_declared(lq):
 
 
 def test_reward_gradients_closed_form_or_reverse_mode():
-    _, _, problem, basis, _ = config_problem("point_mass_moving", ["problem.horizon=0.05"])
+    _, problem, basis, _ = problems.moving_wall(horizon=0.05)
     x = torch.rand(50, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 12 - 3
     t = torch.full((50,), 1.3, dtype=torch.float64)
     closed = problem.reward_gradients(t, x)

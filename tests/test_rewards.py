@@ -11,7 +11,7 @@ from torchgc.rewards import BoundaryPenalty, GaussianObstacles, QuadraticGoal, b
 from torchgc.systems import build_problem
 from torchgc.systems.point_mass import obstacles as point_mass_obstacles
 
-from .helpers import config_problem
+from . import problems
 
 f64 = torch.float64
 
@@ -96,7 +96,7 @@ def assert_derivatives_match_finite_differences(f, x):
 
 
 def test_scenario_a_reward_gradient_and_hessian_match_finite_differences():
-    _, _, problem, _, _ = config_problem("point_mass_u")
+    _, problem, _, _ = problems.point_mass()
     g = torch.Generator().manual_seed(2)
     x = torch.rand(64, 2, generator=g, dtype=f64) * 12 - 3
     t = torch.zeros(64, dtype=f64)
@@ -115,7 +115,7 @@ def test_moving_obstacle_and_boundary_penalty_derivatives_match_finite_differenc
 
 
 def test_scenario_a_has_69_bumps_on_the_u():
-    _, sys_cfg, _, _, _ = config_problem("point_mass_u")
+    sys_cfg = problems.point_mass().config
     obs = point_mass_obstacles(sys_cfg)
     assert obs.centres.shape == (69, 2)
     assert torch.all(obs.alphas == 150.0)
@@ -143,7 +143,7 @@ def test_penalties_must_be_positive():
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_rewards_follow_the_input_dtype_and_device(dtype):
     device = "cuda" if torch.cuda.is_available() else "cpu"
-    _, sys_cfg, p64, _, _ = config_problem("point_mass_u")
+    sys_cfg, p64, _, _ = problems.point_mass()
     p = build_problem("point_mass", sys_cfg, dtype=dtype, device=device)
     x = torch.rand(50, 2, generator=torch.Generator().manual_seed(5), dtype=f64) * 12 - 3
     t = torch.zeros(50, dtype=f64)

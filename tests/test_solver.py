@@ -5,12 +5,15 @@ import dataclasses
 import pytest
 import torch
 
+from torchgc import clamp_hessian, smoothed
+from torchgc._collocation import HJBTerms
 from torchgc.baselines.riccati import linear_riccati_policy
+from torchgc.rewards import gaussian_quadrature
 from torchgc.rollout import evaluate
-from torchgc.solver import DivergenceError, SolverSettings, _clamped_hessian, _HJBTerms, gaussian_quadrature, solve
+from torchgc.solver import DivergenceError, SolverSettings, solve
 from torchgc.systems import build_problem
 
-from .helpers import config_problem
+from . import problems
 
 
 def max_relative_gradient_error(policy, reference, problem, x):
@@ -23,19 +26,21 @@ def max_relative_gradient_error(policy, reference, problem, x):
 
 
 @pytest.mark.parametrize(
-    "overrides, settings",
+    "changes, settings",
     [
-        ([], {}),
-        (["problem.discount=1.5"], {}),
-        ([], {"agreement_weight": 0.5, "hessian_clamp": 5.0}),
+        ({}, {}),
+        ({"discount": 1.5}, {}),
+        ({}, {"agreement_weight": 0.5, "hessian_clamp": 5.0}),
         # a filtered quadratic reward keeps its gradient and Hessian: LQ stays exact
-        ([], {"reward_smoothing": [0.3, 0.1]}),
+        ({}, {"smoothing": [0.3, 0.1]}),
     ],
     ids=["undiscounted", "discounted", "strong-agreement", "reward-smoothing"],
 )
-def test_lq_matches_riccati_at_every_step(overrides, settings):
-    _, sys_cfg, problem, basis, starts = config_problem("lqr", overrides)
-    solution = solve(problem, basis, settings=SolverSettings(**settings))
+def test_lq_matches_riccati_at_every_step(changes, settings):
+    sys_cfg, problem, basis, starts = problems.lqr(**changes)
+    std = settings.pop("smoothing", None)
+    solved = problem if std is None else smoothed(problem, std)
+    solution = solve(solved, basis, settings=SolverSettings(**settings))
     exact = linear_riccati_policy(problem, sys_cfg)
     assert max_relative_gradient_error(solution.policy, exact, problem, starts) < 1e-6
     assert max_relative_gradient_error(solution.policy, exact, problem, basis.centres) < 1e-6
@@ -46,7 +51,7 @@ def test_lq_matches_riccati_at_every_step(overrides, settings):
 
 
 def test_lq_with_additive_noise():
-    cfg, sys_cfg, problem, basis, starts = config_problem("lqr", ["problem.C=[[0.3,0.0],[0.0,0.3]]"])
+    sys_cfg, problem, basis, starts = problems.lqr(C=[[0.3, 0.0], [0.0, 0.3]])
     noisy = solve(problem, basis)
     quiet = solve(build_problem("linear", dataclasses.replace(sys_cfg, C=None)), basis)
     exact = linear_riccati_policy(problem, sys_cfg)
@@ -67,8 +72,8 @@ def test_lq_with_additive_noise():
 
 def test_state_dependent_noise_enters_through_the_trace_term():
     # c(x) = [G_1 x, G_2 x]: the value stays quadratic, and the Riccati equation gains sum_l G_l' P G_l.
-    G = "[[[0.4,0.0],[0.1,0.3]],[[0.0,0.2],[-0.3,0.1]]]"
-    _, sys_cfg, problem, basis, starts = config_problem("lqr", [f"problem.G={G}"])
+    G = [[[0.4, 0.0], [0.1, 0.3]], [[0.0, 0.2], [-0.3, 0.1]]]
+    sys_cfg, problem, basis, starts = problems.lqr(G=G)
     exact = linear_riccati_policy(problem, sys_cfg)
     noise_free = linear_riccati_policy(problem, dataclasses.replace(sys_cfg, G=None))
     assert not torch.allclose(exact.P[0], noise_free.P[0], rtol=1e-2)  # the noise matters
@@ -77,7 +82,7 @@ def test_state_dependent_noise_enters_through_the_trace_term():
 
 
 def test_lstsq_path_matches_cached_factorisation():
-    _, _, problem, basis, starts = config_problem("lqr", ["problem.horizon=0.1"])
+    _, problem, basis, starts = problems.lqr(horizon=0.1)
     cached = solve(problem, basis)
     direct = solve(problem, basis, settings=SolverSettings(factorization="lstsq"))
     assert torch.allclose(cached.policy.weights, direct.policy.weights, rtol=1e-8, atol=1e-9)
@@ -85,7 +90,7 @@ def test_lstsq_path_matches_cached_factorisation():
 
 def test_divergence_is_detected_with_its_step():
     # A convex terminal reward (value Hessian +5 I) makes the Riccati equation escape in finite time.
-    _, _, problem, basis, _ = config_problem("lqr", ["problem.Qf=[[-5.0,0.0],[0.0,-5.0]]", "problem.horizon=1.0"])
+    _, problem, basis, _ = problems.lqr(Qf=[[-5.0, 0.0], [0.0, -5.0]], horizon=1.0)
     with pytest.raises(DivergenceError) as info:
         solve(problem, basis, settings=SolverSettings(hessian_clamp=None))
     assert 0 <= info.value.step < problem.n_steps
@@ -95,7 +100,7 @@ def test_divergence_is_detected_with_its_step():
 
 
 def test_non_finite_targets_stop_the_pass():
-    _, sys_cfg, problem, basis, _ = config_problem("lqr", ["problem.horizon=0.1"])
+    _, problem, basis, _ = problems.lqr(horizon=0.1)
     bad = dataclasses.replace(
         problem, state_reward=lambda t, x: torch.where(t > 0.05, torch.nan, 0.0) * x[:, 0], reward_depends_on_time=True
     )
@@ -106,7 +111,7 @@ def test_non_finite_targets_stop_the_pass():
 def test_neighbour_agreement_removes_the_cancelling_combinations():
     """On scenario A's 13x13 grid the value and Jacobian rows leave 90 of 507 directions to the ridge; the
     agreement rows determine them, and the weights stay small."""
-    _, _, problem, basis, _ = config_problem("point_mass_u", ["problem.horizon=0.1"])
+    _, problem, basis, _ = problems.point_mass(horizon=0.1)
     plain = solve(problem, basis, settings=SolverSettings(agreement_weight=0.0))
     agreeing = solve(problem, basis)  # the default agreement weight
     assert plain.effective_rank < 0.9 * basis.n_features
@@ -116,11 +121,11 @@ def test_neighbour_agreement_removes_the_cancelling_combinations():
 
 def test_u_shaped_obstacle_every_start_reaches_the_goal():
     """Scenario A with the paper's 13x13 grid and the default stabilisation."""
-    cfg, _, problem, basis, starts = config_problem("point_mass_u")
+    sys_cfg, problem, basis, starts = problems.point_mass()
     solution = solve(problem, basis)
     assert solution.diagnostics["weight_norm"].isfinite().all()
     ev = evaluate(problem, solution.policy, starts)
-    goal = torch.tensor(cfg.problem.goal, dtype=torch.float64)
+    goal = torch.tensor(sys_cfg.goal, dtype=torch.float64)
     assert ((ev.final_states - goal).norm(dim=1) < 0.5).all()
 
 
@@ -143,15 +148,14 @@ def test_gaussian_quadrature_matches_closed_form_expectations():
 def test_reward_smoothing_gives_the_filtered_bump_in_the_targets():
     # One bump -150 exp(-|x - mu|^2 / 0.5): filtered by N(0, std^2 I) in 2-D it is
     # -150 c exp(-|x - mu|^2 / (0.5 + 2 std^2)), c = 0.5 / (0.5 + 2 std^2); its gradient and Hessian follow.
-    bump = "[{start: [3.0, 3.0], alpha: 150.0, covariance: [[0.5, 0.0], [0.0, 0.5]]}]"
-    _, _, problem, basis, _ = config_problem("point_mass_u", [f"problem.obstacles={bump}"])
+    _, problem, basis, _ = problems.point_mass([problems.bump_line([3.0, 3.0])])
     std, X, mu = 0.3, basis.centres, torch.tensor([3.0, 3.0], dtype=torch.float64)
     w = 0.5 + 2 * std**2
     r = X - mu
     g = -150 * (0.5 / w) * torch.exp(-(r**2).sum(-1) / w)
     grad = g[:, None] * (-2 * r / w)
     hess = g[:, None, None] * (4 * r[:, :, None] * r[:, None, :] / w**2 - 2 * torch.eye(2, dtype=X.dtype) / w)
-    terms = _HJBTerms(problem, X, SolverSettings(reward_smoothing=[std], reward_smoothing_nodes=30))
+    terms = HJBTerms(smoothed(problem, [std], nodes=30), X)
     g0, g1, g2 = terms.reward(0)
     scale = float(g.abs().max())
     assert float((g0 - g).abs().max()) < 1e-8 * scale
@@ -160,35 +164,36 @@ def test_reward_smoothing_gives_the_filtered_bump_in_the_targets():
 
 
 def test_reward_smoothing_filters_the_targets_of_a_narrow_obstacle():
-    _, _, problem, basis, starts = config_problem("point_mass_u")
+    _, problem, basis, starts = problems.point_mass()
     raw = solve(problem, basis)
-    smooth = solve(problem, basis, settings=SolverSettings(reward_smoothing=[0.3]))
+    smooth = solve(smoothed(problem, [0.3]), basis)
     # the U's bumps are 0.25 apart: filtering changes the targets, so the fit, but not the goal-seeking
     assert float((smooth.policy.weights[0] - raw.policy.weights[0]).norm()) > 1e-3
-    assert evaluate(problem, smooth.policy, starts).avg_reward > -40
-    with pytest.raises(ValueError, match="reward_smoothing"):
-        SolverSettings(reward_smoothing=[-0.1])
-    with pytest.raises(ValueError, match="reward_smoothing"):
-        solve(problem, basis, settings=SolverSettings(reward_smoothing=[0.1, 0.1, 0.1]))
+    raw_reward, smooth_reward = (evaluate(problem, s.policy, starts).avg_reward for s in (raw, smooth))
+    assert abs(smooth_reward - raw_reward) < 0.1 * abs(raw_reward)
+    with pytest.raises(ValueError, match="std must be"):
+        smoothed(problem, [-0.1])
+    with pytest.raises(ValueError, match="std must be"):
+        smoothed(problem, [0.1, 0.1, 0.1])
 
 
 def test_clamp_reports_what_it_removes_from_each_point():
     U = torch.linalg.qr(torch.randn(3, 2, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(0)))[0]
     evals = torch.tensor([[-3.0, 0.5], [0.5, 4.0], [2.0, 7.0]], dtype=torch.float64)
     J = (U * evals[:, None, :]) @ U.mT
-    clamped, info = _clamped_hessian(J, SolverSettings(hessian_clamp=1.0))
-    assert torch.allclose(info["clamp_removed"], torch.tensor([0.0, 3.0, 7.0], dtype=torch.float64), atol=1e-12)
-    assert torch.allclose(torch.linalg.eigvalsh(clamped), evals.clamp_max(1.0), atol=1e-12)
-    assert info["clamped_fraction"] == 2 / 3
-    _, unclamped = _clamped_hessian(J, SolverSettings(hessian_clamp=None))
-    assert not unclamped["clamp_removed"].any()
+    clamped = clamp_hessian(J, 1.0)
+    assert torch.allclose(clamped.removed, torch.tensor([0.0, 3.0, 7.0], dtype=torch.float64), atol=1e-12)
+    assert torch.allclose(torch.linalg.eigvalsh(clamped.hessian), evals.clamp_max(1.0), atol=1e-12)
+    assert torch.allclose(clamped.top, evals[:, -1], atol=1e-12)
+    assert clamped.info()["clamped_fraction"] == 2 / 3
+    unclamped = clamp_hessian(J, None)
+    assert not unclamped.removed.any() and torch.allclose(unclamped.hessian, J, atol=1e-12)
 
 
 def test_clamp_acts_on_the_ridge_of_an_obstacle_centred_on_a_collocation_point():
     """A bump's centre is a trough of v (a kink where escapes to either side part): its target Hessian is
     positive there, and that point is where the clamp removes most."""
-    bump = "{start: [3.0, 3.0], alpha: 150.0, covariance: [[0.5, 0.0], [0.0, 0.5]]}"
-    _, _, problem, basis, _ = config_problem("point_mass_u", [f"problem.obstacles=[{bump}]", "problem.horizon=0.2"])
+    _, problem, basis, _ = problems.point_mass([problems.bump_line([3.0, 3.0])], horizon=0.2)
     solution = solve(problem, basis)
     removed = solution.clamp_removed
     assert removed.shape == (basis.n_centres,) and torch.equal(solution.collocation_points, basis.centres)

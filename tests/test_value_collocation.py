@@ -6,11 +6,12 @@ import torch
 from torchgc.baselines.riccati import riccati_matrices
 from torchgc.basis import MixtureBasis, grid
 from torchgc.derivatives import jet
+from torchgc.policy import ValuePolicy
 from torchgc.rollout import evaluate
-from torchgc.solver import DivergenceError, SolverSettings
+from torchgc.solver import DivergenceError, SolverSettings, solve
 from torchgc.systems import build_problem
 from torchgc.systems.linear import Config, matrices
-from torchgc.value_collocation import ValuePolicy, solve_value
+from torchgc.value_collocation import ValueCollocation
 
 F64 = torch.float64
 
@@ -67,7 +68,7 @@ def kernel_basis(n: int = 7) -> MixtureBasis:
 )
 def test_derivative_fit_is_exact_on_lq(extra, test_points):
     problem, P, const = riccati_value(dict(LQ, horizon=0.5, dt=0.01, **extra))
-    solution = solve_value(problem, kernel_basis(), residual="derivatives")
+    solution = solve(problem, kernel_basis(), method="value_collocation_derivatives")
     v_err, p_err = max_errors(problem, solution.policy, P, const, test_points)
     assert v_err < 1e-6
     assert p_err < 1e-5
@@ -78,7 +79,7 @@ def test_hjb_fit_is_exact_on_lq_with_enough_points(test_points):
     """Eq. 13 alone has one row per point: with m = 400 >= K = 294 unknowns it pins the quadratic down."""
     problem, P, const = riccati_value(dict(LQ, horizon=0.5, dt=0.01, C=[[0.3], [0.1]]))
     points = grid([-2, -2], [2, 2], [20, 20], dtype=F64)
-    solution = solve_value(problem, kernel_basis(), points, residual="hjb")
+    solution = solve(problem, kernel_basis(), points, method="value_collocation")
     v_err, p_err = max_errors(problem, solution.policy, P, const, test_points)
     assert v_err < 1e-6 and p_err < 1e-6
 
@@ -87,7 +88,7 @@ def test_policy_reward_matches_riccati(test_points):
     from torchgc.baselines.riccati import RiccatiPolicy
 
     problem, P, _ = riccati_value(dict(LQ, horizon=0.5, dt=0.01))
-    solution = solve_value(problem, kernel_basis(), residual="derivatives")
+    solution = solve(problem, kernel_basis(), method="value_collocation_derivatives")
     starts = grid([-1.5, -1.5], [1.5, 1.5], [5, 5], dtype=F64)
     ours = evaluate(problem, solution.policy, starts).avg_reward
     exact = evaluate(problem, RiccatiPolicy(problem, P), starts).avg_reward
@@ -112,16 +113,19 @@ def test_closed_form_gradient_matches_forward_mode(test_points):
 def test_degree_one_basis_uses_the_same_kernels():
     problem, _, _ = riccati_value(dict(LQ, horizon=0.05, dt=0.01))
     linear_basis = MixtureBasis(grid([-2, -2], [2, 2], [5, 5], dtype=F64), torch.eye(2, dtype=F64))
-    solution = solve_value(problem, linear_basis, residual="derivatives")
+    solution = solve(problem, linear_basis, method="value_collocation_derivatives")
     assert solution.policy.basis.degree == 2
     assert torch.equal(solution.policy.basis.centres, linear_basis.centres)
     assert solution.n_parameters == 25 * 6
 
 
-def test_unknown_residual_is_named():
+def test_unknown_residual_and_method_are_named():
     problem, _, _ = riccati_value(dict(LQ, horizon=0.05, dt=0.01))
+    X = kernel_basis(5).centres
     with pytest.raises(ValueError, match="'hjb' or 'derivatives'"):
-        solve_value(problem, kernel_basis(5), residual="value")
+        ValueCollocation(problem, kernel_basis(5), X, SolverSettings(), residual="value")
+    with pytest.raises(ValueError, match="unknown method 'value'; known: gradient_collocation, value_collocation"):
+        solve(problem, kernel_basis(5), method="value")
 
 
 def test_divergence_names_the_step():
@@ -129,17 +133,22 @@ def test_divergence_names_the_step():
     config = dict(LQ, Q=[[-40.0, 0.0], [0.0, -40.0]], Qf=[[-5.0, 0.0], [0.0, -5.0]], horizon=3.0, dt=0.01)
     problem = build_problem("linear", config)
     with pytest.raises(DivergenceError, match="value collocation") as info:
-        solve_value(problem, kernel_basis(5), settings=SolverSettings(hessian_clamp=None), residual="derivatives")
+        solve(
+            problem,
+            kernel_basis(5),
+            settings=SolverSettings(hessian_clamp=None),
+            method="value_collocation_derivatives",
+        )
     assert 0 < info.value.step < problem.n_steps
 
 
 def test_saved_value_policy_reloads_with_its_domain(tmp_path):
+    """Saved and reloaded with its domain clamp: outside the points' box p is held at the boundary's."""
     from torchgc.policy import load_policy
 
-    """Saved and reloaded with its domain clamp: outside the points' box p is held at the boundary's."""
     problem, _, _ = riccati_value(dict(LQ, horizon=0.05, dt=0.01))
-    settings = SolverSettings(clamp_to_domain=True)
-    policy = solve_value(problem, kernel_basis(5), settings=settings, residual="derivatives").policy
+    policy = solve(problem, kernel_basis(5), method="value_collocation_derivatives").policy
+    policy.clamp_to(policy.basis.centres.amin(0), policy.basis.centres.amax(0))
     policy.save(tmp_path / "policy.pt")
     loaded = load_policy(tmp_path / "policy.pt", control_matrix=problem.control_matrix)
     assert isinstance(loaded, ValuePolicy)
@@ -170,7 +179,7 @@ def test_exported_value_policy_equals_the_live_one(tmp_path):
     from torchgc.export import export_policy, load_exported
 
     problem, _, _ = riccati_value(dict(LQ, horizon=0.05, dt=0.01))
-    policy = solve_value(problem, kernel_basis(5), residual="derivatives").policy
+    policy = solve(problem, kernel_basis(5), method="value_collocation_derivatives").policy
     exported = load_exported(export_policy(policy, tmp_path / "policy.pt2", 2))
     for batch in (1, 7):
         x, t = torch.randn(batch, 2, dtype=F64), torch.rand(batch, dtype=F64) * 0.06

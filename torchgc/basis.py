@@ -1,13 +1,13 @@
 """The mixture of local polynomial models (paper eqs. 17-19): normalised Gaussian kernels times local features.
 
-Notation:
+Notation: problem.py, and
 
-    k      number of centres mu: (k, d)
+    mu     the C centres: (C, d)
     S      kernel precision (the paper's sigma): (d, d), SPD
-    alpha  alpha_k(x) = softmax_k( -(x - mu_k)' S (x - mu_k) ): (B, k)
-    phi    local features of degree 1: [1, x - mu_k]               (d + 1 per centre)
-                          of degree 2: [1, x - mu_k, products]     (1 + d + d(d+1)/2 per centre)
-    Phi    basis values alpha_k(x) phi_l(x), flattened: (B, K), K = k * n_features
+    alpha  alpha_c(x) = softmax_c( -(x - mu_c)' S (x - mu_c) ): (B, C)
+    phi    local features of degree 1: [1, x - mu_c]               (L = d + 1 per centre)
+                          of degree 2: [1, x - mu_c, products]     (L = 1 + d + d(d+1)/2 per centre)
+    Phi    basis values alpha_c(x) phi_l(x), flattened: (B, K), K = C L
 
 A model is linear in its weights W: (K, n_out), so ``features(x) @ W`` is (B, n_out). Features are written
 in the local coordinates x - mu_k: per centre they span the same space as the paper's [1, x], but the fit
@@ -40,7 +40,7 @@ class MixtureBasis(nn.Module):
     """Normalised Gaussian kernels over ``centres`` with precision ``precision``, times local features.
 
     Args:
-        centres: (k, d).
+        centres: (C, d).
         precision: (d, d) SPD kernel precision S.
         degree: 1 for local linear features (the gradient model), 2 for local quadratic (value model).
     """
@@ -48,7 +48,7 @@ class MixtureBasis(nn.Module):
     def __init__(self, centres: Tensor, precision: Tensor, degree: int = 1):
         super().__init__()
         if centres.ndim != 2:
-            raise ValueError(f"MixtureBasis: centres must have shape (k, d), got {tuple(centres.shape)}")
+            raise ValueError(f"MixtureBasis: centres must have shape (C, d), got {tuple(centres.shape)}")
         d = centres.shape[1]
         if precision.shape != (d, d):
             raise ValueError(f"MixtureBasis: precision must have shape ({d}, {d}), got {tuple(precision.shape)}")
@@ -82,12 +82,12 @@ class MixtureBasis(nn.Module):
         return self.n_centres * self.n_local_features
 
     def responsibilities(self, x: Tensor) -> Tensor:
-        """alpha(x): (B, k). A softmax over log-weights, so points far from every centre stay finite.
+        """alpha(x): (B, C). A softmax over log-weights, so points far from every centre stay finite.
 
         -(x - mu)'S(x - mu) = -x'Sx + 2 x'S mu - mu'S mu, and the softmax ignores the per-row -x'Sx, so the
         logits are one (B, d) x (d, k) product.
         """
-        Smu = self.centres @ self.precision  # (k, d); S is symmetric
+        Smu = self.centres @ self.precision  # (C, d); S is symmetric
         logits = 2.0 * (x @ Smu.mT) - (Smu * self.centres).sum(-1)
         return torch.softmax(logits, dim=-1)
 
@@ -141,7 +141,7 @@ class MixtureBasis(nn.Module):
         """The model ``Phi(x) @ weights``: (B, n_out) for weights (K, n_out).
 
         Degree 1 never forms Phi: sum_k alpha_k (w0_k + w1_k'(x - mu_k)) = alpha @ (w0 - w1'mu) + x'(alpha @ w1),
-        two (B, k) products instead of a (B, K) basis.
+        two (B, C) products instead of a (B, K) basis.
         """
         if self.degree != 1:
             return self.features(x) @ weights

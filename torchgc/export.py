@@ -7,7 +7,7 @@ b(x)) and the closed-form control law; it loads with torch alone:
     u = policy(t, x)          # t: (B,), x: (B, d), both in the dtype of the export; u: (B, m)
 
 The batch dimension is dynamic. The time index is computed with tensor operations (floor, clamp, long),
-so it is not baked into the graph (``torch.jit.trace`` would bake it: see ECOSYSTEM.md).
+so it is not baked into the graph (``torch.jit.trace`` would bake it: docs/stack.md).
 """
 
 from __future__ import annotations

@@ -18,7 +18,7 @@ from torch import Tensor, nn
 
 from .basis import MixtureBasis
 
-__all__ = ["FeedbackPolicy", "MixturePolicy", "GradientPolicy", "load_policy"]
+__all__ = ["FeedbackPolicy", "MixturePolicy", "GradientPolicy", "ValuePolicy", "load_policy"]
 
 _FORMAT = "torchgc.policy/1"
 
@@ -75,11 +75,10 @@ class MixturePolicy(FeedbackPolicy):
         weights: (N + 1, ...) one fit per time step t_n = n dt (the shape is the subclass's to check).
         control_matrix, control_cost, dt: as for FeedbackPolicy.
         system: optional ``{"name": ..., "config": {...}}`` naming the system in the registry, stored on
-            save so that ``load_policy`` can rebuild b(x) without the caller passing it.
+            save so that ``torchgc.systems.load_system_policy`` can rebuild b(x).
         domain: optional ``(low, high)``, each (d,): the model is evaluated at x clamped to this box, so that
-            outside the region it was fitted on it is held at its value on the boundary. The local models
-            extrapolate with weights no fit constrains there; on scenario A2 a trajectory that left the box
-            grew to 1e137 within 80 steps.
+            outside the region it was fitted on it is held at its value on the boundary (``clamp_to``). The
+            local models extrapolate with weights that no fit constrains there.
     """
 
     def __init__(
@@ -104,6 +103,12 @@ class MixturePolicy(FeedbackPolicy):
     def _check(basis: MixtureBasis, weights: Tensor) -> None:
         """Raise ValueError unless ``weights`` fit ``basis`` (each subclass's model has its own shape)."""
         raise NotImplementedError
+
+    def clamp_to(self, low: Tensor | None, high: Tensor | None) -> None:
+        """From now on evaluate the model at x clamped to the box [low, high] (each (d,)); None removes it."""
+        if (low is None) != (high is None):
+            raise ValueError("clamp_to: give both low and high, or neither")
+        self.domain_low, self.domain_high = low, high
 
     def _in_domain(self, x: Tensor) -> Tensor:
         if self.domain_low is None:
@@ -150,33 +155,73 @@ class GradientPolicy(MixturePolicy):
         return self.basis(self._in_domain(x), self.weights[min(max(n, 0), self.n_steps)])
 
 
-def load_policy(
-    path: str | Path, control_matrix: Callable[[Tensor], Tensor] | None = None, map_location: Any = None
-) -> FeedbackPolicy:
-    """Rebuild a GradientPolicy saved by ``GradientPolicy.save`` (or a ValuePolicy, saved in the same format).
+class ValuePolicy(MixturePolicy):
+    """The value-collocation policy: v_n(x) = Phi(x) @ weights[n], p = grad v in closed form.
 
-    ``control_matrix`` defaults to the saved system's, rebuilt from the system registry.
+    Args:
+        basis: the mixture basis, degree 2.
+        weights: (N + 1, K), one fit per time step t_n = n dt.
+        control_matrix, control_cost, dt, system, domain: as for MixturePolicy (``domain`` clamps x before the
+            model is evaluated, holding v and p at their values on the box's boundary).
+
+    With alpha_k = softmax_k(-(x - mu_k)' S (x - mu_k)) and the local quadratic l_k(x) = c_k + b_k' e + e' Q_k e,
+    e = x - mu_k, the gradient is sum_k alpha_k [(s_k - sum_j alpha_j s_j) l_k + b_k + 2 Q_k e] with
+    s_k = -2 S e: plain tensor arithmetic, so the policy exports like the gradient policy.
     """
+
+    @staticmethod
+    def _check(basis: MixtureBasis, weights: Tensor) -> None:
+        if basis.degree != 2 or weights.ndim != 2 or weights.shape[1] != basis.n_features:
+            raise ValueError(
+                f"ValuePolicy: needs a degree-2 basis and weights of shape (N+1, {basis.n_features}), got degree "
+                f"{basis.degree} and weights {tuple(weights.shape)}"
+            )
+
+    def __init__(self, basis: MixtureBasis, weights: Tensor, *args: Any, **kwargs: Any):
+        super().__init__(basis, weights, *args, **kwargs)
+        d = basis.dim
+        # pair p = (i, j), i <= j, of the local features -> its symmetric matrix, so that the product
+        # coefficient c_p e_i e_j equals e' (c_p pair_matrix[p]) e.
+        rows, cols = torch.triu_indices(d, d)
+        pair = weights.new_zeros(len(rows), d, d)
+        for p, (i, j) in enumerate(zip(rows.tolist(), cols.tolist())):
+            pair[p, i, j] += 0.5
+            pair[p, j, i] += 0.5
+        self.register_buffer("pair_matrix", pair, persistent=False)
+
+    def value(self, t: Tensor, x: Tensor) -> Tensor:
+        """v(t, x): (B,)."""
+        x = self._in_domain(x)
+        return (self.basis.features(x) * self.weights[self.step_index(t)]).sum(-1)
+
+    def value_gradient(self, t: Tensor, x: Tensor) -> Tensor:
+        """p(t, x) = grad_x v: (B, d)."""
+        x = self._in_domain(x)
+        d, k = self.basis.dim, self.basis.n_centres
+        w = self.weights[self.step_index(t)].reshape(x.shape[0], k, -1)  # (B, k, L)
+        c, b = w[..., 0], w[..., 1 : 1 + d]
+        Q = torch.einsum("bkp,pij->bkij", w[..., 1 + d :], self.pair_matrix)
+        e = x[:, None, :] - self.basis.centres  # (B, k, d)
+        alpha = self.basis.responsibilities(x)  # (B, k)
+        s = -2.0 * e @ self.basis.precision  # S is symmetric
+        s_bar = torch.einsum("bk,bkd->bd", alpha, s)
+        Qe = torch.einsum("bkij,bkj->bki", Q, e)
+        local = c + (b * e).sum(-1) + (e * Qe).sum(-1)  # (B, k)
+        grad_local = b + 2.0 * Qe
+        return torch.einsum("bk,bkd->bd", alpha, (s - s_bar[:, None, :]) * local[..., None] + grad_local)
+
+
+def load_policy(
+    path: str | Path, control_matrix: Callable[[Tensor], Tensor], map_location: Any = None
+) -> MixturePolicy:
+    """Rebuild a policy saved by ``MixturePolicy.save``: a GradientPolicy, or a ValuePolicy for a degree-2
+    basis. ``control_matrix`` is the problem's b(x) (``torchgc.systems.load_system_policy`` rebuilds it
+    from the system the file names)."""
     state = torch.load(path, map_location=map_location, weights_only=True)
     if not isinstance(state, dict) or state.get("format") != _FORMAT:
         raise ValueError(f"load_policy: {path} is not a torchgc policy file (expected format {_FORMAT!r})")
-    if control_matrix is None:
-        if state["system"] is None:
-            raise ValueError(
-                f"load_policy: {path} names no system, so pass control_matrix= (the problem's b(x)) explicitly"
-            )
-        from .systems import build_problem
-
-        control_matrix = build_problem(
-            state["system"]["name"],
-            state["system"]["config"],
-            dtype=state["weights"].dtype,
-            device=state["weights"].device,
-        ).control_matrix
     basis = MixtureBasis(state["centres"], state["precision"], state["degree"])
-    cls = GradientPolicy
-    if state["degree"] == 2:  # a value model, written by value collocation (imported here: it imports this module)
-        from .value_collocation import ValuePolicy as cls
+    cls = ValuePolicy if state["degree"] == 2 else GradientPolicy
     return cls(
         basis, state["weights"], control_matrix, state["control_cost"], state["dt"], state["system"], state["domain"]
     )

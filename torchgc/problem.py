@@ -1,12 +1,17 @@
 """The control-affine stochastic optimal control problem (paper eqs. 1-6) and its shape contract.
 
-Notation, used throughout torchgc:
+Notation, used throughout torchgc (each letter means one thing):
 
     B      batch size (any number of states evaluated at once)
     d      state dimension            x: (B, d)
     m      control dimension          u: (B, m)
     k      noise dimension
     t      time, a (B,) tensor (one time per row), in [0, horizon]
+    N, n   the number of time steps N = horizon / dt, and a step index n (t_n = n dt)
+    C      kernel centres mu: (C, d);  L local features per centre;  K = C L basis functions (basis.py)
+    P      collocation points X: (P, d);  W_n weights at t_n: (K, d) for p, (K,) for v
+    p      the value gradient grad_x v; p0, p1, p2, p3: p and its x-derivatives at the points
+    a, M, D  the drift a(x), M = b q^{-1} b' and D = c c' (a0, a1, ...: their x-derivatives)
 
     dx = a(x) dt + b(x) u dt + c(x) dB
     r_t(x, u) = g_t(x) - 1/2 u' q u

@@ -1,4 +1,4 @@
-"""Obstacle and goal rewards (paper eq. 11, SPEC section 4), batched and differentiable by torch.func.
+"""Obstacle and goal rewards (paper eq. 11, docs/method.md §4), batched and differentiable by torch.func.
 
 Notation:
 
@@ -13,18 +13,21 @@ Obstacle centres may move: mu_i(t) = mu_i + v_i t.
 The exponent is evaluated as one matrix product, -q = f(t, p) @ C with quadratic features
 f = [vec(p p'), p, 1, t p, t, t^2] of p taken about the centres' mean, and C (F, n) collecting P_i, P_i mu_i,
 mu_i' P_i mu_i and their velocity terms. Broadcasting the differences p - mu_i instead, and differentiating
-through them, was 4-8x slower (measured on scenario A's 69 bumps), and the potential-field search and every
+through them, was several times slower on scenario A's 69 bumps, and the potential-field search and every
 rollout evaluate the reward at each step.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import torch
 from torch import Tensor
 
-__all__ = ["GaussianObstacles", "QuadraticGoal", "BoundaryPenalty", "bump_line"]
+from .problem import Problem, ProblemShapeError
+
+__all__ = ["GaussianObstacles", "QuadraticGoal", "BoundaryPenalty", "bump_line", "gaussian_quadrature", "smoothed"]
 
 
 def bump_line(start: Sequence[float], end: Sequence[float] | None, spacing: float) -> list[list[float]]:
@@ -160,3 +163,59 @@ class BoundaryPenalty:
         lo = torch.exp(-(((x - self.low + self.offset) / self.width) ** 2))
         hi = torch.exp(-(((x - self.high - self.offset) / self.width) ** 2))
         return -self.weight * (lo + hi).sum(-1)
+
+
+def gaussian_quadrature(std: Tensor, n: int) -> tuple[Tensor, Tensor]:
+    """Nodes (n^d, d) and weights (n^d,) of the tensor-product Gauss-Hermite rule for E[f(x + z)],
+    z ~ N(0, diag(std^2)): exact for polynomials of degree up to 2n - 1 in each coordinate.
+
+    The one-dimensional rule comes from the eigendecomposition of the probabilists' Hermite Jacobi matrix
+    (Golub-Welsch), so dtype and device follow ``std``.
+    """
+    off = torch.arange(1, n, dtype=std.dtype, device=std.device).sqrt()
+    nodes_1d, vecs = torch.linalg.eigh(torch.diag(off, 1) + torch.diag(off, -1))
+    weights_1d = vecs[0] ** 2
+    d = std.shape[0]
+    nodes = torch.cartesian_prod(*[nodes_1d] * d).reshape(-1, d) * std
+    weights = torch.cartesian_prod(*[weights_1d] * d).reshape(-1, d).prod(-1)
+    return nodes, weights
+
+
+def smoothed(problem: Problem, std: Sequence[float], nodes: int = 3) -> Problem:
+    """The problem with its state reward filtered by a Gaussian: g~(t, x) = E[g(t, x + z)], z ~ N(0, diag(std^2)).
+
+    A collocation scheme samples g at its points, so a feature narrower than their spacing aliases (a wall
+    seen steeply by one column and hardly by the next); solving the filtered problem spreads it over its
+    neighbours. Evaluate policies on the original problem. The filter is Gauss-Hermite quadrature with
+    ``nodes`` per dimension (the reward is evaluated nodes^d times as often); it is exact for polynomials up
+    to degree 2 nodes - 1, so quadratic rewards, and LQ solutions, are unchanged.
+
+    Args:
+        std: one standard deviation for every state dimension, or one per dimension, each >= 0.
+        nodes: Gauss-Hermite nodes per dimension, >= 1.
+    """
+    d = problem.state_dim
+    std = list(std)
+    if len(std) not in (1, d) or min(std) < 0:
+        raise ProblemShapeError(
+            f"smoothed: std must be one standard deviation >= 0 or one per state dimension ({d}), got {std}"
+        )
+    if nodes < 1:
+        raise ValueError(f"smoothed: nodes must be >= 1, got {nodes}")
+    z, w = gaussian_quadrature(torch.as_tensor(std, dtype=problem.dtype, device=problem.device).expand(d), nodes)
+    reward, gradient = problem.state_reward, problem.state_reward_gradient
+
+    def filtered(fn):
+        def mean(t: Tensor, x: Tensor) -> Tensor:
+            B = x.shape[0]
+            out = fn(t.repeat(len(w)), (x[None] + z[:, None]).reshape(-1, d))
+            return torch.einsum("n,nb...->b...", w, out.reshape(len(w), B, *out.shape[1:]))
+
+        return mean
+
+    return dataclasses.replace(
+        problem,
+        state_reward=filtered(reward),
+        state_reward_gradient=None if gradient is None else filtered(gradient),
+        name=f"{problem.name} (reward filtered, std {std})",
+    )

@@ -1,4 +1,4 @@
-"""Euler / Euler-Maruyama simulation of any feedback controller, and the average-reward metric (SPEC section 5).
+"""Euler / Euler-Maruyama simulation of any feedback controller, and the average-reward metric (docs/method.md §5).
 
 A controller is any callable ``(t: (B,), x: (B, d)) -> u: (B, m)``: a policy module, a baseline, a lambda.
 

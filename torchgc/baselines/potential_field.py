@@ -1,4 +1,4 @@
-"""The artificial potential field, the paper's baseline (SPEC section 5), and its vectorised weight search.
+"""The artificial potential field, the paper's baseline (docs/method.md §5), and its vectorised weight search.
 
 Notation (problem.py for the problem's):
 
@@ -27,7 +27,7 @@ __all__ = ["PotentialField", "PotentialFieldSearch", "search", "weight_grid"]
 
 
 def weight_grid(low: int, high: int, per_decade: int, zero: bool = False, dtype=torch.float64, device=None) -> Tensor:
-    """{10^(k / per_decade): k = low..high}, with 0 first when ``zero``: the grids of SCENARIOS.md."""
+    """{10^(k / per_decade): k = low..high}, with 0 first when ``zero``: the grids of docs/scenarios.md."""
     if high < low or per_decade < 1:
         raise ValueError(f"weight_grid: need low <= high and per_decade >= 1, got {low}, {high}, {per_decade}")
     k = torch.arange(low, high + 1, dtype=dtype, device=device)

@@ -30,7 +30,7 @@ class ConfigError(ValueError):
 
 @dataclass
 class GridConfig:
-    """``meshgrid(linspace(low_i, high_i, grid_i))`` flattened row-major (SCENARIOS.md conventions)."""
+    """``meshgrid(linspace(low_i, high_i, grid_i))`` flattened row-major (docs/scenarios.md conventions)."""
 
     low: list[float] = MISSING
     high: list[float] = MISSING
@@ -38,7 +38,7 @@ class GridConfig:
 
 
 # The solver block is the SolverSettings fields (one source of truth for names and defaults) plus the
-# geometry of the basis and the optional resolution sweep.
+# method, the geometry of the basis, the optional resolution sweep, the reward filter and the policy's domain.
 _hints = typing.get_type_hints(SolverSettings)
 SolverConfig = dataclasses.make_dataclass(
     "SolverConfig",
@@ -49,6 +49,10 @@ SolverConfig = dataclasses.make_dataclass(
         ("precision", list[list[float]], field(default=MISSING)),
         ("sweep", Optional[list[int]], field(default=None)),  # noqa: UP045
         ("sweep_scale_precision", bool, field(default=True)),
+        # Applied around the solve (build.solve_config): a problem transformation and a policy option.
+        ("reward_smoothing", Optional[list[float]], field(default=None)),  # noqa: UP045
+        ("reward_smoothing_nodes", int, field(default=3)),
+        ("clamp_to_domain", bool, field(default=False)),
     ]
     + [(f.name, _hints[f.name], field(default=f.default)) for f in dataclasses.fields(SolverSettings)],
 )

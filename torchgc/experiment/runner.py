@@ -7,7 +7,6 @@ Run directory contents: config.yaml (resolved), metrics.json, the tensorboard ev
 from __future__ import annotations
 
 import datetime
-import functools
 import json
 import time
 from pathlib import Path
@@ -18,25 +17,17 @@ from omegaconf import DictConfig, OmegaConf
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
-from ..basis import MixtureBasis, grid
 from ..export import export_onnx, export_policy, load_exported
 from ..rollout import evaluate
-from ..solver import DivergenceError, Solution, solve
+from ..solver import DivergenceError, Solution
 from ..systems import build_problem, config_dict, system_config, system_module
-from ..value_collocation import solve_value
-from .config import ConfigError, device, solver_settings, torch_dtype
+from .build import basis_and_points, config_grid, solve_config
+from .config import ConfigError, device, torch_dtype
 from .context import MethodResult, RunContext
 from .figures import run_figures
 from .methods import run_method
 
-__all__ = ["SOLVERS", "run", "new_run_dir", "reevaluate"]
-
-# solver.method -> backward pass with the signature of torchgc.solver.solve.
-SOLVERS = {
-    "gradient_collocation": solve,
-    "value_collocation": solve_value,  # eq. 13; value_collocation_derivatives: Sec. V
-    "value_collocation_derivatives": functools.partial(solve_value, residual="derivatives"),
-}
+__all__ = ["run", "new_run_dir", "reevaluate"]
 
 
 def new_run_dir(cfg: DictConfig, root: str | Path = "runs") -> Path:
@@ -49,35 +40,8 @@ def new_run_dir(cfg: DictConfig, root: str | Path = "runs") -> Path:
     return path
 
 
-def _grid(g: DictConfig, dtype, dev, n: int | None = None) -> torch.Tensor:
-    counts = list(g.grid) if n is None else [n] * len(g.grid)
-    return grid(list(g.low), list(g.high), counts, dtype=dtype, device=dev)
-
-
-def basis_and_points(cfg: DictConfig, dtype, dev, n: int | None = None) -> tuple[MixtureBasis, torch.Tensor]:
-    """The basis and collocation points of the solver block, or of an n^d grid for the sweep."""
-    s = cfg.solver
-    centres = _grid(s.centres, dtype, dev, n)
-    precision = torch.tensor(OmegaConf.to_container(s.precision), dtype=dtype, device=dev)
-    if n is not None and s.sweep_scale_precision:
-        # Keep the kernel width in proportion to the grid spacing: spacing scales as 1/(n - 1).
-        scale = torch.tensor([(n - 1) / (g - 1) for g in s.centres.grid], dtype=dtype, device=dev)
-        precision = precision * scale[:, None] * scale[None, :]
-    if s.collocation_points is None or n is not None:
-        points = centres
-    else:
-        points = _grid(s.collocation_points, dtype, dev)
-    try:
-        return MixtureBasis(centres, precision), points
-    except ValueError as e:
-        raise ConfigError(f"config block 'solver': {e}") from None
-
-
 def _solve(cfg: DictConfig, problem, basis, points, progress: bool, writer=None) -> Solution:
-    method = cfg.solver.method
-    if method not in SOLVERS:
-        raise ConfigError(f"config key 'solver.method': unknown {method!r}; known: {', '.join(sorted(SOLVERS))}")
-    bar = tqdm(total=problem.n_steps + 1, desc=f"{method} backward pass", disable=not progress, leave=False)
+    bar = tqdm(total=problem.n_steps + 1, desc=f"{cfg.solver.method} backward pass", disable=not progress, leave=False)
 
     def callback(n: int, info: dict[str, float]) -> None:
         bar.update(1)
@@ -87,7 +51,7 @@ def _solve(cfg: DictConfig, problem, basis, points, progress: bool, writer=None)
                 writer.add_scalar(f"fit/{key}", value, n)
 
     try:
-        return SOLVERS[method](problem, basis, points, solver_settings(cfg.solver), callback)
+        return solve_config(cfg, problem, basis, points, callback)
     finally:
         bar.close()
 
@@ -150,7 +114,7 @@ def run(cfg: DictConfig, run_dir: str | Path, progress: bool = True) -> dict[str
         raise ConfigError(f"config key 'problem.system': {e.args[0]}") from None
     problem = build_problem(system, sys_cfg, dtype=dtype, device=dev)
     basis, points = basis_and_points(cfg, dtype, dev)
-    starts = _grid(cfg.evaluation.starts, dtype, dev)
+    starts = config_grid(cfg.evaluation.starts, dtype, dev)
     if starts.shape[1] != problem.state_dim or basis.dim != problem.state_dim:
         raise ConfigError(
             f"config: solver.centres and evaluation.starts must be {problem.state_dim}-D for system {system!r}, "
@@ -273,6 +237,6 @@ def reevaluate(run_dir: str | Path) -> tuple[float, float]:
     torch.set_num_threads(cfg.threads)
     problem = build_problem(cfg.problem.system, system_config(cfg.problem.system, cfg.problem), dtype, dev)
     policy = load_exported(run_dir / "policy.pt2")
-    starts = _grid(cfg.evaluation.starts, dtype, dev)
+    starts = config_grid(cfg.evaluation.starts, dtype, dev)
     ev = evaluate(problem, policy, starts, cfg.evaluation.samples, cfg.evaluation.seed)
     return ev.avg_reward, recorded["methods"][cfg.solver.method]["avg_reward"]

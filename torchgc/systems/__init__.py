@@ -8,15 +8,17 @@ from __future__ import annotations
 
 import importlib
 from dataclasses import asdict
+from pathlib import Path
 from typing import Any
 
 import torch
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from ..policy import MixturePolicy, load_policy
 from ..problem import Problem
 
-__all__ = ["SYSTEMS", "system_module", "system_config", "build_problem", "config_dict"]
+__all__ = ["SYSTEMS", "system_module", "system_config", "build_problem", "config_dict", "load_system_policy"]
 
 # name -> module; modules are imported on first use so that, e.g., pytorch-kinematics loads only for the arm.
 SYSTEMS: dict[str, str] = {
@@ -61,3 +63,14 @@ def system_config(name: str, config: Any) -> Any:
 def config_dict(config: Any) -> dict[str, Any]:
     """A plain dict of a system Config, for saving alongside a policy."""
     return asdict(config)
+
+
+def load_system_policy(path: str | Path, map_location: Any = None) -> MixturePolicy:
+    """``torchgc.load_policy`` for a file that names its system (a policy saved by train.py): b(x) is rebuilt
+    from the registry, in the saved weights' dtype and device."""
+    state = torch.load(path, map_location=map_location, weights_only=True)
+    if not isinstance(state, dict) or not state.get("system"):
+        raise ValueError(f"load_system_policy: {path} names no system; use torchgc.load_policy(path, control_matrix)")
+    system, weights = state["system"], state["weights"]
+    problem = build_problem(system["name"], system["config"], dtype=weights.dtype, device=weights.device)
+    return load_policy(path, problem.control_matrix, map_location)

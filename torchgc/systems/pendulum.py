@@ -12,7 +12,7 @@ Notation: x = (theta, thetadot): (B, 2), u = tau: (B, 1).
 
 The terminal reward is deliberately not periodic in theta (no angle wrapping): theta = -pi and theta = 3 pi
 are different states, as in the paper. The paper prints ``+ thetadot^2``; the task asks for minimal terminal
-speed, so the speed term is a penalty (SPEC section 6).
+speed, so the speed term is a penalty (docs/scenarios.md C).
 """
 
 from __future__ import annotations

@@ -10,7 +10,7 @@ Notation (problem.py for the problem's):
     I      (z, F) fixed interpolation weights, so psi_j(theta) = sum_f I[j, f] o_f(theta): points (B, z, w)
     psi    the end effector, o_{F-1}(theta): (B, w)
 
-    g(t, theta)  = obstacles(t, psi_j(theta)) + joint-limit penalty(theta)       (eq. 11, SCENARIOS B)
+    g(t, theta)  = obstacles(t, psi_j(theta)) + joint-limit penalty(theta)       (eq. 11, docs/scenarios.md B)
     g_T(theta)   = -(psi(theta) - x*)' Lambda (psi(theta) - x*)
 
 With revolute joints the segment o_f o_{f+1} is rigid in frame f, so its length is the same in every
@@ -19,7 +19,7 @@ configuration and the points' arc lengths s_j = (j - 1/2) L / z are fixed along 
 Derivatives: the solver differentiates g and g_T by nested forward-mode ``torch.func.jvp``
 (derivatives.jet). The FK is therefore always called with ``analytical_grad=False``: pytorch-kinematics'
 default attaches a custom first-order backward that detaches the angles, which gives silently wrong
-second derivatives under autograd (ECOSYSTEM.md). ``torch.func.vmap`` over the FK fails (it writes in
+second derivatives under autograd (docs/stack.md). ``torch.func.vmap`` over the FK fails (it writes in
 place); jet needs no vmap because the FK is already batched over configurations.
 
 Precision: pytorch-kinematics 0.10 parses URDF origins as float32 (urdf.py, _convert_transform), so moving

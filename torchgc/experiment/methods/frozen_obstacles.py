@@ -13,7 +13,8 @@ from dataclasses import dataclass, field
 
 from ...rollout import evaluate
 from ...systems import build_problem
-from ..config import ConfigError, solver_settings
+from ..build import basis_and_points, solve_config
+from ..config import ConfigError
 from ..context import MethodResult, RunContext
 from . import grid_dp
 
@@ -38,11 +39,8 @@ def run(ctx: RunContext, config: Config) -> MethodResult:
         dp, _ = grid_dp.solve(ctx, frozen, config.grid_dp, "methods.frozen_obstacles.grid_dp")
         policy, solve_seconds = dp.policy, dp.solve_seconds
     else:
-        # The main solve's basis and collocation points (imported here: the runner imports the methods).
-        from ..runner import SOLVERS, basis_and_points
-
         basis, points = basis_and_points(ctx.cfg, ctx.problem.dtype, ctx.problem.device)
-        solution = SOLVERS[ctx.cfg.solver.method](frozen, basis, points, solver_settings(ctx.cfg.solver), None)
+        solution = solve_config(ctx.cfg, frozen, basis, points)
         policy, solve_seconds = solution.policy, solution.solve_seconds
     ev = evaluate(ctx.problem, policy, ctx.starts, ctx.samples, ctx.seed)
     metrics = {

@@ -1,6 +1,6 @@
 """The potential-field baseline as a reported method: the grid search over (w_o, w_g) and its winner.
 
-Defaults are scenario A's grids (SCENARIOS.md): w_o in {0} U {10^(k/4): k = -12..8}, w_g in
+Defaults are scenario A's grids (docs/scenarios.md): w_o in {0} U {10^(k/4): k = -12..8}, w_g in
 {10^(k/4): k = -12..4}.
 """
 

@@ -1,0 +1,359 @@
+"""The machinery every collocation scheme shares: settings, the fixed design and its solve, the HJB terms at
+the points, the Hessian post-processing and the backward loop (paper eqs. 14-19, Sec. V).
+
+Notation: problem.py. A scheme (gradient_collocation.py, value_collocation.py) supplies
+
+    design         the stacked rows of its least-squares fit at the fixed collocation points X: (P, d)
+    terminal()     the targets Y (R, n_out) of the fit at t_N, from g_T
+    step(n, W)     the targets at t_n from the weights W of t_{n+1}
+
+and ``backward_pass`` runs W_N = fit(terminal()), W_n = fit(step(n, W_{n+1})) for n = N-1 .. 0, checking
+each fit and watching the weights for divergence. The design is the same at every step, so it is factored
+once (Sec. V) and each fit is one matrix product.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import NamedTuple, Protocol
+
+import torch
+from torch import Tensor
+
+from .derivatives import jet
+from .problem import Problem, ProblemShapeError
+
+__all__ = [
+    "SolverSettings",
+    "DivergenceError",
+    "Design",
+    "HJBTerms",
+    "Scheme",
+    "ClampedHessian",
+    "clamp_hessian",
+    "check_inputs",
+    "backward_pass",
+]
+
+
+class DivergenceError(RuntimeError):
+    """The backward pass diverged or a fit failed; ``step`` is the time index n of the failed fit and
+    ``method`` the scheme that failed."""
+
+    def __init__(self, step: int, time: float, cause: str, method: str = "gradient collocation"):
+        super().__init__(f"{method} failed at step {step} (t = {time:.4g}): {cause}")
+        self.step = step
+        self.time = time
+        self.cause = cause
+        self.method = method
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    """Settings of the backward pass.
+
+    Args:
+        ridge: Tikhonov regularisation, relative to the largest eigenvalue of the normal matrix.
+        jacobian_weight: weight of the Jacobian rows against the value rows.
+        curvature_weight: weight of the rows that pull the fitted field's second derivatives to zero;
+            0 disables them.
+        agreement_weight: weight of the rows that pull neighbouring local models together (their values
+            and derivatives at the midpoint, MixtureBasis.neighbour_agreement); 0 disables them.
+        hessian_clamp: upper bound on the eigenvalues of the symmetrised target Jacobian (the value
+            Hessian, ``clamp_hessian``), or None for the paper's unclamped scheme.
+        max_growth: divergence when the weight norm exceeds this multiple of the largest norm of the
+            first two fits.
+        max_residual: a failed fit when the relative residual of the target rows exceeds it.
+        factorization: "cached" factors the design once; "lstsq" solves each step with
+            ``torch.linalg.lstsq`` (driver gelsd), the reference the cached solve is tested against.
+        targets: "eulerian" differentiates the advection term J_p' f at the points; "semi_lagrangian"
+            evaluates p_s and J_ps at x + dt f(x) instead, which needs the basis at moved points each step but
+            no second derivatives of the fitted field in the advection.
+    """
+
+    ridge: float = 1e-12
+    jacobian_weight: float = 0.5
+    curvature_weight: float = 0.15
+    agreement_weight: float = 0.02
+    hessian_clamp: float | None = 5.0
+    max_growth: float = 1e6
+    max_residual: float = 0.9
+    factorization: str = "cached"
+    targets: str = "eulerian"
+
+    def __post_init__(self) -> None:
+        if self.ridge < 0 or self.jacobian_weight <= 0 or self.curvature_weight < 0 or self.agreement_weight < 0:
+            raise ValueError(
+                "SolverSettings: ridge, curvature_weight and agreement_weight must be >= 0, jacobian_weight > 0"
+            )
+        if self.factorization not in ("cached", "lstsq"):
+            raise ValueError(f"SolverSettings: factorization must be 'cached' or 'lstsq', got {self.factorization!r}")
+        if self.targets not in ("eulerian", "semi_lagrangian"):
+            raise ValueError(f"SolverSettings: targets must be 'eulerian' or 'semi_lagrangian', got {self.targets!r}")
+        if self.max_growth <= 1 or not 0 < self.max_residual:
+            raise ValueError("SolverSettings: max_growth must be > 1 and max_residual > 0")
+
+
+class Design:
+    """The stacked design matrix A (R, K) at fixed collocation points and its ridge-regularised solve.
+
+    The first ``n_target_rows`` rows carry the fit's targets; the rest (curvature, agreement) are
+    regularising rows with target 0.
+    """
+
+    def __init__(self, blocks: list[Tensor], n_target_rows: int, settings: SolverSettings):
+        self.A = torch.cat(blocks, dim=0)
+        self.n_target_rows = n_target_rows
+        self.factorization = settings.factorization
+        normal = self.A.mT @ self.A
+        evals, evecs = torch.linalg.eigh(normal)
+        top = evals[-1]
+        rho = settings.ridge * top
+        # The conditioning of what is solved: the ridge-regularised normal equations. The design itself is
+        # often rank-deficient (wide kernels), where its own condition number is infinite.
+        self.condition_number = float(torch.sqrt((top + rho) / (evals[0].clamp_min(0.0) + rho)))
+        self.effective_rank = int((evals > max(float(rho), float(top) * torch.finfo(top.dtype).eps)).sum())
+        if self.factorization == "cached":
+            self.solve_matrix = (evecs / (evals + rho)) @ (evecs.mT @ self.A.mT)  # (K, R)
+        else:
+            eye = torch.eye(self.A.shape[1], dtype=self.A.dtype, device=self.A.device)
+            self.A_ridge = torch.cat([self.A, torch.sqrt(rho) * eye])
+
+    @property
+    def n_rows(self) -> int:
+        return self.A.shape[0]
+
+    def targets(self, *target_rows: Tensor) -> Tensor:
+        """The right-hand side (R, n_out): the target rows stacked, zeros for the regularising rows."""
+        Y = torch.cat(target_rows)
+        return torch.cat([Y, Y.new_zeros(self.n_rows - Y.shape[0], *Y.shape[1:])])
+
+    def solve(self, Y: Tensor) -> Tensor:
+        """W (K, n_out) minimising |A W - Y|^2 + ridge |W|^2."""
+        if self.factorization == "cached":
+            return self.solve_matrix @ Y
+        Y_ridge = torch.cat([Y, Y.new_zeros(self.A.shape[1], Y.shape[1])])
+        return torch.linalg.lstsq(self.A_ridge, Y_ridge, driver="gelsd" if Y.device.type == "cpu" else None).solution
+
+    def residual(self, W: Tensor, Y: Tensor) -> float:
+        """The relative residual of the target rows."""
+        r = self.n_target_rows
+        return float((self.A[:r] @ W - Y[:r]).norm() / Y[:r].norm().clamp_min(1e-300))
+
+
+class ClampedHessian(NamedTuple):
+    """The result of ``clamp_hessian``: the symmetrised, clamped Hessian (P, d, d), what the clamp removed
+    at each point, sum_k max(0, e_k - upper) (P,), and each point's largest eigenvalue before it (P,)."""
+
+    hessian: Tensor
+    removed: Tensor
+    top: Tensor
+
+    def info(self) -> dict:
+        """The fit's diagnostics: largest eigenvalue, share of points changed, per-point removal."""
+        return {
+            "max_hessian_eigenvalue": float(self.top.max()),
+            "clamped_fraction": float((self.removed > 0).to(self.top.dtype).mean()),
+            "clamp_removed": self.removed,
+        }
+
+
+def clamp_hessian(J: Tensor, upper: float | None) -> ClampedHessian:
+    """Symmetrise the Hessians J (P, d, d) and clamp their eigenvalues from above at ``upper`` (None: only
+    symmetrise).
+
+    The target value Hessian grows like a Riccati equation where the value has a convex kink; capping its
+    eigenvalues keeps the pass finite, at the price of the curvature it removes (reported per point).
+    Negative definite Hessians, e.g. every linear-quadratic one, are returned unchanged.
+    """
+    Js = 0.5 * (J + J.mT)
+    evals, evecs = torch.linalg.eigh(Js)
+    if upper is None:
+        return ClampedHessian(Js, evals.new_zeros(evals.shape[0]), evals[:, -1])
+    removed = (evals - upper).clamp_min(0.0).sum(-1)
+    return ClampedHessian((evecs * evals.clamp_max(upper)[:, None, :]) @ evecs.mT, removed, evals[:, -1])
+
+
+class HJBTerms:
+    """The problem's terms at fixed collocation points X (P, d), and the Hamiltonian (docs/method.md §2)
+
+        h(x) = g_s(x) + 1/2 p' M p + a' p + 1/2 Tr[D J_p],   M = b q^{-1} b',  D = c c'
+
+    with its x-derivatives, as contractions of p and its derivatives p0..p3 at X: p0 (P, d), p1[P, i, j] =
+    d_j p_i, p2 (P, d, d, d), p3 (P, d, d, d, d). Time-invariant terms are evaluated once.
+    """
+
+    def __init__(self, problem: Problem, X: Tensor):
+        self.problem, self.X = problem, X
+        self.stochastic = problem.stochastic
+        P, d = X.shape
+        N, dt = problem.n_steps, problem.dt
+        q_inv = torch.linalg.inv(problem.control_cost)
+        self.a0, self.a1, self.a2 = jet(problem.drift, X, 2)
+        self.M0, self.M1, self.M2 = jet(
+            lambda x: problem.control_matrix(x) @ q_inv @ problem.control_matrix(x).mT, X, 2
+        )
+        if self.stochastic:
+            self.D0, self.D1, self.D2 = jet(lambda x: problem.diffusion(x) @ problem.diffusion(x).mT, X, 2)
+
+        def reward_jets(times: Tensor) -> list[Tensor]:
+            """g, its gradient and Hessian at (s, X) for each s in times: (T, P), (T, P, d), (T, P, d, d)."""
+            ts = times.repeat_interleave(P)
+            g0, g1, g2 = jet(lambda x: problem.state_reward(ts, x), X.repeat(times.shape[0], 1), 2)
+            return [g0.reshape(-1, P), g1.reshape(-1, P, d), g2.reshape(-1, P, d, d)]
+
+        if problem.reward_depends_on_time:
+            # Row n holds g at s = t_{n+1}, the time the fit of step n reads; times are batched in chunks of
+            # about 20000 rows so that a time-varying reward costs a few calls, not one per step.
+            s_times = (torch.arange(N, dtype=X.dtype, device=X.device) + 1) * dt
+            chunks = [reward_jets(c) for c in s_times.split(max(1, 20000 // P))]
+            self.G = [torch.cat(parts) for parts in zip(*chunks)]
+        else:
+            self.G = reward_jets(X.new_zeros(1))
+        # Terms whose coefficients vanish at every point (zero drift, constant b) are skipped.
+        self.has_drift = bool(self.a0.any() or self.a1.any() or self.a2.any())
+        self.varying_b = bool(self.M1.any() or self.M2.any())
+
+    def reward(self, n: int) -> list[Tensor]:
+        """[g_s(X): (P,), its gradient (P, d), its Hessian (P, d, d)] for the fit of step n (s = t_{n+1})."""
+        i = n if self.problem.reward_depends_on_time else 0
+        return [G[i] for G in self.G]
+
+    def value(self, p0: Tensor, p1: Tensor | None, n: int) -> Tensor:
+        """h(X) for the fit of step n: (P,); p1 is needed only with noise."""
+        h = self.reward(n)[0] + 0.5 * torch.einsum("Pi,Pij,Pj->P", p0, self.M0, p0) + (self.a0 * p0).sum(-1)
+        if self.stochastic:
+            h = h + 0.5 * torch.einsum("Pij,Pij->P", self.D0, p1)
+        return h
+
+    def flow(self, p0: Tensor, p1: Tensor) -> tuple[Tensor, Tensor]:
+        """The optimal flow f = a + M p at X (P, d) and its Jacobian (P, d, d)."""
+        f = (self.M0 @ p0[:, :, None]).squeeze(-1)
+        Jf = self.M0 @ p1
+        if self.varying_b:
+            Jf = Jf + torch.einsum("Pi,Pilj->Plj", p0, self.M1)
+        if self.has_drift:
+            f, Jf = f + self.a0, Jf + self.a1
+        return f, Jf
+
+    def gradient(self, p0: Tensor, p1: Tensor, p2: Tensor, p3: Tensor | None, n: int) -> tuple[Tensor, Tensor]:
+        """grad_x h (P, d) and its Jacobian, the Hessian of h (P, d, d), for the fit of step n; p3 is needed
+        only with noise."""
+        _, g1, g2 = self.reward(n)
+        a0, a1, a2, M0, M1, M2 = self.a0, self.a1, self.a2, self.M0, self.M1, self.M2
+        Mp1 = M0 @ p1
+        pM0 = (p0[:, None, :] @ M0).squeeze(1)
+        grad_h = g1 + (p0[:, None, :] @ Mp1).squeeze(1)
+        H = g2 + p1.mT @ Mp1 + torch.einsum("Pi,Pijl->Pjl", pM0, p2)
+        if self.varying_b:
+            pM1 = torch.einsum("Pi,Pilj->Plj", p0, M1)
+            T = pM1.mT @ p1
+            grad_h = grad_h + 0.5 * (p0[:, None, :] @ pM1).squeeze(1)
+            H = H + T + T.mT + 0.5 * torch.einsum("Pi,Pijl->Pjl", p0, torch.einsum("Pr,Prijl->Pijl", p0, M2))
+        if self.has_drift:
+            grad_h = grad_h + (p0[:, None, :] @ a1).squeeze(1) + (a0[:, None, :] @ p1).squeeze(1)
+            ap = a1.mT @ p1
+            H = H + torch.einsum("Pijl,Pi->Pjl", a2, p0) + ap + ap.mT + torch.einsum("Pi,Pijl->Pjl", a0, p2)
+        if self.stochastic:
+            D0, D1, D2 = self.D0, self.D1, self.D2
+            grad_h = grad_h + 0.5 * (torch.einsum("Pilj,Pil->Pj", D1, p1) + torch.einsum("Pil,Pilj->Pj", D0, p2))
+            D1p2 = torch.einsum("Pirj,Pirl->Pjl", D1, p2)
+            H = H + 0.5 * (
+                torch.einsum("Pirjl,Pir->Pjl", D2, p1) + D1p2 + D1p2.mT + torch.einsum("Pir,Pirjl->Pjl", D0, p3)
+            )
+        return grad_h, H
+
+
+class Scheme(Protocol):
+    """What a collocation scheme gives the backward loop (module docstring)."""
+
+    method: str
+    design: Design
+    weight_shape: tuple[int, ...]
+
+    def terminal(self) -> tuple[Tensor, dict]: ...
+
+    def step(self, n: int, W: Tensor) -> tuple[Tensor, dict]: ...
+
+
+def check_inputs(problem: Problem, basis_dim: int, X: Tensor, like: Tensor, caller: str) -> None:
+    """The collocation points X against the problem, and against the basis's dimension and dtype (``like``)."""
+    if X.ndim != 2 or X.shape[1] != problem.state_dim or basis_dim != problem.state_dim:
+        raise ProblemShapeError(
+            f"{caller}: collocation points must be (P, {problem.state_dim}) and the basis {problem.state_dim}-D, "
+            f"got points {tuple(X.shape)} and basis dimension {basis_dim}"
+        )
+    problem.check(X)
+    if like.dtype != X.dtype or like.device != X.device:
+        raise ProblemShapeError(f"{caller}: basis and collocation points must share dtype and device")
+
+
+def _fit(scheme: Scheme, Y: Tensor, info: dict, n: int, dt: float, max_residual: float) -> tuple[Tensor, dict]:
+    """The checked fit of targets Y at step n: finite targets and weights, residual within max_residual."""
+    t_n = n * dt
+    if not torch.isfinite(Y).all():
+        raise DivergenceError(
+            n, t_n, "non-finite targets: the dynamics, rewards or the previous fit gave NaN/inf", scheme.method
+        )
+    W = scheme.design.solve(Y)
+    if not torch.isfinite(W).all():
+        raise DivergenceError(n, t_n, "the least-squares fit returned non-finite weights", scheme.method)
+    residual = scheme.design.residual(W, Y)
+    if residual > max_residual:
+        raise DivergenceError(
+            n,
+            t_n,
+            f"the fit explains too little of its targets (relative residual {residual:.3g} > max_residual "
+            f"{max_residual}); the design is singular or the targets are not representable",
+            scheme.method,
+        )
+    return W, info | {"residual": residual, "weight_norm": float(W.norm())}
+
+
+def backward_pass(
+    problem: Problem,
+    scheme: Scheme,
+    settings: SolverSettings,
+    callback: Callable[[int, dict[str, float]], None] | None = None,
+) -> tuple[Tensor, dict[str, Tensor], Tensor | None]:
+    """Run the fits from n = N down to 0 and watch the weights for divergence.
+
+    Returns the weights (N+1, *scheme.weight_shape), the (N+1,) diagnostics (residual, weight_norm,
+    max_hessian_eigenvalue, clamped_fraction) and the per-point sum over the fits of what the Hessian clamp
+    removed (None when the scheme's fits have no clamp step).
+    """
+    N, dt = problem.n_steps, problem.dt
+    like = scheme.design.A
+    weights = like.new_empty(N + 1, *scheme.weight_shape)
+    diag = {
+        key: torch.zeros(N + 1, dtype=torch.float64)
+        for key in ("residual", "weight_norm", "max_hessian_eigenvalue", "clamped_fraction")
+    }
+    clamp_removed = None
+    W, info = _fit(scheme, *scheme.terminal(), N, dt, settings.max_residual)
+    reference_norm = info["weight_norm"]
+    for n in range(N, -1, -1):
+        if n < N:
+            W, info = _fit(scheme, *scheme.step(n, weights[n + 1]), n, dt, settings.max_residual)
+            if n == N - 1:
+                reference_norm = max(reference_norm, info["weight_norm"])
+            elif info["weight_norm"] > settings.max_growth * max(reference_norm, torch.finfo(like.dtype).tiny):
+                raise DivergenceError(
+                    n,
+                    n * dt,
+                    f"the weights grew by a factor {info['weight_norm'] / reference_norm:.3g} "
+                    f"(max_growth {settings.max_growth:g}); the largest target Hessian eigenvalue was "
+                    f"{info['max_hessian_eigenvalue']:.3g}; enable or lower solver.hessian_clamp, raise "
+                    "solver.curvature_weight, or use a smaller dt",
+                    scheme.method,
+                )
+        weights[n] = W.reshape(scheme.weight_shape)
+        removed = info.pop("clamp_removed", None)
+        if removed is not None:
+            clamp_removed = removed if clamp_removed is None else clamp_removed + removed
+        for key, value in info.items():
+            diag[key][n] = value
+        if callback is not None:
+            callback(n, info)
+    return weights, diag, clamp_removed

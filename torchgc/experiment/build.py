@@ -1,0 +1,71 @@
+"""From a config to the library's objects: the basis and collocation points, and the configured solve."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from ..basis import MixtureBasis, grid
+from ..problem import Problem
+from ..rewards import smoothed
+from ..solver import SOLVERS, Solution, solve
+from .config import ConfigError, solver_settings
+
+__all__ = ["config_grid", "basis_and_points", "solver_problem", "solve_config"]
+
+
+def config_grid(g: DictConfig, dtype, dev, n: int | None = None) -> torch.Tensor:
+    """The points of a grid block ({low, high, grid}), or of an n^d grid over the same box."""
+    counts = list(g.grid) if n is None else [n] * len(g.grid)
+    return grid(list(g.low), list(g.high), counts, dtype=dtype, device=dev)
+
+
+def basis_and_points(cfg: DictConfig, dtype, dev, n: int | None = None) -> tuple[MixtureBasis, torch.Tensor]:
+    """The basis and collocation points of the solver block, or of an n^d grid for the sweep."""
+    s = cfg.solver
+    centres = config_grid(s.centres, dtype, dev, n)
+    precision = torch.tensor(OmegaConf.to_container(s.precision), dtype=dtype, device=dev)
+    if n is not None and s.sweep_scale_precision:
+        # Keep the kernel width in proportion to the grid spacing: spacing scales as 1/(n - 1).
+        scale = torch.tensor([(n - 1) / (g - 1) for g in s.centres.grid], dtype=dtype, device=dev)
+        precision = precision * scale[:, None] * scale[None, :]
+    if s.collocation_points is None or n is not None:
+        points = centres
+    else:
+        points = config_grid(s.collocation_points, dtype, dev)
+    try:
+        return MixtureBasis(centres, precision), points
+    except ValueError as e:
+        raise ConfigError(f"config block 'solver': {e}") from None
+
+
+def solver_problem(cfg: DictConfig, problem: Problem) -> Problem:
+    """The problem the solver block solves: ``problem`` with its state reward filtered when
+    solver.reward_smoothing is set (policies are evaluated on ``problem`` itself)."""
+    s = cfg.solver
+    if s.reward_smoothing is None:
+        return problem
+    try:
+        return smoothed(problem, list(s.reward_smoothing), s.reward_smoothing_nodes)
+    except ValueError as e:
+        raise ConfigError(f"config key 'solver.reward_smoothing': {e}") from None
+
+
+def solve_config(
+    cfg: DictConfig,
+    problem: Problem,
+    basis: MixtureBasis,
+    points: torch.Tensor,
+    callback: Callable[[int, dict[str, float]], None] | None = None,
+) -> Solution:
+    """``torchgc.solve`` as the solver block says: its method and settings, on the problem with its reward
+    filtered (solver.reward_smoothing), the policy clamped to the points' box (solver.clamp_to_domain)."""
+    s = cfg.solver
+    if s.method not in SOLVERS:
+        raise ConfigError(f"config key 'solver.method': unknown {s.method!r}; known: {', '.join(sorted(SOLVERS))}")
+    solution = solve(solver_problem(cfg, problem), basis, points, solver_settings(s), callback, method=s.method)
+    if s.clamp_to_domain:
+        solution.policy.clamp_to(points.amin(0), points.amax(0))
+    return solution

@@ -1,0 +1,98 @@
+"""Gradient collocation (paper eqs. 14-17): fit p_t = grad_x v_t, a degree-1 mixture, step by step.
+
+Notation: problem.py. With s = t + dt and p_s known, the targets at the collocation points X are
+
+    F(x)   = (1 - dt/tau) p_s(x) + dt grad_x h(x)                                   (HJBTerms: h, grad h)
+    grad h = J_ps' f + src,   f = a + M p_s the optimal flow,   src = g1 + 1/2 p_s' dM p_s + J_a' p_s + noise
+    semi-Lagrangian targets:  F(x) = p_s(x + dt f) - dt/tau p_s(x) + dt src(x)
+
+and the fit of step n matches, for every component i of p at every point,
+
+    p_t(X) ~ F(X)                                   value rows                       (eq. 14)
+    w_j J_pt(X) ~ w_j clamp(J_F(X))                 Jacobian rows, the clamped value Hessian (eq. 15)
+    w_c d2 p_t(X) ~ 0                               curvature rows (SolverSettings.curvature_weight)
+    w_a D W_t ~ 0                                   neighbouring local models agree (agreement_weight)
+
+The design [Phi; w_j dPhi; w_c d2Phi; w_a D] is the same for every component and every step. On
+linear-quadratic problems p is linear (every local model the same affine map) and the value Hessian negative
+definite, so neither the curvature and agreement rows nor the clamp change the exact answer; elsewhere the
+rows remove combinations of overlapping kernels that cancel at the points, and the clamp keeps the Riccati
+growth of the Hessian at a kink finite (docs/method.md).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from ._collocation import Design, HJBTerms, SolverSettings, clamp_hessian
+from .basis import MixtureBasis
+from .derivatives import jet
+from .policy import GradientPolicy
+from .problem import Problem
+
+__all__ = ["GradientCollocation"]
+
+
+class GradientCollocation:
+    """The gradient-collocation scheme on a degree-1 ``basis`` at collocation points X (P, d)."""
+
+    method = "gradient collocation"
+    policy_class = GradientPolicy
+
+    def __init__(self, problem: Problem, basis: MixtureBasis, X: Tensor, settings: SolverSettings):
+        if basis.degree != 1:
+            raise ValueError("solve: gradient collocation needs a degree-1 basis (local linear features)")
+        self.problem, self.basis, self.X, self.settings = problem, basis, X, settings
+        P, d = X.shape
+        self.weight_shape = (basis.n_features, d)
+        self.decay = 1.0 if problem.discount is None else 1.0 - problem.dt / problem.discount
+        stochastic = problem.stochastic
+        # The basis and its x-derivatives at the fixed points, stacked so that one product gives p and its
+        # derivatives up to d2 p (d3 p with noise) at X.
+        Phi = basis.features_jet(X, 3 if stochastic else 2)
+        rows, cols = torch.triu_indices(d, d, device=X.device)
+        blocks = [Phi[0], settings.jacobian_weight * Phi[1].reshape(P * d, -1)]
+        if settings.curvature_weight > 0:
+            blocks.append(settings.curvature_weight * Phi[2][:, rows, cols].reshape(P * len(rows), -1))
+        if settings.agreement_weight > 0:
+            blocks.append(settings.agreement_weight * basis.neighbour_agreement())
+        self.design = Design(blocks, P * (1 + d), settings)
+        self.terms = HJBTerms(problem, X)
+        self.n_derivatives = 1 + d + d * d + (d**3 if stochastic else 0)
+        self.Phi_stack = torch.cat(
+            [Phi[0][:, None], Phi[1]] + [T.reshape(P, d**k, -1) for k, T in enumerate(Phi) if k >= 2], 1
+        )
+        self.Phi_stack = self.Phi_stack.reshape(P * self.n_derivatives, -1)
+
+    def _targets(self, F: Tensor, JF: Tensor) -> tuple[Tensor, dict]:
+        """The right-hand side for value targets F (P, d) and Jacobian targets JF[P, i, j] = d_j F_i."""
+        clamped = clamp_hessian(JF, self.settings.hessian_clamp)
+        P, d = F.shape
+        jacobian_rows = self.settings.jacobian_weight * clamped.hessian.permute(0, 2, 1).reshape(P * d, d)
+        return self.design.targets(F, jacobian_rows), clamped.info()
+
+    def terminal(self) -> tuple[Tensor, dict]:
+        _, g1, g2 = jet(self.problem.terminal_reward, self.X, 2)
+        return self._targets(g1, g2)
+
+    def step(self, n: int, W: Tensor) -> tuple[Tensor, dict]:
+        P, d = self.X.shape
+        dt, decay = self.problem.dt, self.decay
+        p = (self.Phi_stack @ W).reshape(P, self.n_derivatives, d).transpose(1, 2)  # (P, i, derivative index)
+        p0, p1 = p[:, :, 0], p[:, :, 1 : 1 + d]
+        p2 = p[:, :, 1 + d : 1 + d + d * d].reshape(P, d, d, d)
+        p3 = p[:, :, 1 + d + d * d :].reshape(P, d, d, d, d) if self.problem.stochastic else None
+        grad_h, H = self.terms.gradient(p0, p1, p2, p3, n)
+        if self.settings.targets == "eulerian":
+            return self._targets(decay * p0 + dt * grad_h, decay * p1 + dt * H)
+        # Semi-Lagrangian: p_s is read at the foot of the characteristic y = x + dt f(x) instead of advected,
+        # and the sources stay at x. The discount stays at x too, so that the step is the Riccati recursion
+        # exactly on linear-quadratic problems.
+        f, Jf = self.terms.flow(p0, p1)
+        src = grad_h - (p1.mT @ f[:, :, None]).squeeze(-1)
+        Jsrc = H - torch.einsum("Pijl,Pi->Pjl", p2, f) - p1.mT @ Jf
+        Py = self.basis.features_jet(self.X + dt * f, 1)
+        py0, py1 = Py[0] @ W, torch.einsum("PjK,Ki->Pij", Py[1], W)
+        F = py0 - (1.0 - decay) * p0 + dt * src
+        return self._targets(F, py1 + dt * py1 @ Jf - (1.0 - decay) * p1 + dt * Jsrc)
