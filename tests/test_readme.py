@@ -2,6 +2,12 @@
 
 import re
 
+import torch
+
+from torchgc import evaluate, grid
+from torchgc.baselines.riccati import linear_riccati_policy
+from torchgc.systems import system_config
+
 from .helpers import ROOT
 
 
@@ -9,9 +15,14 @@ def test_readme_python_example_runs(capsys):
     text = (ROOT / "README.md").read_text()
     blocks = re.findall(r"```python\n(.*?)```", text, re.S)
     assert blocks, "README has no python example"
-    exec(compile(blocks[0], "README.md", "exec"), {})
-    printed = capsys.readouterr().out.strip().splitlines()[-1]
-    assert -1.1 < float(printed) < -0.9  # the LQ average reward, -1.0163 (Riccati)
+    namespace: dict = {}
+    exec(compile(blocks[0], "README.md", "exec"), namespace)
+    printed = float(capsys.readouterr().out.strip().splitlines()[-1])
+    # the example's LQ problem: its policy must earn what the exact Riccati policy earns from the same starts
+    problem = namespace["problem"]
+    exact = linear_riccati_policy(problem, system_config("linear", namespace["problem_config"]))
+    reference = evaluate(problem, exact, grid([-1.5, -1.5], [1.5, 1.5], [7, 7], dtype=torch.float64)).avg_reward
+    assert abs(printed - reference) < 1e-6 * abs(reference)
 
 
 def test_ci_runs_the_readme_test_command():
