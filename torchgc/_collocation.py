@@ -182,9 +182,12 @@ class HJBTerms:
 
     with its x-derivatives, as contractions of p and its derivatives p0..p3 at X: p0 (P, d), p1[P, i, j] =
     d_j p_i, p2 (P, d, d, d), p3 (P, d, d, d, d). Time-invariant terms are evaluated once.
+
+    With ``copies`` G > 1 every term is laid out G times over (goal-major rows, (G P, ...)), so that the
+    fields of G goals that share dynamics and state reward are stepped by the same contractions.
     """
 
-    def __init__(self, problem: Problem, X: Tensor):
+    def __init__(self, problem: Problem, X: Tensor, copies: int = 1):
         self.problem, self.X = problem, X
         self.stochastic = problem.stochastic
         P, d = X.shape
@@ -214,6 +217,12 @@ class HJBTerms:
         # Terms whose coefficients vanish at every point (zero drift, constant b) are skipped.
         self.has_drift = bool(self.a0.any() or self.a1.any() or self.a2.any())
         self.varying_b = bool(self.M1.any() or self.M2.any())
+        if copies > 1:
+            names = ["a0", "a1", "a2", "M0", "M1", "M2"] + (["D0", "D1", "D2"] if self.stochastic else [])
+            for name in names:
+                t = getattr(self, name)
+                setattr(self, name, t.repeat(copies, *[1] * (t.ndim - 1)))
+            self.G = [t.repeat(1, copies, *[1] * (t.ndim - 2)) for t in self.G]
 
     def reward(self, n: int) -> list[Tensor]:
         """[g_s(X): (P,), its gradient (P, d), its Hessian (P, d, d)] for the fit of step n (s = t_{n+1})."""

@@ -13,7 +13,9 @@ and the fit of step n matches, for every component i of p at every point,
     w_c d2 p_t(X) ~ 0                               curvature rows (SolverSettings.curvature_weight)
     w_a D W_t ~ 0                                   neighbouring local models agree (agreement_weight)
 
-The design [Phi; w_j dPhi; w_c d2Phi; w_a D] is the same for every component and every step. On
+The design [Phi; w_j dPhi; w_c d2Phi; w_a D] is the same for every component, every step and every goal:
+G goals (a problem with n_goals = G) are fitted at once, with weights (K, G d) whose column g d + i is goal
+g's component i, and their targets computed together by folding the goals into the batch of points. On
 linear-quadratic problems p is linear (every local model the same affine map) and the value Hessian negative
 definite, so neither the curvature and agreement rows nor the clamp change the exact answer; elsewhere the
 rows remove combinations of overlapping kernels that cancel at the points, and the clamp keeps the Riccati
@@ -45,7 +47,10 @@ class GradientCollocation:
             raise ValueError("solve: gradient collocation needs a degree-1 basis (local linear features)")
         self.problem, self.basis, self.X, self.settings = problem, basis, X, settings
         P, d = X.shape
-        self.weight_shape = (basis.n_features, d)
+        self.goals = G = problem.n_goals
+        if G > 1 and settings.targets != "eulerian":
+            raise ValueError("solve: several goals are solved with solver.targets: eulerian only")
+        self.weight_shape = (basis.n_features, G * d)
         self.decay = 1.0 if problem.discount is None else 1.0 - problem.dt / problem.discount
         stochastic = problem.stochastic
         # The basis and its x-derivatives at the fixed points, stacked so that one product gives p and its
@@ -58,7 +63,7 @@ class GradientCollocation:
         if settings.agreement_weight > 0:
             blocks.append(settings.agreement_weight * basis.neighbour_agreement())
         self.design = Design(blocks, P * (1 + d), settings)
-        self.terms = HJBTerms(problem, X)
+        self.terms = HJBTerms(problem, X, copies=G)
         self.n_derivatives = 1 + d + d * d + (d**3 if stochastic else 0)
         self.Phi_stack = torch.cat(
             [Phi[0][:, None], Phi[1]] + [T.reshape(P, d**k, -1) for k, T in enumerate(Phi) if k >= 2], 1
@@ -66,20 +71,27 @@ class GradientCollocation:
         self.Phi_stack = self.Phi_stack.reshape(P * self.n_derivatives, -1)
 
     def _targets(self, F: Tensor, JF: Tensor) -> tuple[Tensor, dict]:
-        """The right-hand side for value targets F (P, d) and Jacobian targets JF[P, i, j] = d_j F_i."""
+        """The right-hand side for value targets F (G P, d) and Jacobian targets JF[G P, i, j] = d_j F_i, the
+        goals' rows goal-major; the rows of the fit hold every goal's targets side by side, (P, G d)."""
         clamped = clamp_hessian(JF, self.settings.hessian_clamp)
-        P, d = F.shape
-        jacobian_rows = self.settings.jacobian_weight * clamped.hessian.permute(0, 2, 1).reshape(P * d, d)
-        return self.design.targets(F, jacobian_rows), clamped.info()
+        G, (P, d) = self.goals, self.X.shape
+        values = F.reshape(G, P, d).permute(1, 0, 2).reshape(P, G * d)
+        jacobian = clamped.hessian.reshape(G, P, d, d).permute(1, 3, 0, 2).reshape(P * d, G * d)
+        info = clamped.info() | {"clamp_removed": clamped.removed.reshape(G, P).sum(0)}
+        return self.design.targets(values, self.settings.jacobian_weight * jacobian), info
 
     def terminal(self) -> tuple[Tensor, dict]:
         _, g1, g2 = jet(self.problem.terminal_reward, self.X, 2)
+        if self.goals > 1:  # (P, G, ...) -> goal-major rows
+            g1, g2 = (g.transpose(0, 1).reshape(-1, *g.shape[2:]) for g in (g1, g2))
         return self._targets(g1, g2)
 
     def step(self, n: int, W: Tensor) -> tuple[Tensor, dict]:
-        P, d = self.X.shape
+        G, (P, d) = self.goals, self.X.shape
         dt, decay = self.problem.dt, self.decay
-        p = (self.Phi_stack @ W).reshape(P, self.n_derivatives, d).transpose(1, 2)  # (P, i, derivative index)
+        # p and its derivatives at X for every goal: (G P, i, derivative index)
+        p = (self.Phi_stack @ W).reshape(P, self.n_derivatives, G, d).permute(2, 0, 3, 1).reshape(G * P, d, -1)
+        P = G * P
         p0, p1 = p[:, :, 0], p[:, :, 1 : 1 + d]
         p2 = p[:, :, 1 + d : 1 + d + d * d].reshape(P, d, d, d)
         p3 = p[:, :, 1 + d + d * d :].reshape(P, d, d, d, d) if self.problem.stochastic else None

@@ -21,7 +21,7 @@ Notation, used throughout torchgc (each letter means one thing):
     control_matrix  b(x):    (B, d)    -> (B, d, m)
     diffusion       c(x):    (B, d)    -> (B, d, k)   (optional)
     state_reward    g_t(x):  (B,),(B,d)-> (B,)
-    terminal_reward g_T(x):  (B, d)    -> (B,)
+    terminal_reward g_T(x):  (B, d)    -> (B,), or (B, G) for G goals solved at once (n_goals = G)
     control_cost    q:       (m, m) symmetric positive definite
 
 Every callable is batched over rows and row-independent: row b of the output depends on row b of the input
@@ -64,6 +64,9 @@ class Problem:
             grad_x g_T(x), ``(B,),(B, d) -> (B, d)`` and ``(B, d) -> (B, d)``, for controllers that need them
             at every step (``reward_gradients``); reverse mode when None. ``check`` compares them with it.
         name: for messages and logs.
+        n_goals: G > 1 when ``terminal_reward`` returns (B, G): G problems that differ only in their terminal
+            reward (goals), solved in one backward pass that shares the design and its factorisation
+            (``torchgc.solve`` then returns one policy per goal). ``for_goal(g)`` is goal g's own problem.
     """
 
     state_dim: int
@@ -80,6 +83,7 @@ class Problem:
     state_reward_gradient: Callable[[Tensor, Tensor], Tensor] | None = None
     terminal_reward_gradient: Callable[[Tensor], Tensor] | None = None
     name: str = "problem"
+    n_goals: int = 1
 
     def __post_init__(self) -> None:
         q = self.control_cost
@@ -96,6 +100,22 @@ class Problem:
             raise ValueError(f"{self.name}: horizon / dt must be an integer, got {self.horizon} / {self.dt} = {n}")
         if self.discount is not None and self.discount <= 0:
             raise ValueError(f"{self.name}: discount tau must be positive or None, got {self.discount}")
+        if self.n_goals < 1 or (self.n_goals > 1 and self.terminal_reward_gradient is not None):
+            raise ValueError(
+                f"{self.name}: n_goals must be >= 1 (got {self.n_goals}), and a problem with several goals takes "
+                "no terminal_reward_gradient"
+            )
+
+    def for_goal(self, g: int) -> Problem:
+        """Goal g's own problem (its terminal reward the g-th column), for evaluating its policy."""
+        if not 0 <= g < self.n_goals:
+            raise ValueError(f"{self.name}: goal index must be in [0, {self.n_goals}), got {g}")
+        if self.n_goals == 1:
+            return self
+        rewards = self.terminal_reward
+        return dataclasses.replace(
+            self, terminal_reward=lambda x: rewards(x)[:, g], n_goals=1, name=f"{self.name} (goal {g})"
+        )
 
     @property
     def control_dim(self) -> int:
@@ -162,7 +182,7 @@ class Problem:
             "drift": (self.drift(x), (B, d)),
             "control_matrix": (self.control_matrix(x), (B, d, m)),
             "state_reward": (self.state_reward(t0, x), (B,)),
-            "terminal_reward": (self.terminal_reward(x), (B,)),
+            "terminal_reward": (self.terminal_reward(x), (B,) if self.n_goals == 1 else (B, self.n_goals)),
         }
         if self.diffusion is not None:
             c = self.diffusion(x)

@@ -20,14 +20,22 @@ rollout evaluate the reward at each step.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from torch import Tensor
 
 from .problem import Problem, ProblemShapeError
 
-__all__ = ["GaussianObstacles", "QuadraticGoal", "BoundaryPenalty", "bump_line", "gaussian_quadrature", "smoothed"]
+__all__ = [
+    "GaussianObstacles",
+    "QuadraticGoal",
+    "BoundaryPenalty",
+    "bump_line",
+    "gaussian_quadrature",
+    "smoothed",
+    "with_goals",
+]
 
 
 def bump_line(start: Sequence[float], end: Sequence[float] | None, spacing: float) -> list[list[float]]:
@@ -129,21 +137,27 @@ class GaussianObstacles:
 
 
 class QuadraticGoal:
-    """g_T = -(p - target)' Lambda (p - target) for end points p: (B, w) -> (B,)."""
+    """g_T = -(p - target)' Lambda (p - target) for end points p: (B, w) -> (B,); for G targets (G, w) at
+    once, (B, G) (the terminal rewards of a problem with n_goals = G)."""
 
     def __init__(self, target: Tensor, weight: Tensor):
-        w = target.shape[0]
-        if weight.shape != (w, w):
-            raise ValueError(f"QuadraticGoal: weight Lambda must be ({w}, {w}), got {tuple(weight.shape)}")
+        w = target.shape[-1]
+        if target.ndim not in (1, 2) or weight.shape != (w, w):
+            raise ValueError(
+                f"QuadraticGoal: target must be (w,) or (G, w) and weight Lambda (w, w), got {tuple(target.shape)} "
+                f"and {tuple(weight.shape)}"
+            )
         self.target = target
         self.weight = weight
 
     def __call__(self, points: Tensor) -> Tensor:
-        e = points - self.target
+        e = (points if self.target.ndim == 1 else points[:, None, :]) - self.target
         return -((e @ self.weight) * e).sum(-1)
 
     def gradient(self, points: Tensor) -> Tensor:
-        """d g_T / dp: (B, w)."""
+        """d g_T / dp: (B, w) (one target only)."""
+        if self.target.ndim != 1:
+            raise ValueError("QuadraticGoal.gradient: defined for one target; several goals take reverse mode")
         return -(points - self.target) @ (self.weight + self.weight.mT)
 
 
@@ -218,4 +232,25 @@ def smoothed(problem: Problem, std: Sequence[float], nodes: int = 3) -> Problem:
         state_reward=filtered(reward),
         state_reward_gradient=None if gradient is None else filtered(gradient),
         name=f"{problem.name} (reward filtered, std {std})",
+    )
+
+
+def with_goals(
+    problem: Problem,
+    goals: Sequence[Sequence[float]],
+    weight: Tensor,
+    end_point: Callable[[Tensor], Tensor] | None = None,
+) -> Problem:
+    """``problem`` with G terminal rewards -(psi(x) - x*_g)' Lambda (psi(x) - x*_g), one per goal x*_g of
+    ``goals`` (G, w), in place of its own: G problems sharing dynamics and state reward, solved in one backward
+    pass (``Problem.n_goals``). ``end_point`` is psi, (B, d) -> (B, w); None: the state itself."""
+    f = dict(dtype=problem.dtype, device=problem.device)
+    goal = QuadraticGoal(torch.tensor(goals, **f), weight.to(**f))
+    psi = end_point or (lambda x: x)
+    return dataclasses.replace(
+        problem,
+        terminal_reward=lambda x: goal(psi(x)),
+        terminal_reward_gradient=None,
+        n_goals=len(goals),
+        name=f"{problem.name} ({len(goals)} goals)",
     )

@@ -67,6 +67,8 @@ def rollout(
         raise ValueError(f"rollout: starts must have shape (B, {problem.state_dim}), got {tuple(starts.shape)}")
     if problem.stochastic and generator is None:
         raise ValueError("rollout: the problem is stochastic; pass a seeded torch.Generator")
+    if problem.n_goals > 1:
+        raise ValueError(f"rollout: the problem has {problem.n_goals} goals; roll out one with problem.for_goal(g)")
     N, dt = problem.n_steps, problem.dt
     B = starts.shape[0]
     states = starts.new_empty(N + 1, B, problem.state_dim)

@@ -47,13 +47,15 @@ SOLVERS: dict[str, Callable] = {
 class Solution:
     """The result of ``solve``: the policy and the per-step diagnostics of its fit.
 
-    ``diagnostics`` holds (N+1,) tensors indexed by step n: ``residual`` (relative residual of the target
-    rows), ``weight_norm``, ``max_hessian_eigenvalue`` (before the clamp) and ``clamped_fraction`` (share of
-    collocation points whose target Hessian was clamped). ``condition_number`` is that of the
-    ridge-regularised fit (the square root of the normal matrix's, with the ridge added), ``effective_rank``
-    the number of design directions the ridge does not suppress. ``clamp_removed`` (P,) sums over the pass
-    what the Hessian clamp took off the target Hessian's eigenvalues at each of the ``collocation_points``
-    (P, d): where the stabiliser changed the problem (None when the fits have no clamp step).
+    ``policies`` holds one policy per goal of the problem (``Problem.n_goals``), ``policy`` the first (the
+    only one of a single-goal problem). ``diagnostics`` holds (N+1,) tensors indexed by step n: ``residual``
+    (relative residual of the target rows), ``weight_norm``, ``max_hessian_eigenvalue`` (before the clamp)
+    and ``clamped_fraction`` (share of collocation points whose target Hessian was clamped).
+    ``condition_number`` is that of the ridge-regularised fit (the square root of the normal matrix's, with
+    the ridge added), ``effective_rank`` the number of design directions the ridge does not suppress.
+    ``clamp_removed`` (P,) sums over the pass and the goals what the Hessian clamp took off the target
+    Hessian's eigenvalues at each of the ``collocation_points`` (P, d): where the stabiliser changed the
+    problem (None when the fits have no clamp step).
     """
 
     policy: MixturePolicy
@@ -67,6 +69,7 @@ class Solution:
     setup_seconds: float = 0.0
     settings: SolverSettings = field(default_factory=SolverSettings)
     method: str = "gradient_collocation"
+    policies: list[MixturePolicy] = field(default_factory=list)
 
 
 def solve(
@@ -102,15 +105,20 @@ def solve(
     scheme = SOLVERS[method](problem, basis, X, settings)
     setup_seconds = time.perf_counter() - start
     weights, diagnostics, removed = backward_pass(problem, scheme, settings, callback)
-    policy = scheme.policy_class(scheme.basis, weights, problem.control_matrix, problem.control_cost, problem.dt)
+    goal_weights = weights.chunk(problem.n_goals, dim=-1) if problem.n_goals > 1 else [weights]
+    policies = [
+        scheme.policy_class(scheme.basis, w.contiguous(), problem.control_matrix, problem.control_cost, problem.dt)
+        for w in goal_weights
+    ]
     return Solution(
-        policy=policy,
+        policy=policies[0],
+        policies=policies,
         diagnostics=diagnostics,
         collocation_points=X,
         clamp_removed=removed,
         condition_number=scheme.design.condition_number,
         effective_rank=scheme.design.effective_rank,
-        n_parameters=weights[0].numel(),
+        n_parameters=weights[0].numel() // problem.n_goals,
         solve_seconds=time.perf_counter() - start,
         setup_seconds=setup_seconds,
         settings=settings,

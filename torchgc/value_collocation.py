@@ -65,6 +65,8 @@ class ValueCollocation:
                 "value collocation implements the Eulerian targets of eq. 13 only, got solver.targets="
                 f"{settings.targets!r}; set solver.targets: eulerian"
             )
+        if problem.n_goals > 1:
+            raise ValueError("value collocation solves one goal at a time; pass problem.for_goal(g)")
         if basis.degree == 1:
             basis = MixtureBasis(basis.centres, basis.precision, degree=2)
         self.problem, self.basis, self.X, self.settings = problem, basis, X, settings

@@ -38,11 +38,22 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from .. import rewards
 from ..problem import Problem, time_grid
 from ..rewards import BoundaryPenalty, QuadraticGoal
 from .point_mass import ObstacleLine, obstacles
 
-__all__ = ["Config", "JointLimits", "ArmKinematics", "load_chain", "kinematics", "build", "clearance", "summarize"]
+__all__ = [
+    "Config",
+    "JointLimits",
+    "ArmKinematics",
+    "load_chain",
+    "kinematics",
+    "build",
+    "with_goals",
+    "clearance",
+    "summarize",
+]
 
 Matrix = list[list[float]]
 
@@ -221,6 +232,13 @@ def build(config: Config, dtype=torch.float64, device="cpu") -> Problem:
         reward_depends_on_time=obs is not None and obs.moving,
         name="planar_arm",
     )
+
+
+def with_goals(problem: Problem, config: Config, goals: list[list[float]]) -> Problem:
+    """``problem`` (built from ``config``) with one terminal reward per end-effector goal in ``goals`` (G, w)
+    (``torchgc.rewards.with_goals``): G problems solved in one backward pass."""
+    arm = kinematics(config, problem.dtype, problem.device)
+    return rewards.with_goals(problem, goals, torch.tensor(config.goal_weight), arm.end_effector)
 
 
 def clearance(obs, t: Tensor, points: Tensor) -> Tensor:
