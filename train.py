@@ -8,6 +8,11 @@
 
 Outputs go to runs/<name>-<timestamp>/ (config.yaml, metrics.json, tensorboard events, policy files, PNGs);
 watch them with ``tensorboard --logdir runs``. Config keys: docs/CONFIG.md.
+
+Exit codes: 0 success; 2 a bad config, override, option or run directory (nothing is written: the whole
+config is checked first); 3 a failed solve (the run directory holds config.yaml and metrics.json with
+"status": "failed", the method, the step and the cause, and no policy file); 1 --evaluate found a different
+average reward.
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "point_mass_u.yam
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="YAML config (default: %(default)s)")
+    parser.add_argument("--config", type=Path, default=None, help=f"YAML config (default: {DEFAULT_CONFIG})")
     parser.add_argument("--run-dir", type=Path, default=None, help="output directory (default: runs/<name>-<time>)")
     parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
     parser.add_argument(
@@ -35,6 +40,15 @@ def main(argv: list[str] | None = None) -> int:
     from torchgc.solver import DivergenceError
 
     if args.evaluate is not None:
+        given = [f"--{k.replace('_', '-')}" for k in ("config", "run_dir") if getattr(args, k) is not None]
+        given += ["overrides"] if args.overrides else []
+        if given:
+            print(
+                f"error: --evaluate re-evaluates a run as it was configured; it takes no {' or '.join(given)} "
+                "(start a new run to change the config)",
+                file=sys.stderr,
+            )
+            return 2
         try:
             now, recorded = reevaluate(args.evaluate)
         except ConfigError as e:
@@ -48,14 +62,14 @@ def main(argv: list[str] | None = None) -> int:
         return 0 if same else 1
 
     try:
-        cfg = load_config(args.config, args.overrides)
+        cfg = load_config(args.config or DEFAULT_CONFIG, args.overrides)
         run_dir = args.run_dir or new_run_dir(cfg)
         metrics = run(cfg, run_dir, progress=not args.no_progress)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except DivergenceError as e:
-        print(f"error: {e}\nno policy was written; see {run_dir}/metrics.json", file=sys.stderr)
+        print(f"error: {e} (no policy was written; see {run_dir}/metrics.json)", file=sys.stderr)
         return 3
     print(f"run directory: {run_dir}")
     for name, m in metrics["methods"].items():

@@ -16,6 +16,8 @@ is far better conditioned on domains away from the origin.
 
 from __future__ import annotations
 
+import math
+import operator
 from collections.abc import Sequence
 
 import torch
@@ -28,12 +30,48 @@ __all__ = ["MixtureBasis", "grid"]
 
 def grid(low: Sequence[float], high: Sequence[float], n: Sequence[int], *, dtype=None, device=None) -> Tensor:
     """The points of ``meshgrid(linspace(low_i, high_i, n_i)..., indexing="ij")`` flattened row-major: (prod n, d)."""
-    if not (len(low) == len(high) == len(n)):
-        raise ValueError(f"grid: low, high and n must have the same length, got {len(low)}, {len(high)}, {len(n)}")
-    if any(int(ni) < 1 for ni in n):
-        raise ValueError(f"grid: every n must be at least 1, got {list(n)}")
+    _check_grid(low, high, n, dtype)
     axes = [torch.linspace(lo, hi, int(ni), dtype=dtype, device=device) for lo, hi, ni in zip(low, high, n)]
     return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, len(axes))
+
+
+def _check_grid(low: Sequence[float], high: Sequence[float], n: Sequence[int], dtype) -> None:
+    """The arguments of ``grid``: equal non-zero lengths, finite corners, whole counts >= 1, a float dtype."""
+    if not (len(low) == len(high) == len(n)) or len(n) == 0:
+        raise ValueError(
+            f"grid: low, high and n must be non-empty and of the same length, got {len(low)}, {len(high)}, {len(n)}"
+        )
+    try:
+        finite = all(math.isfinite(float(v)) for v in (*low, *high))
+    except (TypeError, ValueError):
+        finite = False
+    if not finite:
+        raise ValueError(f"grid: low and high must be finite numbers, got {list(low)} and {list(high)}")
+    try:
+        counts = [operator.index(ni) for ni in n]  # ints (numpy's too); a float such as 2.7 is refused
+    except TypeError:
+        counts = [0]
+    if min(counts) < 1:
+        raise ValueError(f"grid: every n must be a whole number >= 1 (points per axis), got {list(n)}")
+    if dtype is not None and not dtype.is_floating_point:
+        raise ValueError(f"grid: dtype must be a floating-point dtype (the points are real), got {dtype}")
+
+
+def _check_basis(centres: Tensor, precision: Tensor) -> None:
+    """MixtureBasis' arguments: finite floating-point tensors, centres (k, d), precision (d, d) SPD."""
+    for arg, t in (("centres", centres), ("precision", precision)):
+        if not isinstance(t, Tensor) or not t.is_floating_point():
+            got = f"a {t.dtype} tensor" if isinstance(t, Tensor) else type(t).__name__
+            raise ValueError(f"MixtureBasis: {arg} must be a floating-point tensor, got {got}; pass torch.tensor(...)")
+        if not torch.isfinite(t).all():
+            raise ValueError(f"MixtureBasis: {arg} must be finite")
+    if centres.ndim != 2 or centres.shape[0] < 1:
+        raise ValueError(f"MixtureBasis: centres must have shape (k, d) with k >= 1, got {tuple(centres.shape)}")
+    d = centres.shape[1]
+    if precision.shape != (d, d):
+        raise ValueError(f"MixtureBasis: precision must have shape ({d}, {d}), got {tuple(precision.shape)}")
+    if not torch.allclose(precision, precision.mT) or torch.linalg.eigvalsh(precision).min() <= 0:
+        raise ValueError("MixtureBasis: precision must be symmetric positive definite")
 
 
 class MixtureBasis(nn.Module):
@@ -47,13 +85,8 @@ class MixtureBasis(nn.Module):
 
     def __init__(self, centres: Tensor, precision: Tensor, degree: int = 1):
         super().__init__()
-        if centres.ndim != 2:
-            raise ValueError(f"MixtureBasis: centres must have shape (k, d), got {tuple(centres.shape)}")
+        _check_basis(centres, precision)
         d = centres.shape[1]
-        if precision.shape != (d, d):
-            raise ValueError(f"MixtureBasis: precision must have shape ({d}, {d}), got {tuple(precision.shape)}")
-        if not torch.allclose(precision, precision.mT) or torch.linalg.eigvalsh(precision).min() <= 0:
-            raise ValueError("MixtureBasis: precision must be symmetric positive definite")
         if degree not in (1, 2):
             raise ValueError(f"MixtureBasis: degree must be 1 or 2, got {degree}")
         self.degree = degree

@@ -12,6 +12,7 @@ so it is not baked into the graph (``torch.jit.trace`` would bake it: see ECOSYS
 
 from __future__ import annotations
 
+import zipfile
 from pathlib import Path
 
 import torch
@@ -43,8 +44,20 @@ def export_policy(policy: nn.Module, path: str | Path, state_dim: int) -> Path:
 
 
 def load_exported(path: str | Path) -> nn.Module:
-    """The callable module of an exported program: ``module(t, x) -> u``."""
-    return torch.export.load(str(path)).module()
+    """The callable module of an exported program: ``module(t, x) -> u``.
+
+    A missing, truncated or foreign file raises ValueError naming it (checked as a zip archive first:
+    torch.export.load logs a traceback before it fails).
+    """
+    path = Path(path)
+    if not path.is_file() or not zipfile.is_zipfile(path):
+        raise ValueError(f"load_exported: {path} is missing, truncated or not a torch.export program (.pt2)")
+    try:
+        return torch.export.load(str(path)).module()
+    except Exception as e:  # torch raises RuntimeError, KeyError or zip errors for a damaged archive
+        raise ValueError(
+            f"load_exported: cannot read {path} ({type(e).__name__}: {e}); export the policy again"
+        ) from None
 
 
 def export_onnx(policy: nn.Module, path: str | Path, state_dim: int) -> Path:

@@ -9,6 +9,7 @@ same mapping survives ``torch.export``.
 
 from __future__ import annotations
 
+import pickle
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -59,7 +60,37 @@ class FeedbackPolicy(nn.Module):
 
     def forward(self, t: Tensor, x: Tensor) -> Tensor:
         """u = q^{-1} b(x)' p(t, x): (B, m)."""
+        self._check_inputs(t, x)
         return self._control_law(x, self.value_gradient(t, x))
+
+    def _check_inputs(self, t: Tensor, x: Tensor) -> None:
+        """t: (B,) and x: (B, d) tensors in the policy's dtype and on its device (shape checks only, so the
+        check survives torch.export); ValueError naming the argument and the fix otherwise."""
+        q = self.control_cost
+        for arg, v, ndim in (("t", t, 1), ("x", x, 2)):
+            if not isinstance(v, Tensor):
+                raise ValueError(f"{type(self).__name__}: {arg} must be a tensor, got {type(v).__name__}")
+            if v.ndim != ndim:
+                want = "(B,)" if arg == "t" else "(B, d)"
+                raise ValueError(f"{type(self).__name__}: {arg} must have shape {want}, got {tuple(v.shape)}")
+            if v.dtype != q.dtype or v.device != q.device:
+                raise ValueError(
+                    f"{type(self).__name__}: {arg} is {v.dtype} on {v.device} but the policy is {q.dtype} on "
+                    f"{q.device}; pass {arg}.to(dtype={q.dtype}, device='{q.device}')"
+                )
+        if t.shape[0] != x.shape[0]:
+            raise ValueError(
+                f"{type(self).__name__}: t and x need the same batch size B (one time per state), got "
+                f"{tuple(t.shape)} and {tuple(x.shape)}"
+            )
+        dim = self.state_dim
+        if dim is not None and x.shape[1] != dim:
+            raise ValueError(f"{type(self).__name__}: x must have shape (B, {dim}), got {tuple(x.shape)}")
+
+    @property
+    def state_dim(self) -> int | None:
+        """d where the policy knows it (its model's), else None."""
+        return None
 
     def control_at_step(self, n: int, x: Tensor) -> Tensor:
         """``forward`` at t = n dt for every row (what a simulation on the time grid asks for)."""
@@ -104,6 +135,10 @@ class MixturePolicy(FeedbackPolicy):
     def _check(basis: MixtureBasis, weights: Tensor) -> None:
         """Raise ValueError unless ``weights`` fit ``basis`` (each subclass's model has its own shape)."""
         raise NotImplementedError
+
+    @property
+    def state_dim(self) -> int:
+        return self.basis.dim
 
     def _in_domain(self, x: Tensor) -> Tensor:
         if self.domain_low is None:
@@ -157,7 +192,10 @@ def load_policy(
 
     ``control_matrix`` defaults to the saved system's, rebuilt from the system registry.
     """
-    state = torch.load(path, map_location=map_location, weights_only=True)
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=True)
+    except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as e:
+        raise ValueError(f"load_policy: cannot read {path} (missing, truncated or not a torch file: {e})") from None
     if not isinstance(state, dict) or state.get("format") != _FORMAT:
         raise ValueError(f"load_policy: {path} is not a torchgc policy file (expected format {_FORMAT!r})")
     if control_matrix is None:

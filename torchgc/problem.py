@@ -26,6 +26,7 @@ only. That is what lets torchgc take per-row derivatives of them with forward-mo
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 
 import torch
@@ -35,7 +36,15 @@ __all__ = ["Problem", "ProblemShapeError"]
 
 
 class ProblemShapeError(ValueError):
-    """A problem callable returned a tensor of the wrong shape, dtype or device."""
+    """A problem argument, or what a problem callable returned, has the wrong shape, dtype, device or value.
+
+    ``argument`` names the offending argument of Problem (``"dt"``, ``"control_cost"``, ...) when the error
+    is in one, else None.
+    """
+
+    def __init__(self, message: str, argument: str | None = None):
+        super().__init__(message)
+        self.argument = argument
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,19 +87,38 @@ class Problem:
 
     def __post_init__(self) -> None:
         q = self.control_cost
+        if not isinstance(q, Tensor) or not q.is_floating_point():
+            raise ProblemShapeError(
+                f"{self.name}: control_cost q must be a floating-point (m, m) tensor, got {type(q).__name__}"
+                + (f" of {q.dtype}" if isinstance(q, Tensor) else ""),
+                "control_cost",
+            )
         if q.ndim != 2 or q.shape[0] != q.shape[1]:
-            raise ProblemShapeError(f"{self.name}: control_cost q must be a square (m, m) tensor, got {tuple(q.shape)}")
-        if not torch.allclose(q, q.mT):
-            raise ProblemShapeError(f"{self.name}: control_cost q must be symmetric")
+            raise ProblemShapeError(
+                f"{self.name}: control_cost q must be a square (m, m) tensor, got {tuple(q.shape)}", "control_cost"
+            )
+        if not torch.isfinite(q).all() or not torch.allclose(q, q.mT):
+            raise ProblemShapeError(f"{self.name}: control_cost q must be finite and symmetric", "control_cost")
         if torch.linalg.eigvalsh(q).min() <= 0:
-            raise ProblemShapeError(f"{self.name}: control_cost q must be positive definite")
-        if self.horizon <= 0 or self.dt <= 0:
-            raise ValueError(f"{self.name}: horizon and dt must be positive, got {self.horizon}, {self.dt}")
+            raise ProblemShapeError(f"{self.name}: control_cost q must be positive definite", "control_cost")
+        if isinstance(self.state_dim, bool) or not isinstance(self.state_dim, int) or self.state_dim < 1:
+            raise ProblemShapeError(
+                f"{self.name}: state_dim must be a positive int, got {self.state_dim!r}", "state_dim"
+            )
+        for arg in ("horizon", "dt"):
+            value = getattr(self, arg)
+            if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+                raise ProblemShapeError(f"{self.name}: {arg} must be a positive finite number, got {value!r}", arg)
         n = self.horizon / self.dt
         if abs(n - round(n)) > 1e-6 * max(1.0, n):
-            raise ValueError(f"{self.name}: horizon / dt must be an integer, got {self.horizon} / {self.dt} = {n}")
-        if self.discount is not None and self.discount <= 0:
-            raise ValueError(f"{self.name}: discount tau must be positive or None, got {self.discount}")
+            raise ProblemShapeError(
+                f"{self.name}: horizon / dt must be an integer, got {self.horizon} / {self.dt} = {n}", "dt"
+            )
+        tau = self.discount
+        if tau is not None and (not isinstance(tau, (int, float)) or not math.isfinite(tau) or tau <= 0):
+            raise ProblemShapeError(
+                f"{self.name}: discount tau must be positive and finite or None, got {tau!r}", "discount"
+            )
 
     @property
     def control_dim(self) -> int:

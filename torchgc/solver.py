@@ -42,6 +42,7 @@ polynomials up to degree 2n - 1), so a quadratic reward's gradient and Hessian, 
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -58,10 +59,12 @@ __all__ = ["SolverSettings", "Solution", "DivergenceError", "gaussian_quadrature
 
 
 class DivergenceError(RuntimeError):
-    """The backward pass diverged or the fit failed; ``step`` is the time index n of the failed fit."""
+    """The backward pass diverged or the fit failed; ``step`` is the time index n of the failed fit and
+    ``method`` names the method that failed."""
 
     def __init__(self, step: int, time: float, cause: str, method: str = "gradient collocation"):
         super().__init__(f"{method} failed at step {step} (t = {time:.4g}): {cause}")
+        self.method = method
         self.step = step
         self.time = time
         self.cause = cause
@@ -114,20 +117,32 @@ class SolverSettings:
     reward_smoothing_nodes: int = 3
 
     def __post_init__(self) -> None:
-        if self.ridge < 0 or self.jacobian_weight <= 0 or self.curvature_weight < 0 or self.agreement_weight < 0:
-            raise ValueError(
-                "SolverSettings: ridge, curvature_weight and agreement_weight must be >= 0, jacobian_weight > 0"
-            )
+        # One message per field, naming it first (the experiment layer maps it to the config key solver.<field>).
+        bounds = {  # field: (lower bound, bound included)
+            "ridge": (0.0, True),
+            "jacobian_weight": (0.0, False),
+            "curvature_weight": (0.0, True),
+            "agreement_weight": (0.0, True),
+            "max_growth": (1.0, False),
+            "max_residual": (0.0, False),
+        }
+        for name, (low, included) in bounds.items():
+            value = getattr(self, name)
+            if not math.isfinite(value) or (value < low if included else value <= low):
+                raise ValueError(
+                    f"SolverSettings: {name} must be a finite number {'>=' if included else '>'} {low:g}, got {value}"
+                )
+        if self.hessian_clamp is not None and not math.isfinite(self.hessian_clamp):
+            raise ValueError(f"SolverSettings: hessian_clamp must be a finite number or None, got {self.hessian_clamp}")
         if self.factorization not in ("cached", "lstsq"):
             raise ValueError(f"SolverSettings: factorization must be 'cached' or 'lstsq', got {self.factorization!r}")
         if self.targets not in ("eulerian", "semi_lagrangian"):
             raise ValueError(f"SolverSettings: targets must be 'eulerian' or 'semi_lagrangian', got {self.targets!r}")
-        if self.max_growth <= 1 or not 0 < self.max_residual:
-            raise ValueError("SolverSettings: max_growth must be > 1 and max_residual > 0")
-        if self.reward_smoothing is not None and (len(self.reward_smoothing) == 0 or min(self.reward_smoothing) < 0):
+        smoothing = self.reward_smoothing
+        if smoothing is not None and (len(smoothing) == 0 or not all(math.isfinite(s) and s >= 0 for s in smoothing)):
             raise ValueError(
-                f"SolverSettings: reward_smoothing must be None or a non-empty list of standard deviations >= 0, "
-                f"got {self.reward_smoothing!r}"
+                f"SolverSettings: reward_smoothing must be None or a non-empty list of finite standard deviations "
+                f">= 0, got {smoothing!r}"
             )
         if self.reward_smoothing_nodes < 1:
             raise ValueError(f"SolverSettings: reward_smoothing_nodes must be >= 1, got {self.reward_smoothing_nodes}")

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any, Optional
 
 import torch
+import yaml
 from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
@@ -88,14 +89,27 @@ def _key_error(e: OmegaConfBaseException) -> ConfigError:
 
 def _read_with_parents(path: Path, seen: tuple[Path, ...] = ()) -> list[DictConfig]:
     """The YAML at ``path`` preceded by the file its ``extends:`` key names (relative to it), recursively."""
+    if path.is_dir():
+        raise ConfigError(f"config file {path} is a directory; pass a YAML file such as configs/lqr.yaml")
     if not path.is_file():
         raise ConfigError(f"config file {path} does not exist")
     if path.resolve() in seen:
         raise ConfigError(f"config file {path}: 'extends' forms a cycle")
-    raw = OmegaConf.load(path)
+    try:
+        raw = OmegaConf.load(path)
+    except yaml.YAMLError as e:
+        where = getattr(e, "problem_mark", None)
+        line = f" at line {where.line + 1}, column {where.column + 1}" if where is not None else ""
+        raise ConfigError(f"config file {path}: not valid YAML{line}: {getattr(e, 'problem', None) or e}") from None
+    except (OmegaConfBaseException, UnicodeDecodeError) as e:
+        raise ConfigError(f"config file {path}: {str(e).splitlines()[0]}") from None
+    if not isinstance(raw, DictConfig):
+        raise ConfigError(f"config file {path}: the top level must be a mapping of keys (name:, problem:, ...)")
     parent = raw.pop("extends", None)
     if parent is None:
         return [raw]
+    if not isinstance(parent, str):
+        raise ConfigError(f"config key 'extends' in {path}: must be a file path, got {parent!r}")
     return _read_with_parents(path.parent / parent, (*seen, path.resolve())) + [raw]
 
 
@@ -105,6 +119,12 @@ def load_config(path: str | Path | None, overrides: list[str] = (), base: DictCo
     Also checks what the schema cannot: the problem names a system, dtype and device are valid, and grids
     match the problem's dimension where it is known.
     """
+    for item in overrides:
+        key = item.split("=", 1)[0].strip()
+        if "=" not in item or not key:
+            raise ConfigError(
+                f"override {item!r} is not key=value: write e.g. solver.ridge=1e-10 (key=null to unset a key)"
+            )
     try:
         schema = OmegaConf.structured(RunConfig)
         layers = [schema]
@@ -117,6 +137,8 @@ def load_config(path: str | Path | None, overrides: list[str] = (), base: DictCo
         OmegaConf.to_container(cfg, throw_on_missing=True)
     except OmegaConfBaseException as e:
         raise _key_error(e) from None
+    if not isinstance(cfg.problem, DictConfig):
+        raise ConfigError(f"config key 'problem': must be a mapping (system: ..., and its keys), got {cfg.problem!r}")
     if "system" not in cfg.problem:
         raise ConfigError("config key 'problem.system' is missing: name a system (see torchgc.systems.SYSTEMS)")
     if cfg.dtype not in ("float32", "float64"):

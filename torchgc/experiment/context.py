@@ -33,8 +33,8 @@ class RunContext:
     starts: Tensor
     samples: int
     seed: int
-    solution: Solution
-    run_dir: Path
-    writer: Any
+    solution: Solution | None = None  # None while the run's inputs are checked, before the solve
+    run_dir: Path | None = None
+    writer: Any = None
     results: dict[str, MethodResult] = field(default_factory=dict)
     sweep: list[dict[str, Any]] = field(default_factory=list)

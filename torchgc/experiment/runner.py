@@ -9,27 +9,29 @@ from __future__ import annotations
 import datetime
 import functools
 import json
+import math
 import time
 from pathlib import Path
 from typing import Any
 
 import torch
+import yaml
 from omegaconf import DictConfig, OmegaConf
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
-from ..basis import MixtureBasis, grid
 from ..export import export_onnx, export_policy, load_exported
 from ..rollout import evaluate
 from ..solver import DivergenceError, Solution, solve
-from ..systems import build_problem, config_dict, system_config, system_module
+from ..systems import config_dict, system_module
 from ..value_collocation import solve_value
-from .config import ConfigError, device, solver_settings, torch_dtype
+from .config import ConfigError, load_config, solver_settings
 from .context import MethodResult, RunContext
 from .figures import run_figures
 from .methods import run_method
+from .validate import basis_and_points, validate
 
-__all__ = ["SOLVERS", "run", "new_run_dir", "reevaluate"]
+__all__ = ["SOLVERS", "run", "new_run_dir", "reevaluate", "basis_and_points", "check_run_dir"]
 
 # solver.method -> backward pass with the signature of torchgc.solver.solve.
 SOLVERS = {
@@ -49,34 +51,8 @@ def new_run_dir(cfg: DictConfig, root: str | Path = "runs") -> Path:
     return path
 
 
-def _grid(g: DictConfig, dtype, dev, n: int | None = None) -> torch.Tensor:
-    counts = list(g.grid) if n is None else [n] * len(g.grid)
-    return grid(list(g.low), list(g.high), counts, dtype=dtype, device=dev)
-
-
-def basis_and_points(cfg: DictConfig, dtype, dev, n: int | None = None) -> tuple[MixtureBasis, torch.Tensor]:
-    """The basis and collocation points of the solver block, or of an n^d grid for the sweep."""
-    s = cfg.solver
-    centres = _grid(s.centres, dtype, dev, n)
-    precision = torch.tensor(OmegaConf.to_container(s.precision), dtype=dtype, device=dev)
-    if n is not None and s.sweep_scale_precision:
-        # Keep the kernel width in proportion to the grid spacing: spacing scales as 1/(n - 1).
-        scale = torch.tensor([(n - 1) / (g - 1) for g in s.centres.grid], dtype=dtype, device=dev)
-        precision = precision * scale[:, None] * scale[None, :]
-    if s.collocation_points is None or n is not None:
-        points = centres
-    else:
-        points = _grid(s.collocation_points, dtype, dev)
-    try:
-        return MixtureBasis(centres, precision), points
-    except ValueError as e:
-        raise ConfigError(f"config block 'solver': {e}") from None
-
-
 def _solve(cfg: DictConfig, problem, basis, points, progress: bool, writer=None) -> Solution:
     method = cfg.solver.method
-    if method not in SOLVERS:
-        raise ConfigError(f"config key 'solver.method': unknown {method!r}; known: {', '.join(sorted(SOLVERS))}")
     bar = tqdm(total=problem.n_steps + 1, desc=f"{method} backward pass", disable=not progress, leave=False)
 
     def callback(n: int, info: dict[str, float]) -> None:
@@ -106,10 +82,11 @@ def _sweep(ctx: RunContext, dtype, dev) -> list[dict[str, Any]]:
         row: dict[str, Any] = {"grid": [n] * ctx.problem.state_dim}
         try:
             sol = _solve(ctx.cfg, ctx.problem, basis, points, progress=False)
+            ev = evaluate(ctx.problem, sol.policy, ctx.starts, ctx.samples, ctx.seed)
+            _check_rollout(ctx.cfg.solver.method, ctx.problem, ev)
         except DivergenceError as e:
             row.update(diverged=True, step=e.step, cause=e.cause)
         else:
-            ev = evaluate(ctx.problem, sol.policy, ctx.starts, ctx.samples, ctx.seed)
             row.update(
                 avg_reward=ev.avg_reward,
                 stderr=ev.stderr,
@@ -124,72 +101,92 @@ def _sweep(ctx: RunContext, dtype, dev) -> list[dict[str, Any]]:
     return rows
 
 
+def _strict(tree: Any) -> Any:
+    """``tree`` with every non-finite float replaced by None (strict JSON has no NaN or Infinity)."""
+    if isinstance(tree, dict):
+        return {k: _strict(v) for k, v in tree.items()}
+    if isinstance(tree, list):
+        return [_strict(v) for v in tree]
+    return None if isinstance(tree, float) and not math.isfinite(tree) else tree
+
+
 def _write_json(path: Path, data: dict[str, Any]) -> None:
-    path.write_text(json.dumps(data, indent=2, default=float) + "\n")
+    """Strict JSON: non-finite numbers become null (the run's status says whether it succeeded)."""
+    plain = json.loads(json.dumps(data, default=float))  # tensors and numpy scalars as floats
+    path.write_text(json.dumps(_strict(plain), indent=2, allow_nan=False) + "\n")
+
+
+def _check_rollout(name: str, problem, ev) -> None:
+    """Raise DivergenceError (naming method ``name``) unless the evaluated trajectories and the average
+    reward are finite: a non-finite result is a failure, never a number to report."""
+    states = ev.trajectories.states if ev.trajectories is not None else None
+    finite = torch.isfinite(states).all(-1) if states is not None else None  # (N+1, B)
+    if finite is not None and not finite.all():
+        n = int((~finite).any(1).nonzero()[0])
+        raise DivergenceError(
+            n,
+            n * problem.dt,
+            f"the policy's rollout became non-finite for {int((~finite).any(0).sum())} trajectories (the model "
+            "extrapolates outside its collocation domain; try solver.clamp_to_domain=true)",
+            name,
+        )
+    if not math.isfinite(ev.avg_reward):
+        raise DivergenceError(problem.n_steps, problem.horizon, f"the average reward is {ev.avg_reward}", name)
+
+
+def check_run_dir(run_dir: Path) -> None:
+    """A run directory must be new, or an empty folder: a run never overwrites another's files."""
+    if run_dir.exists() and not run_dir.is_dir():
+        raise ConfigError(f"--run-dir {run_dir} is a file; pass a new or empty directory")
+    if run_dir.is_dir() and any(run_dir.iterdir()):
+        raise ConfigError(f"run directory {run_dir} exists and is not empty; pass another --run-dir")
+
+
+_POLICY_FILES = ("policy.pt", "policy.pt2", "policy.onnx")
+
+
+def _fail(run_dir: Path, metrics: dict[str, Any], method: str, e: Exception) -> None:
+    """Record a failed run: metrics.json with status "failed", the method, the step and the cause; no
+    policy file is left behind."""
+    if isinstance(e, DivergenceError):
+        error = {"method": method, "step": e.step, "time": e.time, "cause": e.cause}
+    else:
+        error = {"method": method, "step": None, "time": None, "cause": f"{type(e).__name__}: {e}"}
+    metrics.update(status="failed", error=error)
+    metrics.pop("exports", None)
+    for name in _POLICY_FILES:
+        (run_dir / name).unlink(missing_ok=True)
+    _write_json(run_dir / "metrics.json", metrics)
 
 
 def run(cfg: DictConfig, run_dir: str | Path, progress: bool = True) -> dict[str, Any]:
     """Execute the run described by ``cfg`` (from ``load_config``) into ``run_dir``; returns metrics.json.
 
-    Raises DivergenceError after writing metrics.json with status "failed" (and no rewards).
+    The whole config is validated first (ConfigError, and no run directory is created). A failure after
+    that (DivergenceError: a diverged solve, a non-finite rollout or average reward; or any other error)
+    writes metrics.json with status "failed", the method, the step and the cause, removes the policy files,
+    and is raised again.
     """
     begin = time.perf_counter()
     run_dir = Path(run_dir)
-    if run_dir.exists() and any(run_dir.iterdir()):
-        raise ConfigError(f"run directory {run_dir} exists and is not empty; pass another --run-dir")
-    run_dir.mkdir(parents=True, exist_ok=True)
+    check_run_dir(run_dir)
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
-    dtype, dev = torch_dtype(cfg), device(cfg)
+    checked = validate(cfg)
+    ctx, basis, points = checked.context, checked.basis, checked.points
+    problem, sys_cfg, starts, system = ctx.problem, ctx.system_config, ctx.starts, cfg.problem.system
+    run_dir.mkdir(parents=True, exist_ok=True)
     OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)
 
-    system = cfg.problem.system
-    try:
-        sys_cfg = system_config(system, cfg.problem)
-    except KeyError as e:
-        raise ConfigError(f"config key 'problem.system': {e.args[0]}") from None
-    problem = build_problem(system, sys_cfg, dtype=dtype, device=dev)
-    basis, points = basis_and_points(cfg, dtype, dev)
-    starts = _grid(cfg.evaluation.starts, dtype, dev)
-    if starts.shape[1] != problem.state_dim or basis.dim != problem.state_dim:
-        raise ConfigError(
-            f"config: solver.centres and evaluation.starts must be {problem.state_dim}-D for system {system!r}, "
-            f"got {basis.dim}-D and {starts.shape[1]}-D"
-        )
-
-    writer = SummaryWriter(str(run_dir))
+    writer = ctx.writer = SummaryWriter(str(run_dir))
+    ctx.run_dir = run_dir
     writer.add_text("config", "```yaml\n" + OmegaConf.to_yaml(cfg, resolve=True) + "```")
     metrics: dict[str, Any] = {"name": cfg.name, "system": system, "status": "ok", "methods": {}}
+    stage = cfg.solver.method  # the method at work, named by a failure
     try:
-        try:
-            solution = _solve(cfg, problem, basis, points, progress, writer)
-        except DivergenceError as e:
-            metrics.update(status="failed", error={"step": e.step, "time": e.time, "cause": e.cause})
-            _write_json(run_dir / "metrics.json", metrics)
-            raise
-        solution.policy.system = {"name": system, "config": config_dict(sys_cfg)}
-        solution.policy.save(run_dir / "policy.pt")
-        files = [export_policy(solution.policy, run_dir / "policy.pt2", problem.state_dim)]
-        if cfg.export.onnx:
-            files.append(export_onnx(solution.policy, run_dir / "policy.onnx", problem.state_dim))
-        metrics["exports"] = {f.name: f.stat().st_size for f in [run_dir / "policy.pt", *files]}
-
-        ctx = RunContext(
-            cfg, problem, sys_cfg, starts, cfg.evaluation.samples, cfg.evaluation.seed, solution, run_dir, writer
-        )
+        solution = ctx.solution = _solve(cfg, problem, basis, points, progress, writer)
         ev = evaluate(problem, solution.policy, starts, ctx.samples, ctx.seed)
-        finite = torch.isfinite(ev.trajectories.states).all(-1)  # (N+1, B)
-        if not finite.all():
-            n = int((~finite).any(1).nonzero()[0])
-            e = DivergenceError(
-                n,
-                n * problem.dt,
-                f"the policy's rollout became non-finite for {int((~finite).any(0).sum())} "
-                "trajectories (the model extrapolates outside its collocation domain; try solver.clamp_to_domain=true)",
-            )
-            metrics.update(status="failed", error={"step": e.step, "time": e.time, "cause": e.cause})
-            _write_json(run_dir / "metrics.json", metrics)
-            raise e
+        _check_rollout(stage, problem, ev)
         main = MethodResult(
             {
                 "avg_reward": ev.avg_reward,
@@ -206,8 +203,15 @@ def run(cfg: DictConfig, run_dir: str | Path, progress: bool = True) -> dict[str
             solution.policy,
         )
         ctx.results[cfg.solver.method] = main
-        for name, options in cfg.methods.items():
-            ctx.results[name] = run_method(name, options, ctx)
+        for stage, options in cfg.methods.items():
+            result = ctx.results[stage] = run_method(stage, options, ctx)
+            if result.evaluation is not None:
+                _check_rollout(stage, problem, result.evaluation)
+            elif not math.isfinite(result.metrics["avg_reward"]):
+                raise DivergenceError(
+                    problem.n_steps, problem.horizon, f"the average reward is {result.metrics['avg_reward']}", stage
+                )
+        stage = cfg.solver.method
         for name, result in ctx.results.items():
             _summaries(cfg, sys_cfg, problem, result)
             metrics["methods"][name] = result.metrics
@@ -230,7 +234,7 @@ def run(cfg: DictConfig, run_dir: str | Path, progress: bool = True) -> dict[str
                 "at": solution.collocation_points[top].tolist(),
             }
         if cfg.solver.sweep:
-            ctx.sweep = metrics["sweep"] = _sweep(ctx, dtype, dev)
+            ctx.sweep = metrics["sweep"] = _sweep(ctx, ctx.problem.dtype, ctx.problem.device)
         for name, fig in run_figures(ctx, ctx.results).items():
             fig.savefig(run_dir / f"{name}.png", dpi=110)
             writer.add_figure(f"fig/{name}", fig, close=True)
@@ -242,9 +246,19 @@ def run(cfg: DictConfig, run_dir: str | Path, progress: bool = True) -> dict[str
         writer.add_hparams(
             flat, {f"hparam/{n}/avg_reward": r.metrics["avg_reward"] for n, r in ctx.results.items()}, run_name="."
         )
+        # The policy files last: a run that failed anywhere before leaves none.
+        solution.policy.system = {"name": system, "config": config_dict(sys_cfg)}
+        solution.policy.save(run_dir / "policy.pt")
+        files = [export_policy(solution.policy, run_dir / "policy.pt2", problem.state_dim)]
+        if cfg.export.onnx:
+            files.append(export_onnx(solution.policy, run_dir / "policy.onnx", problem.state_dim))
+        metrics["exports"] = {f.name: f.stat().st_size for f in [run_dir / "policy.pt", *files]}
         metrics["total_seconds"] = time.perf_counter() - begin
         _write_json(run_dir / "metrics.json", metrics)
         return metrics
+    except Exception as e:
+        _fail(run_dir, metrics, stage, e)
+        raise
     finally:
         writer.close()
 
@@ -258,21 +272,48 @@ def _flatten(tree: Any, prefix: str = "") -> dict[str, Any]:
     return {prefix[:-1]: tree}
 
 
+def _read_run(run_dir: Path) -> tuple[DictConfig, dict[str, Any]]:
+    """A run directory's config.yaml and metrics.json; ConfigError if either is missing or unreadable."""
+    for name in ("config.yaml", "metrics.json"):
+        if not (run_dir / name).is_file():
+            raise ConfigError(f"{run_dir} is not a run directory: {name} is missing")
+    try:
+        cfg = OmegaConf.load(run_dir / "config.yaml")
+        recorded = json.loads((run_dir / "metrics.json").read_text())
+    except (yaml.YAMLError, json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{run_dir}: cannot read config.yaml or metrics.json ({str(e).splitlines()[0]})") from None
+    if not isinstance(cfg, DictConfig) or not isinstance(recorded, dict):
+        raise ConfigError(f"{run_dir}: config.yaml and metrics.json must each hold a mapping")
+    return cfg, recorded
+
+
 def reevaluate(run_dir: str | Path) -> tuple[float, float]:
     """Evaluate the exported ``policy.pt2`` of a finished run on its own problem, starts and seeds.
 
-    Returns (re-evaluated average reward, the one recorded in metrics.json).
+    Returns (re-evaluated average reward, the one recorded in metrics.json). A failed run (status "failed"),
+    a missing or damaged file raises ConfigError saying so.
     """
     run_dir = Path(run_dir)
-    for name in ("config.yaml", "metrics.json", "policy.pt2"):
-        if not (run_dir / name).is_file():
-            raise ConfigError(f"{run_dir} is not a finished run: {name} is missing")
-    cfg = OmegaConf.load(run_dir / "config.yaml")
-    recorded = json.loads((run_dir / "metrics.json").read_text())
-    dtype, dev = torch_dtype(cfg), device(cfg)
+    cfg, recorded = _read_run(run_dir)
+    if recorded.get("status") != "ok":
+        error = recorded.get("error") or {}
+        raise ConfigError(
+            f"{run_dir}: the run failed ({error.get('method')} at step {error.get('step')}: {error.get('cause')}); "
+            "it has no policy to evaluate"
+        )
+    try:
+        reference = float(recorded["methods"][cfg.solver.method]["avg_reward"])
+    except (KeyError, TypeError, ValueError):
+        raise ConfigError(f"{run_dir}: metrics.json records no average reward for {cfg.solver.method!r}") from None
+    if not (run_dir / "policy.pt2").is_file():
+        raise ConfigError(f"{run_dir} is not a finished run: policy.pt2 is missing")
+    try:
+        cfg = load_config(None, base=cfg)
+        checked = validate(cfg)
+        policy = load_exported(run_dir / "policy.pt2")
+    except ValueError as e:
+        raise ConfigError(f"{run_dir}: {e}") from None
     torch.set_num_threads(cfg.threads)
-    problem = build_problem(cfg.problem.system, system_config(cfg.problem.system, cfg.problem), dtype, dev)
-    policy = load_exported(run_dir / "policy.pt2")
-    starts = _grid(cfg.evaluation.starts, dtype, dev)
-    ev = evaluate(problem, policy, starts, cfg.evaluation.samples, cfg.evaluation.seed)
-    return ev.avg_reward, recorded["methods"][cfg.solver.method]["avg_reward"]
+    ctx = checked.context
+    ev = evaluate(ctx.problem, policy, ctx.starts, ctx.samples, ctx.seed)
+    return ev.avg_reward, reference

@@ -12,8 +12,8 @@ from typing import Any
 
 import torch
 from omegaconf import DictConfig, OmegaConf
-from omegaconf.errors import OmegaConfBaseException
 
+from .._structured import SchemaError, to_dataclass
 from ..problem import Problem
 
 __all__ = ["SYSTEMS", "system_module", "system_config", "build_problem", "config_dict"]
@@ -50,12 +50,9 @@ def system_config(name: str, config: Any) -> Any:
     fields = OmegaConf.to_container(config) if isinstance(config, DictConfig) else dict(config)
     fields.pop("system", None)
     try:
-        merged = OmegaConf.merge(OmegaConf.structured(module.Config), fields)
-        return OmegaConf.to_object(merged)
-    except OmegaConfBaseException as e:
-        key = getattr(e, "full_key", None)
-        where = f"problem.{key}" if key else "problem"
-        raise ValueError(f"{where}: {e.msg if hasattr(e, 'msg') else e} (system {name!r})") from None
+        return to_dataclass(module.Config, fields, "problem")
+    except SchemaError as e:
+        raise SchemaError(e.key, f"{e.message} (system {name!r})") from None
 
 
 def config_dict(config: Any) -> dict[str, Any]:

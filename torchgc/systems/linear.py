@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import torch
 
+from .._checks import matrix
 from ..problem import Problem
 
 Matrix = list[list[float]]
@@ -29,31 +30,29 @@ class Config:
     discount: float | None = None
 
 
-def _matrix(name: str, value: Matrix, shape: tuple[int | None, int | None], dtype, device) -> torch.Tensor:
-    t = torch.as_tensor(value, dtype=dtype, device=device)
-    if t.ndim != 2 or any(s is not None and s != n for s, n in zip(shape, t.shape)):
-        want = "x".join("?" if s is None else str(s) for s in shape)
-        raise ValueError(f"problem.{name} must be a {want} matrix, got shape {tuple(t.shape)}")
-    return t
-
-
 def matrices(config: Config, dtype=torch.float64, device="cpu") -> dict[str, torch.Tensor]:
-    """A, B, C (or None), Q, R, Qf as tensors, with their shapes checked against each other."""
-    A = _matrix("A", config.A, (None, None), dtype, device)
+    """A, B, C (or None), Q, R, Qf as tensors, with their shapes checked against each other.
+
+    Q and Qf must be symmetric positive semidefinite and R symmetric positive definite: the rewards are
+    quadratic forms, and the Riccati baseline reads the matrices as given while the solver sees only their
+    symmetric part, so anything else would make the two disagree silently.
+    """
+    f = dict(dtype=dtype, device=device)
+    A = matrix("problem.A", config.A, **f)
     d = A.shape[0]
-    A = _matrix("A", config.A, (d, d), dtype, device)
-    B = _matrix("B", config.B, (d, None), dtype, device)
+    A = matrix("problem.A", config.A, (d, d), **f)
+    B = matrix("problem.B", config.B, (d, None), **f)
     m = B.shape[1]
     out = {
         "A": A,
         "B": B,
-        "Q": _matrix("Q", config.Q, (d, d), dtype, device),
-        "R": _matrix("R", config.R, (m, m), dtype, device),
-        "Qf": _matrix("Qf", config.Qf, (d, d), dtype, device),
-        "C": None if config.C is None else _matrix("C", config.C, (d, None), dtype, device),
+        "Q": matrix("problem.Q", config.Q, (d, d), definite="semidefinite", **f),
+        "R": matrix("problem.R", config.R, (m, m), definite="positive", **f),
+        "Qf": matrix("problem.Qf", config.Qf, (d, d), definite="semidefinite", **f),
+        "C": None if config.C is None else matrix("problem.C", config.C, (d, None), **f),
         "G": None
         if not config.G
-        else torch.stack([_matrix(f"G[{i}]", g, (d, d), dtype, device) for i, g in enumerate(config.G)]),
+        else torch.stack([matrix(f"problem.G[{i}]", g, (d, d), **f) for i, g in enumerate(config.G)]),
     }
     return out
 

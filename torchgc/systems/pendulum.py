@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import torch
 
+from .._checks import scalar
 from ..problem import Problem
 
 
@@ -42,10 +43,12 @@ class Config:
 
 
 def build(config: Config, dtype=torch.float64, device="cpu") -> Problem:
-    if config.inertia <= 0:
-        raise ValueError(f"problem.inertia must be positive, got {config.inertia}")
-    if config.angle_weight < 0 or config.speed_weight < 0:
-        raise ValueError("problem.angle_weight and problem.speed_weight must be >= 0 (they are penalties)")
+    for key in ("mass", "length", "gravity", "friction", "goal_angle"):
+        scalar(f"problem.{key}", getattr(config, key))
+    scalar("problem.inertia", config.inertia, 0.0)
+    scalar("problem.control_cost", config.control_cost, 0.0)
+    for key in ("angle_weight", "speed_weight"):  # penalties
+        scalar(f"problem.{key}", getattr(config, key), 0.0, strict=False)
     f = dict(dtype=dtype, device=device)
     torque = config.mass * config.gravity * config.length  # m g l
     b = torch.tensor([[0.0], [1.0 / config.inertia]], **f)

@@ -38,9 +38,10 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from .._checks import scalar, vector
 from ..problem import Problem, time_grid
-from ..rewards import BoundaryPenalty, QuadraticGoal
-from .point_mass import ObstacleLine, obstacles
+from ..rewards import BoundaryPenalty
+from .point_mass import ObstacleLine, goal_terms, obstacles
 
 __all__ = ["Config", "JointLimits", "ArmKinematics", "load_chain", "kinematics", "build", "clearance", "summarize"]
 
@@ -180,6 +181,11 @@ class ArmKinematics:
 
 def kinematics(config: Config, dtype: torch.dtype = torch.float64, device=None) -> ArmKinematics:
     """The arm's kinematics for a config (the world dimension is that of the goal)."""
+    if config.n_points < 1 or not 1 <= len(config.goal) <= 3:
+        raise ValueError(
+            f"problem.n_points must be >= 1 and problem.goal a 1-, 2- or 3-D world point, got {config.n_points} "
+            f"and {config.goal!r}"
+        )
     chain = load_chain(config.urdf, config.end_link, dtype, device)
     return ArmKinematics(chain, config.n_points, len(config.goal))
 
@@ -187,21 +193,20 @@ def kinematics(config: Config, dtype: torch.dtype = torch.float64, device=None) 
 def build(config: Config, dtype=torch.float64, device="cpu") -> Problem:
     f = dict(dtype=dtype, device=device)
     arm = kinematics(config, dtype, device)
-    d, w = arm.n_joints, arm.world_dim
-    goal = QuadraticGoal(torch.tensor(config.goal, **f), torch.tensor(config.goal_weight, **f))
+    d = arm.n_joints
+    goal, q = goal_terms(config, d, dtype, device)
     obs = obstacles(config, dtype, device)
-    if obs is not None and obs.centres.shape[1] != w:
-        raise ValueError(
-            f"problem.obstacles: centres are {obs.centres.shape[1]}-D but the goal is {w}-D; both live in the world"
-        )
     limits = None
     if config.joint_limits is not None:
         jl = config.joint_limits
-        if len(jl.low) != d or len(jl.high) != d:
-            raise ValueError(
-                f"problem.joint_limits: low and high need one entry per joint ({d}), got {len(jl.low)}, {len(jl.high)}"
-            )
-        limits = BoundaryPenalty(torch.tensor(jl.low, **f), torch.tensor(jl.high, **f), jl.offset, jl.width, jl.weight)
+        low = vector("problem.joint_limits.low", jl.low, d, **f)
+        high = vector("problem.joint_limits.high", jl.high, d, **f)
+        if (low > high).any():
+            raise ValueError(f"problem.joint_limits: low must be <= high per joint, got {jl.low} and {jl.high}")
+        scalar("problem.joint_limits.offset", jl.offset)
+        scalar("problem.joint_limits.width", jl.width, 0.0)
+        scalar("problem.joint_limits.weight", jl.weight, 0.0, strict=False)
+        limits = BoundaryPenalty(low, high, jl.offset, jl.width, jl.weight)
 
     def state_reward(t: Tensor, theta: Tensor) -> Tensor:
         g = obs(t, arm.world_points(theta)) if obs is not None else theta.new_zeros(theta.shape[0])
@@ -212,7 +217,7 @@ def build(config: Config, dtype=torch.float64, device="cpu") -> Problem:
         state_dim=d,
         drift=torch.zeros_like,
         control_matrix=lambda x: eye.expand(x.shape[0], d, d),
-        control_cost=torch.tensor(config.control_cost, **f),
+        control_cost=q,
         state_reward=state_reward,
         terminal_reward=lambda theta: goal(arm.end_effector(theta)),
         horizon=config.horizon,

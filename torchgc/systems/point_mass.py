@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from .._checks import matrix, scalar, vector
 from ..problem import Problem
 from ..rewards import GaussianObstacles, QuadraticGoal, bump_line
 
@@ -41,40 +42,63 @@ class Config:
 
 
 def obstacles(config: Config, dtype=torch.float64, device="cpu") -> GaussianObstacles | None:
-    """All bumps of the config's obstacle lines, or None without obstacles."""
+    """All bumps of the config's obstacle lines, or None without obstacles.
+
+    The obstacles live in the goal's world: every start, end and velocity has len(goal) entries and every
+    covariance is a symmetric positive definite len(goal) x len(goal) matrix.
+    """
+    w = len(config.goal)
+    f = dict(dtype=dtype, device=device)
     centres, alphas, covs, vels = [], [], [], []
     for i, line in enumerate(config.obstacles):
+        key = f"problem.obstacles[{i}]"
+        vector(f"{key}.start", line.start, w, **f)
+        if line.end is not None:
+            vector(f"{key}.end", line.end, w, **f)
+        if line.velocity is not None:
+            vector(f"{key}.velocity", line.velocity, w, **f)
+        scalar(f"{key}.alpha", line.alpha, 0.0)
+        scalar(f"{key}.spacing", line.spacing, 0.0)
+        matrix(f"{key}.covariance", line.covariance, (w, w), definite="positive", **f)
         try:
             points = bump_line(line.start, line.end, line.spacing)
         except ValueError as e:
-            raise ValueError(f"problem.obstacles[{i}]: {e}") from None
+            raise ValueError(f"{key}: {e}") from None
         centres += points
         alphas += [line.alpha] * len(points)
         covs += [line.covariance] * len(points)
-        vels += [line.velocity or [0.0] * len(line.start)] * len(points)
+        vels += [line.velocity or [0.0] * w] * len(points)
     if not centres:
         return None
-    f = dict(dtype=dtype, device=device)
     v = torch.tensor(vels, **f)
     return GaussianObstacles(
         torch.tensor(centres, **f), torch.tensor(alphas, **f), torch.tensor(covs, **f), v if (v != 0).any() else None
     )
 
 
+def goal_terms(config: Config, d: int, dtype, device) -> tuple[QuadraticGoal, torch.Tensor]:
+    """The terminal reward -(psi - x*)' Lambda (psi - x*) of ``goal`` and ``goal_weight`` (Lambda symmetric
+    positive semidefinite: a penalty), and the (d, d) control cost (symmetric positive definite)."""
+    f = dict(dtype=dtype, device=device)
+    goal = vector("problem.goal", config.goal, None, **f)
+    w = goal.shape[0]
+    weight = matrix("problem.goal_weight", config.goal_weight, (w, w), definite="semidefinite", **f)
+    q = matrix("problem.control_cost", config.control_cost, (d, d), definite="positive", **f)
+    return QuadraticGoal(goal, weight), q
+
+
 def build(config: Config, dtype=torch.float64, device="cpu") -> Problem:
     f = dict(dtype=dtype, device=device)
     d = len(config.goal)
-    goal = QuadraticGoal(torch.tensor(config.goal, **f), torch.tensor(config.goal_weight, **f))
+    goal, q = goal_terms(config, d, dtype, device)
     obs = obstacles(config, dtype, device)
     eye = torch.eye(d, **f)
-    C = None if config.diffusion is None else torch.tensor(config.diffusion, **f)
-    if C is not None and (C.ndim != 2 or C.shape[0] != d):
-        raise ValueError(f"problem.diffusion must be a {d}xk matrix, got shape {tuple(C.shape)}")
+    C = None if config.diffusion is None else matrix("problem.diffusion", config.diffusion, (d, None), **f)
     return Problem(
         state_dim=d,
         drift=torch.zeros_like,
         control_matrix=lambda x: eye.expand(x.shape[0], d, d),
-        control_cost=torch.tensor(config.control_cost, **f),
+        control_cost=q,
         state_reward=(lambda t, x: obs(t, x[:, None, :]))
         if obs is not None
         else (lambda t, x: x.new_zeros(x.shape[0])),

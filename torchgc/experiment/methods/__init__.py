@@ -1,18 +1,21 @@
 """Methods reported beside the main solution, found by name from a config's ``methods:`` mapping.
 
 Each entry is a module with ``Config`` (a dataclass: the keys of ``methods.<name>:``) and
-``run(ctx: RunContext, config) -> MethodResult``. An entry whose options hold ``method: <registered name>``
-runs that method under its own name, so that one method can be reported twice with different options.
+``run(ctx: RunContext, config) -> MethodResult``, and optionally ``check(ctx, config)``: what can be checked
+before the solve (``ctx.solution`` is still None), so that a bad entry stops the run before any work.
+An entry whose options hold ``method: <registered name>`` runs that method under its own name, so that one
+method can be reported twice with different options.
 """
 
 from __future__ import annotations
 
 import importlib
+from collections.abc import Callable
 from typing import Any
 
 from omegaconf import OmegaConf
-from omegaconf.errors import OmegaConfBaseException
 
+from ..._structured import SchemaError, to_dataclass
 from ..config import ConfigError
 from ..context import MethodResult, RunContext
 
@@ -25,24 +28,45 @@ METHODS: dict[str, str] = {
 }
 
 
-def run_method(name: str, options: Any, ctx: RunContext) -> MethodResult:
-    options = OmegaConf.to_container(options) if OmegaConf.is_config(options) else dict(options or {})
+def method_config(name: str, options: Any) -> tuple[str, Any, Any]:
+    """The registered method, its module and the parsed Config of the entry ``methods.<name>: options``;
+    ConfigError naming the key."""
+    options = OmegaConf.to_container(options) if OmegaConf.is_config(options) else options
+    if options is not None and not isinstance(options, dict):
+        raise ConfigError(f"config key 'methods.{name}': the options must be a mapping, got {options!r}")
+    options = dict(options or {})
     key = f"methods.{name}" + (".method" if "method" in options else "")
     method = options.pop("method", name)
     if method not in METHODS:
         raise ConfigError(f"config key '{key}': unknown method {method!r}; known methods: {', '.join(sorted(METHODS))}")
     module = importlib.import_module(METHODS[method])
     try:
-        merged = OmegaConf.merge(OmegaConf.structured(module.Config), options)
-        config = OmegaConf.to_object(merged)
-    except OmegaConfBaseException as e:
-        raise ConfigError(
-            f"config key 'methods.{name}.{getattr(e, 'full_key', '')}': {str(e).splitlines()[0]}"
-        ) from None
+        return method, module, to_dataclass(module.Config, options, f"methods.{name}")
+    except SchemaError as e:
+        raise ConfigError(f"config key '{e.key}': {e.message}") from None
+
+
+def _under_own_key(name: str, method: str, call: Callable[[], Any]) -> Any:
+    """``call()``, with a ConfigError's key moved from the method's own name to the entry's (methods.<name>)."""
     try:
-        return module.run(ctx, config)
+        return call()
     except ConfigError as e:
         if method == name:
             raise
         # The modules name their own keys (methods.<method>...); an aliased entry's key is methods.<name>.
         raise ConfigError(str(e).replace(f"'methods.{method}", f"'methods.{name}", 1)) from None
+
+
+def check_method(name: str, options: Any, ctx: RunContext) -> None:
+    """Everything about the entry that can be checked before any solve (its options, and the module's
+    optional ``check(ctx, config)`` on the run's problem and starts); ConfigError naming the key."""
+    method, module, config = method_config(name, options)
+    check = getattr(module, "check", None)
+    if check is not None:
+        _under_own_key(name, method, lambda: check(ctx, config))
+
+
+def run_method(name: str, options: Any, ctx: RunContext) -> MethodResult:
+    check_method(name, options, ctx)
+    method, module, config = method_config(name, options)
+    return _under_own_key(name, method, lambda: module.run(ctx, config))

@@ -24,12 +24,18 @@ class Config:
     grid_dp: grid_dp.Config = field(default_factory=grid_dp.Config)  # used with solver: grid_dp
 
 
-def run(ctx: RunContext, config: Config) -> MethodResult:
+def check(ctx: RunContext, config: Config) -> None:
     lines = getattr(ctx.system_config, "obstacles", None)
     if not lines or not any(line.velocity for line in lines):
         raise ConfigError("config key 'methods.frozen_obstacles': the problem has no moving obstacles")
     if config.solver not in ("main", "grid_dp"):
         raise ConfigError(f"config key 'methods.frozen_obstacles.solver': 'main' or 'grid_dp', got {config.solver!r}")
+    if config.solver == "grid_dp":  # the frozen problem has the run's dimension and noise
+        grid_dp.check_options(ctx, ctx.problem, config.grid_dp, "methods.frozen_obstacles.grid_dp")
+
+
+def run(ctx: RunContext, config: Config) -> MethodResult:
+    lines = ctx.system_config.obstacles
     frozen_cfg = dataclasses.replace(
         ctx.system_config, obstacles=[dataclasses.replace(o, velocity=None) for o in lines]
     )

@@ -37,9 +37,9 @@ def domain(ctx: RunContext, config: Config) -> tuple[list[float], list[float], l
     return list(low), list(high), list(config.n or [121, 121])
 
 
-def solve(ctx: RunContext, problem: Problem, config: Config, key: str = "methods.grid_dp") -> tuple[GridDP, list]:
-    """The DP of ``problem`` (the run's, or a variant of it) on the grid of ``config``; returns it and
-    [low, high, n]. Errors name the config key ``key``."""
+def check_options(ctx: RunContext, problem: Problem, config: Config, key: str = "methods.grid_dp") -> None:
+    """The DP's needs: a deterministic 2-D ``problem``, 2 corners and node counts of at least 5 per axis (a
+    not-a-knot cubic spline), margin and iterations >= 0. Errors name the config key ``key``."""
     if problem.state_dim != 2 or problem.stochastic:
         raise ConfigError(
             f"config key '{key}': the grid DP reference needs a deterministic 2-D problem; "
@@ -47,6 +47,27 @@ def solve(ctx: RunContext, problem: Problem, config: Config, key: str = "methods
             + (" and noise" if problem.stochastic else "")
             + "; remove it from methods"
         )
+    for name in ("n", "low", "high"):
+        value = getattr(config, name)
+        if value is not None and len(value) != 2:
+            raise ConfigError(f"config key '{key}.{name}': needs 2 entries (one per state axis), got {value}")
+    if config.n is not None and min(config.n) < 5:
+        raise ConfigError(f"config key '{key}.n': needs at least 5 nodes per axis (cubic splines), got {config.n}")
+    if not config.margin >= 0 or config.iterations < 0:
+        raise ConfigError(
+            f"config keys '{key}.margin' and '{key}.iterations' must be >= 0, "
+            f"got {config.margin} and {config.iterations}"
+        )
+
+
+def check(ctx: RunContext, config: Config) -> None:
+    check_options(ctx, ctx.problem, config)
+
+
+def solve(ctx: RunContext, problem: Problem, config: Config, key: str = "methods.grid_dp") -> tuple[GridDP, list]:
+    """The DP of ``problem`` (the run's, or a variant of it) on the grid of ``config``; returns it and
+    [low, high, n]. Errors name the config key ``key``."""
+    check_options(ctx, problem, config, key)
     low, high, n = domain(ctx, config)
     try:
         return solve_grid_dp(problem, low, high, n, config.iterations), [low, high, n]

@@ -21,6 +21,7 @@ from ...baselines.ilqr import ILQRSettings, ilqr
 from ...rollout import evaluate
 from ..config import ConfigError
 from ..context import MethodResult, RunContext
+from ..validate import settings_error
 
 # The options are ILQRSettings' fields (one source of names and defaults) plus the headline controller.
 Config = dataclasses.make_dataclass(
@@ -32,14 +33,27 @@ Config = dataclasses.make_dataclass(
 _CONTROLLERS = ("open_loop", "feedback")
 
 
-def run(ctx: RunContext, config) -> MethodResult:
-    if config.headline not in _CONTROLLERS:
-        raise ConfigError(f"config key 'methods.ilqr.headline': must be one of {_CONTROLLERS}, got {config.headline!r}")
+def _settings(config) -> ILQRSettings:
     options = {f.name: getattr(config, f.name) for f in dataclasses.fields(ILQRSettings)}
     try:
-        settings = ILQRSettings(**options)
+        return ILQRSettings(**options)
     except ValueError as e:
-        raise ConfigError(f"config block 'methods.ilqr': {e}") from None
+        raise settings_error(e, list(options), "methods.ilqr") from None
+
+
+def check(ctx: RunContext, config) -> None:
+    if config.headline not in _CONTROLLERS:
+        raise ConfigError(f"config key 'methods.ilqr.headline': must be one of {_CONTROLLERS}, got {config.headline!r}")
+    _settings(config)
+    if config.refine and ctx.cfg.solver.method != "gradient_collocation":
+        raise ConfigError(
+            "config key 'methods.ilqr.refine': starts from gradient collocation's controls, so it needs "
+            f"solver.method: gradient_collocation, got {ctx.cfg.solver.method!r}"
+        )
+
+
+def run(ctx: RunContext, config) -> MethodResult:
+    settings = _settings(config)
     result = ilqr(ctx.problem, ctx.starts, settings)
     evaluations = {
         name: evaluate(ctx.problem, getattr(result, name)(), ctx.starts, ctx.samples, ctx.seed) for name in _CONTROLLERS

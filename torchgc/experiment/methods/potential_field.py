@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from ...baselines.potential_field import search, weight_grid
+from ...baselines.potential_field import check_kinematic, search, weight_grid
 from ..config import ConfigError
 from ..context import MethodResult, RunContext
 
@@ -33,13 +33,33 @@ class Config:
     search_samples: int | None = None
 
 
-def run(ctx: RunContext, config: Config) -> MethodResult:
+def _grids(ctx: RunContext, config: Config) -> list:
     f = dict(dtype=ctx.starts.dtype, device=ctx.starts.device)
     try:
-        grids = [
+        return [
             weight_grid(g.low, g.high, g.per_decade, g.zero, **f)
             for g in (config.obstacle_weights, config.goal_weights)
         ]
+    except ValueError as e:
+        raise ConfigError(f"config block 'methods.potential_field': {e}") from None
+
+
+def check(ctx: RunContext, config: Config) -> None:
+    _grids(ctx, config)
+    if config.max_rows < 1 or (config.search_samples is not None and config.search_samples < 1):
+        raise ConfigError(
+            "config keys 'methods.potential_field.max_rows' and '.search_samples' must be >= 1 (search_samples: "
+            f"or null), got {config.max_rows} and {config.search_samples}"
+        )
+    try:
+        check_kinematic(ctx.problem, ctx.starts)
+    except ValueError as e:
+        raise ConfigError(f"config key 'methods.potential_field': {e}") from None
+
+
+def run(ctx: RunContext, config: Config) -> MethodResult:
+    grids = _grids(ctx, config)
+    try:
         samples = config.search_samples or ctx.samples
         result = search(ctx.problem, ctx.starts, *grids, samples, ctx.seed, config.max_rows, ctx.samples)
     except ValueError as e:

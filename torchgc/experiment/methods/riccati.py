@@ -17,9 +17,12 @@ class Config:
     pass
 
 
-def run(ctx: RunContext, config: Config) -> MethodResult:
+def check(ctx: RunContext, config: Config) -> None:
     if not isinstance(ctx.system_config, LinearConfig):
         raise ConfigError("config key 'methods.riccati': the Riccati solution exists for problem.system: linear only")
+
+
+def run(ctx: RunContext, config: Config) -> MethodResult:
     begin = time.perf_counter()
     policy = linear_riccati_policy(ctx.problem, ctx.system_config)
     solve_seconds = time.perf_counter() - begin

@@ -1,0 +1,178 @@
+"""Check a whole run config before any work: every mistake is one ConfigError naming its full key.
+
+``validate(cfg)`` builds what the run needs (the system config, the problem, the basis and collocation
+points, the starts, the solver settings) and checks everything a later stage would trip over: the run name,
+each method entry, every sweep resolution and the export options. The run directory is created only after
+it passed, so a config that fails validation leaves nothing behind.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import re
+from dataclasses import dataclass
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from .._checks import matrix
+from .._structured import SchemaError
+from ..basis import MixtureBasis, grid
+from ..problem import ProblemShapeError
+from ..solver import SolverSettings
+from ..systems import build_problem, system_config
+from .config import ConfigError, device, torch_dtype
+from .context import RunContext
+from .methods import check_method
+
+__all__ = ["Validated", "validate", "basis_and_points", "grid_points", "settings_error"]
+
+# A run name becomes a folder name under runs/: paths go through --run-dir.
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
+# "problem.obstacles[0].covariance must ...", "problem.Q: ...": the key a system's error starts with.
+_KEYED = re.compile(r"(problem(?:\.\w+|\[\d+\])+):? (.*)", re.DOTALL)
+
+
+@dataclass
+class Validated:
+    """What validation built, for the run to reuse: the context (no solution yet), basis, points, settings."""
+
+    context: RunContext
+    basis: MixtureBasis
+    points: torch.Tensor
+    settings: SolverSettings
+
+
+def grid_points(g: DictConfig, key: str, dtype, dev, n: int | None = None) -> torch.Tensor:
+    """The grid ``{low, high, grid}`` at config key ``key`` (every count replaced by n if given)."""
+    counts = list(g.grid) if n is None else [n] * len(g.grid)
+    try:
+        return grid(list(g.low), list(g.high), counts, dtype=dtype, device=dev)
+    except ValueError as e:
+        raise ConfigError(f"config key {key!r}: {e}") from None
+
+
+def basis_and_points(cfg: DictConfig, dtype, dev, n: int | None = None) -> tuple[MixtureBasis, torch.Tensor]:
+    """The basis and collocation points of the solver block, or of an n^d grid for the sweep."""
+    s = cfg.solver
+    centres = grid_points(s.centres, "solver.centres", dtype, dev, n)
+    d = centres.shape[1]
+    try:
+        precision = matrix("solver.precision", OmegaConf.to_container(s.precision), (d, d), dtype, dev, "positive")
+    except ValueError as e:
+        raise ConfigError(f"config key 'solver.precision': {str(e).removeprefix('solver.precision ')}") from None
+    if n is not None and s.sweep_scale_precision:
+        # Keep the kernel width in proportion to the grid spacing: spacing scales as 1/(n - 1).
+        scale = torch.tensor([(n - 1) / (g - 1) for g in s.centres.grid], dtype=dtype, device=dev)
+        precision = precision * scale[:, None] * scale[None, :]
+    if s.collocation_points is None or n is not None:
+        points = centres
+    else:
+        points = grid_points(s.collocation_points, "solver.collocation_points", dtype, dev)
+    return MixtureBasis(centres, precision), points
+
+
+def settings_error(e: ValueError, fields: list[str], block: str) -> ConfigError:
+    """A settings dataclass' ValueError as a ConfigError naming ``block.<field>``, the first field it names."""
+    message = str(e)
+    named = sorted((message.find(f), f) for f in fields if re.search(rf"\b{f}\b", message))
+    return ConfigError(f"config key '{block}.{named[0][1]}': {message}" if named else f"config block {block!r}: {e}")
+
+
+def _problem_error(e: Exception, fields: set[str]) -> ConfigError:
+    message = str(e).split("\n")[0]
+    keyed = _KEYED.match(message)
+    if keyed:
+        return ConfigError(f"config key {keyed.group(1)!r}: {keyed.group(2)}")
+    argument = getattr(e, "argument", None)
+    if argument in fields:
+        return ConfigError(f"config key 'problem.{argument}': {message}")
+    return ConfigError(f"config block 'problem': {message}")
+
+
+def _build(cfg: DictConfig, dtype, dev):
+    system = cfg.problem.system
+    try:
+        sys_cfg = system_config(system, cfg.problem)
+    except KeyError as e:
+        raise ConfigError(f"config key 'problem.system': {e.args[0]}") from None
+    except SchemaError as e:
+        raise ConfigError(f"config key {e.key!r}: {e.message}") from None
+    fields = {f.name for f in dataclasses.fields(sys_cfg)}
+    try:
+        return sys_cfg, build_problem(system, sys_cfg, dtype=dtype, device=dev)
+    except (ValueError, FileNotFoundError) as e:
+        raise _problem_error(e, fields) from None
+
+
+def _solver_settings(cfg: DictConfig, state_dim: int) -> SolverSettings:
+    s = cfg.solver
+    names = [f.name for f in dataclasses.fields(SolverSettings)]
+    try:
+        settings = SolverSettings(**{k: v for k, v in OmegaConf.to_container(s).items() if k in names})
+    except ValueError as e:
+        raise settings_error(e, names, "solver") from None
+    if settings.reward_smoothing is not None and len(settings.reward_smoothing) not in (1, state_dim):
+        raise ConfigError(
+            f"config key 'solver.reward_smoothing': needs 1 or {state_dim} standard deviations (one for all, or one "
+            f"per state dimension), got {list(settings.reward_smoothing)}"
+        )
+    return settings
+
+
+def _check_sweep(cfg: DictConfig, dtype, dev) -> None:
+    """Every sweep entry is a resolution n >= 2 whose basis can be built (its precision scaled by
+    ((n - 1)/(g - 1))^2 stays positive definite only when the configured grid has 2 or more centres per axis)."""
+    s = cfg.solver
+    for i, n in enumerate(s.sweep or []):
+        if n < 2:
+            raise ConfigError(f"config key 'solver.sweep[{i}]': a resolution needs n >= 2 centres per axis, got {n}")
+    if s.sweep and s.sweep_scale_precision and min(s.centres.grid) < 2:
+        raise ConfigError(
+            "config key 'solver.sweep_scale_precision': scaling the precision to the sweep's spacing needs "
+            f"solver.centres.grid >= 2 per axis, got {list(s.centres.grid)}; set it to false"
+        )
+    for n in s.sweep or []:
+        basis_and_points(cfg, dtype, dev, n)
+
+
+def validate(cfg: DictConfig) -> Validated:
+    """Check ``cfg`` (from ``load_config``) as a whole before any work; raises ConfigError naming the key."""
+    if not isinstance(cfg.name, str) or not _NAME.fullmatch(cfg.name):
+        raise ConfigError(
+            f"config key 'name': {cfg.name!r} is not a plain name (letters, digits, '.', '_', '-'; no '/'): "
+            "it names the folder runs/<name>-<time>; pass a path with --run-dir instead"
+        )
+    dtype, dev = torch_dtype(cfg), device(cfg)
+    sys_cfg, problem = _build(cfg, dtype, dev)
+    from .runner import SOLVERS  # the runner imports this module
+
+    if cfg.solver.method not in SOLVERS:
+        raise ConfigError(
+            f"config key 'solver.method': unknown {cfg.solver.method!r}; known: {', '.join(sorted(SOLVERS))}"
+        )
+    d = problem.state_dim
+    basis, points = basis_and_points(cfg, dtype, dev)
+    starts = grid_points(cfg.evaluation.starts, "evaluation.starts", dtype, dev)
+    for key, dim in (("solver.centres", basis.dim), ("solver.collocation_points", points.shape[1])):
+        if dim != d:
+            raise ConfigError(f"config key {key!r}: must be {d}-D for system {cfg.problem.system!r}, got {dim}-D")
+    if starts.shape[1] != d:
+        raise ConfigError(
+            f"config key 'evaluation.starts': must be {d}-D for system {cfg.problem.system!r}, got {starts.shape[1]}-D"
+        )
+    try:
+        problem.check(starts)
+    except ProblemShapeError as e:
+        raise ConfigError(f"config block 'problem': {e} (evaluated at evaluation.starts)") from None
+    settings = _solver_settings(cfg, d)
+    _check_sweep(cfg, dtype, dev)
+    if cfg.evaluation.samples < 1:
+        raise ConfigError(f"config key 'evaluation.samples': must be >= 1, got {cfg.evaluation.samples}")
+    if cfg.export.onnx and importlib.util.find_spec("onnxscript") is None:
+        raise ConfigError("config key 'export.onnx': needs the onnx extra: pip install -e '.[onnx]'")
+    ctx = RunContext(cfg, problem, sys_cfg, starts, cfg.evaluation.samples, cfg.evaluation.seed)
+    for name, options in cfg.methods.items():
+        check_method(name, options, ctx)
+    return Validated(ctx, basis, points, settings)
