@@ -53,8 +53,8 @@ def test_train_reports_divergence_and_writes_no_result(tmp_path):
         "configs/lqr.yaml",
         "--run-dir",
         str(run_dir),
-        "problem.Qf=[[-5.0,0.0],[0.0,-5.0]]",
-        "solver.hessian_clamp=null",
+        "problem.horizon=0.5",
+        "solver.max_residual=1e-300",  # no fit meets it: the pass fails at its first step
     )
     assert out.returncode == 3 and "failed at step" in out.stderr
     metrics = json.loads((run_dir / "metrics.json").read_text())

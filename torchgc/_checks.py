@@ -36,9 +36,9 @@ def matrix(
 ) -> Tensor:
     """``value`` as a 2-D tensor of ``shape`` (None: any size) with finite entries.
 
-    ``definite="positive"`` or ``"semidefinite"`` also requires a symmetric matrix with eigenvalues > 0
-    (>= 0): a cost weight, covariance or precision means a symmetric form, and the solver and the baselines
-    would read a non-symmetric one differently.
+    ``definite="symmetric"`` requires a symmetric matrix, ``"positive"`` or ``"semidefinite"`` one with
+    eigenvalues > 0 (>= 0) too: a cost weight, covariance or precision means a symmetric form, and the solver
+    and the baselines would read a non-symmetric one differently.
     """
     t = _tensor(key, value, "a matrix", dtype, device)
     if t.ndim != 2 or any(s is not None and s != n for s, n in zip(shape, t.shape)):
@@ -51,6 +51,8 @@ def matrix(
         raise ValueError(f"{key} must be square, got shape {tuple(t.shape)}")
     if not torch.allclose(t, t.mT, rtol=1e-9, atol=0.0):
         raise ValueError(f"{key} must be symmetric (it weights a quadratic form x'Mx), got {t.tolist()}")
+    if definite == "symmetric":
+        return t
     eig = torch.linalg.eigvalsh(t.double())
     tol = 1e-12 * float(eig.abs().max()) if eig.numel() else 0.0
     if definite == "positive" and not bool((eig > tol).all()):

@@ -132,7 +132,13 @@ def load_config(path: str | Path | None, overrides: list[str] = (), base: DictCo
             layers.append(base)
         if path is not None:
             layers += _read_with_parents(Path(path))
-        layers.append(OmegaConf.from_dotlist(list(overrides)))
+        for item in overrides:
+            try:
+                layers.append(OmegaConf.from_dotlist([item]))
+            except yaml.YAMLError as e:
+                key = item.split("=", 1)[0].strip()
+                problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+                raise ConfigError(f"config key {key!r}: the override's value is not valid YAML ({problem})") from None
         cfg = OmegaConf.merge(*layers)
         OmegaConf.to_container(cfg, throw_on_missing=True)
     except OmegaConfBaseException as e:

@@ -21,7 +21,7 @@ from .._structured import SchemaError
 from ..basis import MixtureBasis, grid
 from ..problem import ProblemShapeError
 from ..solver import SolverSettings
-from ..systems import build_problem, system_config
+from ..systems import build_problem, system_config, system_module
 from .config import ConfigError, device, torch_dtype
 from .context import RunContext
 from .methods import check_method
@@ -100,10 +100,14 @@ def _build(cfg: DictConfig, dtype, dev):
     except SchemaError as e:
         raise ConfigError(f"config key {e.key!r}: {e.message}") from None
     fields = {f.name for f in dataclasses.fields(sys_cfg)}
+    well_posed = getattr(system_module(system), "well_posed", None)  # a system's extra demands on a run
     try:
-        return sys_cfg, build_problem(system, sys_cfg, dtype=dtype, device=dev)
+        problem = build_problem(system, sys_cfg, dtype=dtype, device=dev)
+        if well_posed is not None:
+            well_posed(sys_cfg)
     except (ValueError, FileNotFoundError) as e:
         raise _problem_error(e, fields) from None
+    return sys_cfg, problem
 
 
 def _solver_settings(cfg: DictConfig, state_dim: int) -> SolverSettings:

@@ -1,7 +1,8 @@
 """Ready-made problems, found by name: a config's ``problem.system`` key maps to one entry of SYSTEMS.
 
 Each entry is a module with ``Config`` (a dataclass: the keys of the config's ``problem`` block) and
-``build(config, dtype, device) -> Problem``.
+``build(config, dtype, device) -> Problem``, and optionally ``well_posed(config)``: what a run demands beyond
+a valid problem (ValueError naming the key otherwise).
 """
 
 from __future__ import annotations

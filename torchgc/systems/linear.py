@@ -33,9 +33,10 @@ class Config:
 def matrices(config: Config, dtype=torch.float64, device="cpu") -> dict[str, torch.Tensor]:
     """A, B, C (or None), Q, R, Qf as tensors, with their shapes checked against each other.
 
-    Q and Qf must be symmetric positive semidefinite and R symmetric positive definite: the rewards are
-    quadratic forms, and the Riccati baseline reads the matrices as given while the solver sees only their
-    symmetric part, so anything else would make the two disagree silently.
+    Q, Qf must be symmetric and R symmetric positive definite: the rewards are quadratic forms, and the
+    Riccati baseline reads the matrices as given while the solver sees only their symmetric part, so a
+    non-symmetric one would make the two disagree silently. An indefinite Q or Qf (a reward for leaving the
+    origin) is a valid problem here, which may escape in finite time; a run requires ``well_posed``.
     """
     f = dict(dtype=dtype, device=device)
     A = matrix("problem.A", config.A, **f)
@@ -46,15 +47,22 @@ def matrices(config: Config, dtype=torch.float64, device="cpu") -> dict[str, tor
     out = {
         "A": A,
         "B": B,
-        "Q": matrix("problem.Q", config.Q, (d, d), definite="semidefinite", **f),
+        "Q": matrix("problem.Q", config.Q, (d, d), definite="symmetric", **f),
         "R": matrix("problem.R", config.R, (m, m), definite="positive", **f),
-        "Qf": matrix("problem.Qf", config.Qf, (d, d), definite="semidefinite", **f),
+        "Qf": matrix("problem.Qf", config.Qf, (d, d), definite="symmetric", **f),
         "C": None if config.C is None else matrix("problem.C", config.C, (d, None), **f),
         "G": None
         if not config.G
         else torch.stack([matrix(f"problem.G[{i}]", g, (d, d), **f) for i, g in enumerate(config.G)]),
     }
     return out
+
+
+def well_posed(config: Config) -> None:
+    """What a run asks beyond ``matrices``: Q and Qf positive semidefinite, so that with R > 0 the Riccati
+    solution (the value) exists on every horizon and the run's methods are compared on a finite answer."""
+    for key in ("Q", "Qf"):
+        matrix(f"problem.{key}", getattr(config, key), definite="semidefinite")
 
 
 def build(config: Config, dtype=torch.float64, device="cpu") -> Problem:

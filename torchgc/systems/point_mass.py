@@ -82,6 +82,11 @@ def goal_terms(config: Config, d: int, dtype, device) -> tuple[QuadraticGoal, to
     f = dict(dtype=dtype, device=device)
     goal = vector("problem.goal", config.goal, None, **f)
     w = goal.shape[0]
+    if len(config.goal_weight) != w:
+        raise ValueError(
+            f"problem.goal has {w} entries but problem.goal_weight has {len(config.goal_weight)} rows; a goal "
+            "and its weight matrix must have the same size"
+        )
     weight = matrix("problem.goal_weight", config.goal_weight, (w, w), definite="semidefinite", **f)
     q = matrix("problem.control_cost", config.control_cost, (d, d), definite="positive", **f)
     return QuadraticGoal(goal, weight), q

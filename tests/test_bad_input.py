@@ -1,0 +1,391 @@
+"""Bad input, as a new user would give it: every mistake is one clear line naming its key, before any work.
+
+Config mistakes exit with code 2 and leave no run directory; a failed solve exits with 3 and leaves a run
+directory with config.yaml and a strict-JSON metrics.json saying what failed, and no policy file. An earlier
+run's files are never touched. Most cases call ``train.main`` in-process (a subprocess costs seconds to
+start); one runs the real entry point.
+"""
+
+import contextlib
+import hashlib
+import io
+import json
+import shutil
+import subprocess
+import sys
+
+import pytest
+import torch
+import yaml
+
+import train
+from torchgc import GradientPolicy, MixtureBasis, Problem, ProblemShapeError, SolverSettings, grid, load_policy
+from torchgc.export import load_exported
+
+from .helpers import ROOT
+
+# Small configs written in code, so that the cases do not change with the experiment configs.
+LQ = {
+    "name": "lq",
+    "problem": {
+        "system": "linear",
+        "A": [[0.0, 1.0], [-1.0, -0.3]],
+        "B": [[0.0], [1.0]],
+        "Q": [[1.0, 0.0], [0.0, 0.5]],
+        "R": [[0.5]],
+        "Qf": [[4.0, 1.0], [1.0, 2.0]],
+        "horizon": 0.2,
+        "dt": 0.02,
+    },
+    "solver": {
+        "centres": {"low": [-2.0, -2.0], "high": [2.0, 2.0], "grid": [5, 5]},
+        "precision": [[1.0, 0.0], [0.0, 1.0]],
+    },
+    "evaluation": {"starts": {"low": [-1.0, -1.0], "high": [1.0, 1.0], "grid": [3, 3]}},
+    "methods": {"riccati": {}},
+}
+OBSTACLE = {
+    "start": [2.0, 0.0],
+    "end": [2.0, 1.0],
+    "spacing": 0.5,
+    "alpha": 10.0,
+    "covariance": [[0.2, 0.0], [0.0, 0.2]],
+}
+POINT_MASS = {
+    "name": "pm",
+    "problem": {
+        "system": "point_mass",
+        "goal": [3.0, 0.0],
+        "goal_weight": [[1.0, 0.0], [0.0, 1.0]],
+        "control_cost": [[1.0, 0.0], [0.0, 1.0]],
+        "obstacles": [OBSTACLE],
+        "horizon": 0.2,
+        "dt": 0.02,
+    },
+    "solver": LQ["solver"],
+    "evaluation": LQ["evaluation"],
+}
+PENDULUM = {
+    "name": "pendulum",
+    "problem": {"system": "pendulum", "horizon": 0.2, "dt": 0.02},
+    "solver": {
+        "centres": {"low": [-3.0, -5.0], "high": [9.0, 5.0], "grid": [5, 5]},
+        "precision": [[0.1, 0.0], [0.0, 0.1]],
+    },
+    "evaluation": {"starts": {"low": [-3.0, -5.0], "high": [9.0, 5.0], "grid": [3, 3]}},
+}
+
+
+def _with(base, path, value):
+    """A deep copy of ``base`` with the entry at ``path`` (a tuple of keys and indices) set to ``value``."""
+    out = json.loads(json.dumps(base))
+    node = out
+    for key in path[:-1]:
+        node = node[key]
+    node[path[-1]] = value
+    return out
+
+
+FILES = {
+    "lq.yaml": LQ,
+    "pm.yaml": POINT_MASS,
+    "pendulum.yaml": PENDULUM,
+    "pm_typo.yaml": _with(POINT_MASS, ("problem", "obstacles", 0), {**OBSTACLE, "alpah": 1.0}),
+    "pm_spacing.yaml": _with(POINT_MASS, ("problem", "obstacles", 0, "spacing"), 0.0),
+    "pm_singular.yaml": _with(POINT_MASS, ("problem", "obstacles", 0, "covariance"), [[1.0, 1.0], [1.0, 1.0]]),
+    "pm_start.yaml": _with(POINT_MASS, ("problem", "obstacles", 0, "start"), [2.0, 0.0, 0.0]),
+    "pm_velocity.yaml": _with(POINT_MASS, ("problem", "obstacles", 0, "velocity"), [1.0]),
+    "pm_alpha.yaml": _with(POINT_MASS, ("problem", "obstacles", 0, "alpha"), -1.0),
+    "pm_multiple.yaml": _with(POINT_MASS, ("problem", "obstacles", 0, "spacing"), 0.3),
+    "pm_goal.yaml": _with(POINT_MASS, ("problem", "goal"), [3.0, 0.0, 0.0]),
+}
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory):
+    """Configs, broken files, and one finished run (made after a failed validation at the same --run-dir)."""
+    root = tmp_path_factory.mktemp("bad_input")
+    for name, cfg in FILES.items():
+        (root / name).write_text(yaml.safe_dump(cfg))
+    (root / "malformed.yaml").write_text("problem: {system: linear\nsolver: [1, 2\n")
+    (root / "list.yaml").write_text("- name: lq\n- problem: {}\n")
+    (root / "afile").write_text("not a directory\n")
+    earlier = root / "earlier"
+    rc, err = _train(["--config", str(root / "lq.yaml"), "--run-dir", str(earlier), "problem.dt=0.03"])
+    assert rc == 2 and not earlier.exists(), err
+    rc, err = _train(["--config", str(root / "lq.yaml"), "--run-dir", str(earlier)])  # not blocked by leftovers
+    assert rc == 0, err
+    for name, damage in (("truncated_pt2", "policy.pt2"), ("truncated_metrics", "metrics.json")):
+        shutil.copytree(earlier, root / name)
+        data = (root / name / damage).read_bytes()
+        (root / name / damage).write_bytes(data[: len(data) // 2])
+    shutil.copytree(earlier, root / "no_config")
+    (root / "no_config" / "config.yaml").unlink()
+    return root
+
+
+def _train(argv):
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        rc = train.main(["--no-progress", *argv])
+    return rc, err.getvalue()
+
+
+def _hashes(folder):
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.iterdir())}
+
+
+def _one_error_line(err):
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), err
+    return lines[0]
+
+
+# (config file, overrides, the key the message must name)
+CONFIG_CASES = [
+    ("lq.yaml", ["solver.hessian_clamp"], "solver.hessian_clamp"),  # an override without "="
+    ("lq.yaml", ["=1"], "'=1'"),
+    ("lq.yaml", ["problem.horizn=1"], "problem.horizn"),
+    ("lq.yaml", ["problem.dt=abc"], "problem.dt"),
+    ("lq.yaml", ["problem.dt=-0.02"], "problem.dt"),
+    ("lq.yaml", ["problem.dt=0"], "problem.dt"),
+    ("lq.yaml", ["problem.dt=0.03"], "problem.dt"),  # does not divide the horizon
+    ("lq.yaml", ["problem.horizon=0"], "problem.horizon"),
+    ("lq.yaml", ["problem.horizon=-1"], "problem.horizon"),
+    ("lq.yaml", ["problem.discount=-1"], "problem.discount"),
+    ("lq.yaml", ["problem.discount=0"], "problem.discount"),
+    ("lq.yaml", ["problem.A=[[0.0,1.0]]"], "problem.A"),
+    ("lq.yaml", ["problem.A=[[.nan,1.0],[0.0,1.0]]"], "problem.A"),
+    ("lq.yaml", ["problem.A=[[1.0,2.0],[3.0]]"], "problem.A"),
+    ("lq.yaml", ["problem.B=[[0.0],[1.0],[2.0]]"], "problem.B"),
+    ("lq.yaml", ["problem.Q=[[1,0,0],[0,1,0],[0,0,1]]"], "problem.Q"),
+    ("lq.yaml", ["problem.Q=[[-5.0,0.0],[0.0,0.5]]"], "problem.Q"),  # indefinite: a reward for leaving
+    ("lq.yaml", ["problem.Qf=[[4.0,3.0],[-1.0,2.0]]"], "problem.Qf"),  # not symmetric
+    ("lq.yaml", ["problem.Qf=[[.inf,0.0],[0.0,1.0]]"], "problem.Qf"),
+    ("lq.yaml", ["problem.R=[[-1.0]]"], "problem.R"),
+    ("lq.yaml", ["problem.R=[[0.0]]"], "problem.R"),
+    ("lq.yaml", ["problem.C=[[1.0],[.nan]]"], "problem.C"),
+    ("lq.yaml", ["problem.system=linearr"], "problem.system"),
+    ("lq.yaml", ["solver.centres.grid=[0,5]"], "solver.centres"),
+    ("lq.yaml", ["solver.centres.grid=[2.7,5]"], "solver.centres.grid"),
+    ("lq.yaml", ["solver.centres.low=[]", "solver.centres.high=[]", "solver.centres.grid=[]"], "solver.centres"),
+    ("lq.yaml", ["solver.centres.grid=[5]"], "solver.centres"),
+    ("lq.yaml", ["solver.collocation_points={low: [0], high: [1], grid: [3]}"], "solver.collocation_points"),
+    ("lq.yaml", ["solver.collocation_points={low:[0],high:[1]}"], "solver.collocation_points"),  # not YAML
+    ("lq.yaml", ["solver.precision=[[1.0,0.5],[0.0,1.0]]"], "solver.precision"),
+    ("lq.yaml", ["solver.precision=[[1.0]]"], "solver.precision"),
+    ("lq.yaml", ["solver.precision=[[-1.0,0.0],[0.0,1.0]]"], "solver.precision"),
+    ("lq.yaml", ["solver.sweep=[1]"], "solver.sweep[0]"),
+    ("lq.yaml", ["solver.sweep=[5]", "solver.centres.grid=[1,5]"], "solver.sweep_scale_precision"),
+    ("lq.yaml", ["solver.method=gradient_colocation"], "solver.method"),
+    ("lq.yaml", ["solver.max_growth=1"], "solver.max_growth"),
+    ("lq.yaml", ["solver.ridge=-1"], "solver.ridge"),
+    ("lq.yaml", ["solver.ridge=.nan"], "solver.ridge"),
+    ("lq.yaml", ["solver.factorization=qr"], "solver.factorization"),
+    ("lq.yaml", ["solver.reward_smoothing=[0.1,0.1,0.1]"], "solver.reward_smoothing"),
+    ("lq.yaml", ["evaluation.samples=0"], "evaluation.samples"),
+    ("lq.yaml", ["evaluation.starts.low=[.nan,0.0]"], "evaluation.starts"),
+    ("lq.yaml", ["evaluation.starts.grid=[3]"], "evaluation.starts"),
+    ("lq.yaml", ["evaluation.starts.low=[1e200,1e200]", "evaluation.starts.high=[1e200,1e200]"], "evaluation.starts"),
+    ("lq.yaml", ["methods.riccatti={}"], "methods.riccatti"),
+    ("lq.yaml", ["methods.riccati.foo=1"], "methods.riccati.foo"),
+    ("lq.yaml", ["methods.ilqr.headline=closed_loop"], "methods.ilqr.headline"),
+    ("lq.yaml", ["methods.ilqr.max_iterations=0"], "methods.ilqr.max_iterations"),
+    ("lq.yaml", ["methods.ilqr.refine=true", "solver.method=value_collocation"], "methods.ilqr.refine"),
+    ("lq.yaml", ["methods.grid_dp.n=[3,3]"], "methods.grid_dp.n"),
+    ("lq.yaml", ["methods.potential_field={}"], "methods.potential_field"),  # b(x) is not the identity
+    ("lq.yaml", ["methods.frozen_obstacles={}"], "methods.frozen_obstacles"),
+    ("lq.yaml", ["methods.exact={method: riccati, foo: 1}"], "methods.exact.foo"),
+    ("lq.yaml", ["name=/somewhere"], "'name'"),
+    ("lq.yaml", ["name=../up"], "'name'"),
+    ("lq.yaml", ["dtype=float16"], "'dtype'"),
+    ("lq.yaml", ["threads=0"], "'threads'"),
+    ("pm_typo.yaml", [], "problem.obstacles[0].alpah"),
+    ("pm_spacing.yaml", [], "problem.obstacles[0].spacing"),
+    ("pm_singular.yaml", [], "problem.obstacles[0].covariance"),
+    ("pm_start.yaml", [], "problem.obstacles[0].start"),
+    ("pm_velocity.yaml", [], "problem.obstacles[0].velocity"),
+    ("pm_alpha.yaml", [], "problem.obstacles[0].alpha"),
+    ("pm_multiple.yaml", [], "problem.obstacles[0]"),  # the line's length is not a multiple of its spacing
+    ("pm_goal.yaml", [], "problem.goal"),
+    ("pm.yaml", ["problem.goal_weight=[[1.0,2.0],[0.0,1.0]]"], "problem.goal_weight"),
+    ("pm.yaml", ["problem.control_cost=[[1.0,0.0],[0.0,0.0]]"], "problem.control_cost"),
+    ("pm.yaml", ["problem.diffusion=[[1.0,0.0]]"], "problem.diffusion"),
+    ("pm.yaml", ["methods.grid_dp={}", "problem.diffusion=[[0.1],[0.1]]"], "methods.grid_dp"),
+    ("pendulum.yaml", ["problem.inertia=0"], "problem.inertia"),
+    ("pendulum.yaml", ["problem.friction=.nan"], "problem.friction"),
+    ("pendulum.yaml", ["problem.control_cost=-1"], "problem.control_cost"),
+    ("pendulum.yaml", ["problem.angle_weight=-1"], "problem.angle_weight"),
+]
+
+
+@pytest.mark.parametrize("config, overrides, key", CONFIG_CASES, ids=[f"{c[0]}:{' '.join(c[1])}" for c in CONFIG_CASES])
+def test_config_mistake_is_one_line_naming_its_key(workspace, monkeypatch, config, overrides, key):
+    monkeypatch.chdir(workspace)  # a default run directory would appear under workspace/runs
+    before = _hashes(workspace / "earlier")
+    run_dir = workspace / "new-run"
+    rc, err = _train(["--config", str(workspace / config), "--run-dir", str(run_dir), *overrides])
+    assert rc == 2, err
+    assert key in _one_error_line(err)
+    assert not run_dir.exists() and not (workspace / "runs").exists()
+    assert _hashes(workspace / "earlier") == before
+
+
+# (argv with {ws} for the workspace, a phrase the message must hold)
+CLI_CASES = [
+    (["--config", "{ws}/malformed.yaml"], "malformed.yaml"),
+    (["--config", "{ws}/list.yaml"], "list.yaml"),
+    (["--config", "{ws}"], "is a directory"),
+    (["--config", "{ws}/missing.yaml"], "does not exist"),
+    (["--config", "{ws}/lq.yaml", "--run-dir", "{ws}/afile"], "--run-dir"),
+    (["--config", "{ws}/lq.yaml", "--run-dir", "{ws}/earlier"], "not empty"),
+    (["--evaluate", "{ws}/earlier", "--config", "{ws}/lq.yaml"], "--config"),
+    (["--evaluate", "{ws}/earlier", "evaluation.samples=3"], "overrides"),
+    (["--evaluate", "{ws}/earlier", "--run-dir", "{ws}/x"], "--run-dir"),
+    (["--evaluate", "{ws}/truncated_pt2"], "policy.pt2"),
+    (["--evaluate", "{ws}/truncated_metrics"], "metrics.json"),
+    (["--evaluate", "{ws}/no_config"], "config.yaml"),
+    (["--evaluate", "{ws}/missing"], "config.yaml"),
+]
+
+
+@pytest.mark.parametrize("argv, phrase", CLI_CASES, ids=[" ".join(c[0]) for c in CLI_CASES])
+def test_cli_mistake_is_one_line(workspace, monkeypatch, argv, phrase):
+    monkeypatch.chdir(workspace)
+    before = {name: _hashes(workspace / name) for name in ("earlier", "truncated_pt2", "truncated_metrics")}
+    rc, err = _train([a.format(ws=workspace) for a in argv])
+    assert rc == 2, err
+    assert phrase in _one_error_line(err)
+    assert not (workspace / "x").exists() and not (workspace / "runs").exists()
+    assert {name: _hashes(workspace / name) for name in before} == before
+
+
+def _strict_json(path):
+    def refuse(constant):
+        raise AssertionError(f"{path} holds {constant}, which strict JSON parsers reject")
+
+    return json.loads(path.read_text(), parse_constant=refuse)
+
+
+SOLVE_FAILURES = [
+    # the terminal fit cannot meet an impossible residual bound: the backward pass fails at its first step
+    (["solver.max_residual=1e-300"], 10, "relative residual"),
+    # an unstable, unpenalised mode started near the largest float: the rollout overflows at its first step
+    (
+        [
+            "problem.A=[[0.5,0.0],[0.0,0.0]]",
+            "problem.Q=[[0.0,0.0],[0.0,1.0]]",
+            "problem.Qf=[[0.0,0.0],[0.0,1.0]]",
+            "evaluation.starts.low=[1.7e308,0.0]",
+            "evaluation.starts.high=[1.7e308,0.0]",
+        ],
+        1,
+        "non-finite",
+    ),
+]
+
+
+@pytest.mark.parametrize("overrides, step, cause", SOLVE_FAILURES, ids=["divergence", "non-finite-rollout"])
+def test_failed_solve_leaves_a_failed_run_and_no_policy(workspace, tmp_path, overrides, step, cause):
+    run_dir = tmp_path / "run"
+    rc, err = _train(["--config", str(workspace / "lq.yaml"), "--run-dir", str(run_dir), *overrides])
+    assert rc == 3, err
+    line = _one_error_line(err)
+    assert "gradient" in line and f"step {step}" in line and cause in line
+    metrics = _strict_json(run_dir / "metrics.json")
+    assert metrics["status"] == "failed" and metrics["methods"] == {} and "exports" not in metrics
+    assert metrics["error"]["method"] == "gradient_collocation" and metrics["error"]["step"] == step
+    assert cause in metrics["error"]["cause"]
+    assert (run_dir / "config.yaml").is_file()
+    assert not any((run_dir / name).exists() for name in ("policy.pt", "policy.pt2", "policy.onnx"))
+    rc, err = _train(["--evaluate", str(run_dir)])
+    assert rc == 2 and "the run failed" in _one_error_line(err) and cause in err
+
+
+def test_finished_run_is_strict_json_and_reevaluates(workspace):
+    metrics = _strict_json(workspace / "earlier" / "metrics.json")
+    assert metrics["status"] == "ok" and set(metrics["methods"]) == {"gradient_collocation", "riccati"}
+    rc, err = _train(["--evaluate", str(workspace / "earlier")])
+    assert rc == 0, err
+
+
+def test_real_entry_point_exits_2_with_one_line(workspace, tmp_path):
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "train.py"), "--config", str(workspace / "lq.yaml"), "problem.Q"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert out.returncode == 2 and "problem.Q" in _one_error_line(out.stderr)
+    assert list(tmp_path.iterdir()) == []
+
+
+# The library: public functions and the policy check their inputs, naming the argument.
+F64 = dict(dtype=torch.float64)
+
+
+def _policy():
+    basis = MixtureBasis(grid([0.0, 0.0], [1.0, 1.0], [2, 2], **F64), torch.eye(2, **F64))
+    weights = torch.zeros(3, basis.n_features, 2, **F64)
+    eye = torch.eye(2, **F64)
+    return GradientPolicy(basis, weights, lambda x: eye.expand(x.shape[0], 2, 2), eye, 0.1)
+
+
+def _problem(**changes):
+    args = dict(
+        state_dim=2,
+        drift=torch.zeros_like,
+        control_matrix=lambda x: torch.eye(2, **F64).expand(x.shape[0], 2, 2),
+        control_cost=torch.eye(2, **F64),
+        state_reward=lambda t, x: x.new_zeros(x.shape[0]),
+        terminal_reward=lambda x: -(x * x).sum(-1),
+        horizon=1.0,
+        dt=0.1,
+    )
+    return Problem(**{**args, **changes})
+
+
+LIBRARY_CASES = [
+    (lambda: grid([0.0], [1.0], [2.7]), "every n must be a whole number"),
+    (lambda: grid([0.0], [1.0], [0]), "every n must be a whole number"),
+    (lambda: grid([], [], []), "non-empty"),
+    (lambda: grid([0.0], [float("nan")], [3]), "finite"),
+    (lambda: grid([0.0], [1.0], [3], dtype=torch.int64), "dtype must be a floating-point"),
+    (lambda: MixtureBasis(grid([0.0], [1.0], [3], **F64), [[1.0]]), "precision must be a floating-point tensor"),
+    (lambda: MixtureBasis(grid([0.0], [1.0], [3], **F64), torch.tensor([[float("nan")]], **F64)), "finite"),
+    (lambda: _policy()(torch.zeros(4, **F64), torch.zeros(4, 3, **F64)), r"x must have shape \(B, 2\)"),
+    (lambda: _policy()(torch.zeros(3, **F64), torch.zeros(4, 2, **F64)), "same batch size"),
+    (lambda: _policy()(torch.zeros(4, **F64), torch.zeros(4, 2)), "x is torch.float32"),
+    (lambda: _policy()(0.5, torch.zeros(4, 2, **F64)), "t must be a tensor"),
+    (lambda: _problem(dt=-0.1), "dt must be a positive"),
+    (lambda: _problem(dt=0.3), "horizon / dt must be an integer"),
+    (lambda: _problem(control_cost=[[1.0]]), "control_cost q must be a floating-point"),
+    (lambda: _problem(discount=float("inf")), "discount"),
+    (lambda: SolverSettings(ridge=float("nan")), "ridge must be a finite number"),
+    (lambda: SolverSettings(hessian_clamp=float("inf")), "hessian_clamp"),
+]
+
+
+@pytest.mark.parametrize("call, message", LIBRARY_CASES, ids=[c[1] for c in LIBRARY_CASES])
+def test_library_checks_its_inputs(call, message):
+    with pytest.raises(ValueError, match=message):
+        call()
+
+
+def test_problem_errors_name_the_argument():
+    with pytest.raises(ProblemShapeError) as info:
+        _problem(horizon=0.0)
+    assert info.value.argument == "horizon"
+
+
+def test_damaged_policy_files_are_value_errors(workspace, tmp_path):
+    data = (workspace / "earlier" / "policy.pt").read_bytes()
+    (tmp_path / "policy.pt").write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="load_policy: cannot read"):
+        load_policy(tmp_path / "policy.pt")
+    with pytest.raises(ValueError, match="load_exported"):
+        load_exported(workspace / "truncated_pt2" / "policy.pt2")
+    exported = load_exported(workspace / "earlier" / "policy.pt2")  # the export keeps its own shape guards
+    with pytest.raises(Exception):  # noqa: B017 (torch.export raises its own guard errors)
+        exported(torch.zeros(4, **F64), torch.zeros(4, 3, **F64))
