@@ -109,6 +109,8 @@ def workspace(tmp_path_factory):
         (root / name).write_text(yaml.safe_dump(cfg))
     (root / "malformed.yaml").write_text("problem: {system: linear\nsolver: [1, 2\n")
     (root / "list.yaml").write_text("- name: lq\n- problem: {}\n")
+    (root / "extends.yaml").write_text("extends: [lq.yaml]\n")
+    (root / "problem.yaml").write_text(yaml.safe_dump({**LQ, "problem": "linear"}))
     (root / "afile").write_text("not a directory\n")
     earlier = root / "earlier"
     rc, err = _train(["--config", str(root / "lq.yaml"), "--run-dir", str(earlier), "problem.dt=0.03"])
@@ -186,6 +188,7 @@ CONFIG_CASES = [
     ("lq.yaml", ["evaluation.samples=0"], "evaluation.samples"),
     ("lq.yaml", ["evaluation.starts.low=[.nan,0.0]"], "evaluation.starts"),
     ("lq.yaml", ["evaluation.starts.grid=[3]"], "evaluation.starts"),
+    ("lq.yaml", ["evaluation.starts={low: [0.0], high: [1.0], grid: [3]}"], "evaluation.starts"),  # 1-D
     ("lq.yaml", ["evaluation.starts.low=[1e200,1e200]", "evaluation.starts.high=[1e200,1e200]"], "evaluation.starts"),
     ("lq.yaml", ["methods.riccatti={}"], "methods.riccatti"),
     ("lq.yaml", ["methods.riccati.foo=1"], "methods.riccati.foo"),
@@ -237,6 +240,8 @@ CLI_CASES = [
     (["--config", "{ws}/list.yaml"], "list.yaml"),
     (["--config", "{ws}"], "is a directory"),
     (["--config", "{ws}/missing.yaml"], "does not exist"),
+    (["--config", "{ws}/extends.yaml"], "'extends'"),
+    (["--config", "{ws}/problem.yaml"], "'problem'"),
     (["--config", "{ws}/lq.yaml", "--run-dir", "{ws}/afile"], "--run-dir"),
     (["--config", "{ws}/lq.yaml", "--run-dir", "{ws}/earlier"], "not empty"),
     (["--evaluate", "{ws}/earlier", "--config", "{ws}/lq.yaml"], "--config"),

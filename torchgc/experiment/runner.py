@@ -83,7 +83,7 @@ def _sweep(ctx: RunContext, dtype, dev) -> list[dict[str, Any]]:
         try:
             sol = _solve(ctx.cfg, ctx.problem, basis, points, progress=False)
             ev = evaluate(ctx.problem, sol.policy, ctx.starts, ctx.samples, ctx.seed)
-            _check_rollout(ctx.cfg.solver.method, ctx.problem, ev)
+            _check_rollout(ctx.cfg.solver.method, ctx.problem, ev, _EXTRAPOLATION)
         except DivergenceError as e:
             row.update(diverged=True, step=e.step, cause=e.cause)
         else:
@@ -116,20 +116,19 @@ def _write_json(path: Path, data: dict[str, Any]) -> None:
     path.write_text(json.dumps(_strict(plain), indent=2, allow_nan=False) + "\n")
 
 
-def _check_rollout(name: str, problem, ev) -> None:
+# What a non-finite rollout of the run's own policy usually means, and the setting against it.
+_EXTRAPOLATION = "the model extrapolates outside its collocation domain; try solver.clamp_to_domain=true"
+
+
+def _check_rollout(name: str, problem, ev, hint: str = "") -> None:
     """Raise DivergenceError (naming method ``name``) unless the evaluated trajectories and the average
     reward are finite: a non-finite result is a failure, never a number to report."""
-    states = ev.trajectories.states if ev.trajectories is not None else None
-    finite = torch.isfinite(states).all(-1) if states is not None else None  # (N+1, B)
-    if finite is not None and not finite.all():
+    finite = torch.isfinite(ev.trajectories.states).all(-1)  # (N+1, B)
+    if not finite.all():
         n = int((~finite).any(1).nonzero()[0])
-        raise DivergenceError(
-            n,
-            n * problem.dt,
-            f"the policy's rollout became non-finite for {int((~finite).any(0).sum())} trajectories (the model "
-            "extrapolates outside its collocation domain; try solver.clamp_to_domain=true)",
-            name,
-        )
+        count = int((~finite).any(0).sum())
+        cause = f"the rollout became non-finite for {count} trajectories" + (f" ({hint})" if hint else "")
+        raise DivergenceError(n, n * problem.dt, cause, name)
     if not math.isfinite(ev.avg_reward):
         raise DivergenceError(problem.n_steps, problem.horizon, f"the average reward is {ev.avg_reward}", name)
 
@@ -186,7 +185,7 @@ def run(cfg: DictConfig, run_dir: str | Path, progress: bool = True) -> dict[str
     try:
         solution = ctx.solution = _solve(cfg, problem, basis, points, progress, writer)
         ev = evaluate(problem, solution.policy, starts, ctx.samples, ctx.seed)
-        _check_rollout(stage, problem, ev)
+        _check_rollout(stage, problem, ev, _EXTRAPOLATION)
         main = MethodResult(
             {
                 "avg_reward": ev.avg_reward,
