@@ -211,6 +211,7 @@ CONFIG_CASES = [
     ("pm_alpha.yaml", [], "problem.obstacles[0].alpha"),
     ("pm_multiple.yaml", [], "problem.obstacles[0]"),  # the line's length is not a multiple of its spacing
     ("pm_goal.yaml", [], "problem.goal"),
+    ("pm.yaml", ["problem.obstacles[0].alpah=3"], "problem.obstacles[0].alpah"),  # lists are set whole
     ("pm.yaml", ["problem.goal_weight=[[1.0,2.0],[0.0,1.0]]"], "problem.goal_weight"),
     ("pm.yaml", ["problem.control_cost=[[1.0,0.0],[0.0,0.0]]"], "problem.control_cost"),
     ("pm.yaml", ["problem.diffusion=[[1.0,0.0]]"], "problem.diffusion"),

@@ -132,14 +132,19 @@ def load_config(path: str | Path | None, overrides: list[str] = (), base: DictCo
             layers.append(base)
         if path is not None:
             layers += _read_with_parents(Path(path))
+        cfg = OmegaConf.merge(*layers)
         for item in overrides:
+            key = item.split("=", 1)[0].strip()
             try:
-                layers.append(OmegaConf.from_dotlist([item]))
+                cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([item]))
             except yaml.YAMLError as e:
-                key = item.split("=", 1)[0].strip()
                 problem = getattr(e, "problem", None) or str(e).splitlines()[0]
                 raise ConfigError(f"config key {key!r}: the override's value is not valid YAML ({problem})") from None
-        cfg = OmegaConf.merge(*layers)
+            except TypeError:  # e.g. "list[0].key=v": OmegaConf cannot merge a mapping into a list
+                raise ConfigError(
+                    f"config key {key!r}: an override cannot set an entry inside a list; set the whole list, "
+                    "e.g. problem.obstacles=[{start: [1, 2], alpha: 10, covariance: [[1, 0], [0, 1]]}]"
+                ) from None
         OmegaConf.to_container(cfg, throw_on_missing=True)
     except OmegaConfBaseException as e:
         raise _key_error(e) from None
