@@ -10,6 +10,7 @@ Every key is documented in docs/CONFIG.md. A typo or a wrong type fails with the
 from __future__ import annotations
 
 import dataclasses
+import re
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -167,13 +168,20 @@ def load_config(path: str | Path | None, overrides: list[str] = (), base: DictCo
     return cfg
 
 
+def settings_error(e: ValueError, fields: list[str], block: str) -> ConfigError:
+    """A settings dataclass' ValueError as a ConfigError naming ``block.<field>``, the first field it names."""
+    message = str(e)
+    named = sorted((message.find(f), f) for f in fields if re.search(rf"\b{f}\b", message))
+    return ConfigError(f"config key '{block}.{named[0][1]}': {message}" if named else f"config block {block!r}: {e}")
+
+
 def solver_settings(solver: DictConfig) -> SolverSettings:
-    """The SolverSettings part of the solver block."""
-    names = {f.name for f in dataclasses.fields(SolverSettings)}
+    """The SolverSettings part of the solver block; ConfigError naming the key ``solver.<field>``."""
+    names = [f.name for f in dataclasses.fields(SolverSettings)]
     try:
         return SolverSettings(**{k: v for k, v in OmegaConf.to_container(solver).items() if k in names})
     except ValueError as e:
-        raise ConfigError(f"config block 'solver': {e}") from None
+        raise settings_error(e, names, "solver") from None
 
 
 def torch_dtype(cfg: DictConfig) -> torch.dtype:

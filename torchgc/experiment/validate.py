@@ -1,7 +1,7 @@
 """Check a whole run config before any work: every mistake is one ConfigError naming its full key.
 
 ``validate(cfg)`` builds what the run needs (the system config, the problem, the basis and collocation
-points, the starts, the solver settings) and checks everything a later stage would trip over: the run name,
+points, the starts) and checks everything a later stage would trip over: the run name,
 each method entry, every sweep resolution and the export options. The run directory is created only after
 it passed, so a config that fails validation leaves nothing behind.
 """
@@ -20,13 +20,12 @@ from .._checks import matrix
 from .._structured import SchemaError
 from ..basis import MixtureBasis, grid
 from ..problem import ProblemShapeError
-from ..solver import SolverSettings
 from ..systems import build_problem, system_config, system_module
-from .config import ConfigError, device, torch_dtype
+from .config import ConfigError, device, solver_settings, torch_dtype
 from .context import RunContext
 from .methods import check_method
 
-__all__ = ["Validated", "validate", "basis_and_points", "grid_points", "settings_error"]
+__all__ = ["Validated", "validate", "basis_and_points", "grid_points"]
 
 # A run name becomes a folder name under runs/: paths go through --run-dir.
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
@@ -36,12 +35,11 @@ _KEYED = re.compile(r"(problem(?:\.\w+|\[\d+\])+):? (.*)", re.DOTALL)
 
 @dataclass
 class Validated:
-    """What validation built, for the run to reuse: the context (no solution yet), basis, points, settings."""
+    """What validation built, for the run to reuse: the context (no solution yet), basis and points."""
 
     context: RunContext
     basis: MixtureBasis
     points: torch.Tensor
-    settings: SolverSettings
 
 
 def grid_points(g: DictConfig, key: str, dtype, dev, n: int | None = None) -> torch.Tensor:
@@ -71,13 +69,6 @@ def basis_and_points(cfg: DictConfig, dtype, dev, n: int | None = None) -> tuple
     else:
         points = grid_points(s.collocation_points, "solver.collocation_points", dtype, dev)
     return MixtureBasis(centres, precision), points
-
-
-def settings_error(e: ValueError, fields: list[str], block: str) -> ConfigError:
-    """A settings dataclass' ValueError as a ConfigError naming ``block.<field>``, the first field it names."""
-    message = str(e)
-    named = sorted((message.find(f), f) for f in fields if re.search(rf"\b{f}\b", message))
-    return ConfigError(f"config key '{block}.{named[0][1]}': {message}" if named else f"config block {block!r}: {e}")
 
 
 def _problem_error(e: Exception, fields: set[str]) -> ConfigError:
@@ -110,19 +101,13 @@ def _build(cfg: DictConfig, dtype, dev):
     return sys_cfg, problem
 
 
-def _solver_settings(cfg: DictConfig, state_dim: int) -> SolverSettings:
-    s = cfg.solver
-    names = [f.name for f in dataclasses.fields(SolverSettings)]
-    try:
-        settings = SolverSettings(**{k: v for k, v in OmegaConf.to_container(s).items() if k in names})
-    except ValueError as e:
-        raise settings_error(e, names, "solver") from None
+def _check_solver_settings(cfg: DictConfig, state_dim: int) -> None:
+    settings = solver_settings(cfg.solver)
     if settings.reward_smoothing is not None and len(settings.reward_smoothing) not in (1, state_dim):
         raise ConfigError(
             f"config key 'solver.reward_smoothing': needs 1 or {state_dim} standard deviations (one for all, or one "
             f"per state dimension), got {list(settings.reward_smoothing)}"
         )
-    return settings
 
 
 def _check_sweep(cfg: DictConfig, dtype, dev) -> None:
@@ -170,7 +155,7 @@ def validate(cfg: DictConfig) -> Validated:
         problem.check(starts)
     except ProblemShapeError as e:
         raise ConfigError(f"config block 'problem': {e} (evaluated at evaluation.starts)") from None
-    settings = _solver_settings(cfg, d)
+    _check_solver_settings(cfg, d)
     _check_sweep(cfg, dtype, dev)
     if cfg.evaluation.samples < 1:
         raise ConfigError(f"config key 'evaluation.samples': must be >= 1, got {cfg.evaluation.samples}")
@@ -179,4 +164,4 @@ def validate(cfg: DictConfig) -> Validated:
     ctx = RunContext(cfg, problem, sys_cfg, starts, cfg.evaluation.samples, cfg.evaluation.seed)
     for name, options in cfg.methods.items():
         check_method(name, options, ctx)
-    return Validated(ctx, basis, points, settings)
+    return Validated(ctx, basis, points)

@@ -19,9 +19,8 @@ import torch
 
 from ...baselines.ilqr import ILQRSettings, ilqr
 from ...rollout import evaluate
-from ..config import ConfigError
+from ..config import ConfigError, settings_error
 from ..context import MethodResult, RunContext
-from ..validate import settings_error
 
 # The options are ILQRSettings' fields (one source of names and defaults) plus the headline controller.
 Config = dataclasses.make_dataclass(
