@@ -12,7 +12,7 @@ watch them with ``tensorboard --logdir runs``. Config keys: docs/CONFIG.md.
 Exit codes: 0 success; 2 a bad config, override, option or run directory (nothing is written: the whole
 config is checked first); 3 a failed solve (the run directory holds config.yaml and metrics.json with
 "status": "failed", the method, the step and the cause, and no policy file); 1 --evaluate found a different
-average reward.
+average reward, or an unexpected error (with its traceback).
 """
 
 from __future__ import annotations

@@ -1,7 +1,10 @@
 """One run: config -> problem -> solve -> methods -> sweep -> figures -> tensorboard and run directory.
 
 Run directory contents: config.yaml (resolved), metrics.json, the tensorboard events file, policy.pt
-(``torchgc.load_policy``), and one PNG per figure.
+(``torchgc.load_policy``), policy.pt2 (and policy.onnx), and one PNG per figure. The config is validated
+before the directory is created (validate.py); a run that fails later keeps config.yaml, the events file
+and metrics.json with status "failed" and its error (method, step, time, cause), and no policy file: those
+are written last. metrics.json is strict JSON (a non-finite number is null).
 """
 
 from __future__ import annotations
