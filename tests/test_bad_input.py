@@ -389,7 +389,7 @@ def test_damaged_policy_files_are_value_errors(workspace, tmp_path):
     data = (workspace / "earlier" / "policy.pt").read_bytes()
     (tmp_path / "policy.pt").write_bytes(data[: len(data) // 2])
     with pytest.raises(ValueError, match="load_policy: cannot read"):
-        load_policy(tmp_path / "policy.pt")
+        load_policy(tmp_path / "policy.pt", control_matrix=lambda x: x)
     with pytest.raises(ValueError, match="load_exported"):
         load_exported(workspace / "truncated_pt2" / "policy.pt2")
     exported = load_exported(workspace / "earlier" / "policy.pt2")  # the export keeps its own shape guards

@@ -10,7 +10,6 @@ are written last. metrics.json is strict JSON (a non-finite number is null).
 from __future__ import annotations
 
 import datetime
-import functools
 import json
 import math
 import time
@@ -25,23 +24,16 @@ from tqdm import tqdm
 
 from ..export import export_onnx, export_policy, load_exported
 from ..rollout import evaluate
-from ..solver import DivergenceError, Solution, solve
+from ..solver import DivergenceError, Solution
 from ..systems import config_dict, system_module
-from ..value_collocation import solve_value
-from .config import ConfigError, load_config, solver_settings
+from .build import basis_and_points, solve_config
+from .config import ConfigError, load_config
 from .context import MethodResult, RunContext
 from .figures import run_figures
 from .methods import run_method
-from .validate import basis_and_points, validate
+from .validate import validate
 
-__all__ = ["SOLVERS", "run", "new_run_dir", "reevaluate", "basis_and_points", "check_run_dir"]
-
-# solver.method -> backward pass with the signature of torchgc.solver.solve.
-SOLVERS = {
-    "gradient_collocation": solve,
-    "value_collocation": solve_value,  # eq. 13; value_collocation_derivatives: Sec. V
-    "value_collocation_derivatives": functools.partial(solve_value, residual="derivatives"),
-}
+__all__ = ["run", "new_run_dir", "reevaluate", "check_run_dir"]
 
 
 def new_run_dir(cfg: DictConfig, root: str | Path = "runs") -> Path:
@@ -55,8 +47,7 @@ def new_run_dir(cfg: DictConfig, root: str | Path = "runs") -> Path:
 
 
 def _solve(cfg: DictConfig, problem, basis, points, progress: bool, writer=None) -> Solution:
-    method = cfg.solver.method
-    bar = tqdm(total=problem.n_steps + 1, desc=f"{method} backward pass", disable=not progress, leave=False)
+    bar = tqdm(total=problem.n_steps + 1, desc=f"{cfg.solver.method} backward pass", disable=not progress, leave=False)
 
     def callback(n: int, info: dict[str, float]) -> None:
         bar.update(1)
@@ -66,7 +57,7 @@ def _solve(cfg: DictConfig, problem, basis, points, progress: bool, writer=None)
                 writer.add_scalar(f"fit/{key}", value, n)
 
     try:
-        return SOLVERS[method](problem, basis, points, solver_settings(cfg.solver), callback)
+        return solve_config(cfg, problem, basis, points, callback)
     finally:
         bar.close()
 

@@ -14,18 +14,19 @@ import re
 from dataclasses import dataclass
 
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
-from .._checks import matrix
 from .._structured import SchemaError
-from ..basis import MixtureBasis, grid
+from ..basis import MixtureBasis
 from ..problem import ProblemShapeError
+from ..solver import SOLVERS
 from ..systems import build_problem, system_config, system_module
+from .build import basis_and_points, config_grid, solver_problem
 from .config import ConfigError, device, solver_settings, torch_dtype
 from .context import RunContext
 from .methods import check_method
 
-__all__ = ["Validated", "validate", "basis_and_points", "grid_points"]
+__all__ = ["Validated", "validate"]
 
 # A run name becomes a folder name under runs/: paths go through --run-dir.
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
@@ -40,35 +41,6 @@ class Validated:
     context: RunContext
     basis: MixtureBasis
     points: torch.Tensor
-
-
-def grid_points(g: DictConfig, key: str, dtype, dev, n: int | None = None) -> torch.Tensor:
-    """The grid ``{low, high, grid}`` at config key ``key`` (every count replaced by n if given)."""
-    counts = list(g.grid) if n is None else [n] * len(g.grid)
-    try:
-        return grid(list(g.low), list(g.high), counts, dtype=dtype, device=dev)
-    except ValueError as e:
-        raise ConfigError(f"config key {key!r}: {e}") from None
-
-
-def basis_and_points(cfg: DictConfig, dtype, dev, n: int | None = None) -> tuple[MixtureBasis, torch.Tensor]:
-    """The basis and collocation points of the solver block, or of an n^d grid for the sweep."""
-    s = cfg.solver
-    centres = grid_points(s.centres, "solver.centres", dtype, dev, n)
-    d = centres.shape[1]
-    try:
-        precision = matrix("solver.precision", OmegaConf.to_container(s.precision), (d, d), dtype, dev, "positive")
-    except ValueError as e:
-        raise ConfigError(f"config key 'solver.precision': {str(e).removeprefix('solver.precision ')}") from None
-    if n is not None and s.sweep_scale_precision:
-        # Keep the kernel width in proportion to the grid spacing: spacing scales as 1/(n - 1).
-        scale = torch.tensor([(n - 1) / (g - 1) for g in s.centres.grid], dtype=dtype, device=dev)
-        precision = precision * scale[:, None] * scale[None, :]
-    if s.collocation_points is None or n is not None:
-        points = centres
-    else:
-        points = grid_points(s.collocation_points, "solver.collocation_points", dtype, dev)
-    return MixtureBasis(centres, precision), points
 
 
 def _problem_error(e: Exception, fields: set[str]) -> ConfigError:
@@ -101,15 +73,6 @@ def _build(cfg: DictConfig, dtype, dev):
     return sys_cfg, problem
 
 
-def _check_solver_settings(cfg: DictConfig, state_dim: int) -> None:
-    settings = solver_settings(cfg.solver)
-    if settings.reward_smoothing is not None and len(settings.reward_smoothing) not in (1, state_dim):
-        raise ConfigError(
-            f"config key 'solver.reward_smoothing': needs 1 or {state_dim} standard deviations (one for all, or one "
-            f"per state dimension), got {list(settings.reward_smoothing)}"
-        )
-
-
 def _check_sweep(cfg: DictConfig, dtype, dev) -> None:
     """Every sweep entry is a resolution n >= 2 whose basis can be built (its precision scaled by
     ((n - 1)/(g - 1))^2 stays positive definite only when the configured grid has 2 or more centres per axis)."""
@@ -135,15 +98,13 @@ def validate(cfg: DictConfig) -> Validated:
         )
     dtype, dev = torch_dtype(cfg), device(cfg)
     sys_cfg, problem = _build(cfg, dtype, dev)
-    from .runner import SOLVERS  # the runner imports this module
-
     if cfg.solver.method not in SOLVERS:
         raise ConfigError(
             f"config key 'solver.method': unknown {cfg.solver.method!r}; known: {', '.join(sorted(SOLVERS))}"
         )
     d = problem.state_dim
     basis, points = basis_and_points(cfg, dtype, dev)
-    starts = grid_points(cfg.evaluation.starts, "evaluation.starts", dtype, dev)
+    starts = config_grid(cfg.evaluation.starts, dtype, dev, key="evaluation.starts")
     for key, dim in (("solver.centres", basis.dim), ("solver.collocation_points", points.shape[1])):
         if dim != d:
             raise ConfigError(f"config key {key!r}: must be {d}-D for system {cfg.problem.system!r}, got {dim}-D")
@@ -155,7 +116,8 @@ def validate(cfg: DictConfig) -> Validated:
         problem.check(starts)
     except ProblemShapeError as e:
         raise ConfigError(f"config block 'problem': {e} (evaluated at evaluation.starts)") from None
-    _check_solver_settings(cfg, d)
+    solver_settings(cfg.solver)
+    solver_problem(cfg, problem)  # the reward filter's standard deviations fit the state dimension
     _check_sweep(cfg, dtype, dev)
     if cfg.evaluation.samples < 1:
         raise ConfigError(f"config key 'evaluation.samples': must be >= 1, got {cfg.evaluation.samples}")
