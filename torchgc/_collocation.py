@@ -14,6 +14,7 @@ once (Sec. V) and each fit is one matrix product.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple, Protocol
@@ -83,16 +84,27 @@ class SolverSettings:
     targets: str = "eulerian"
 
     def __post_init__(self) -> None:
-        if self.ridge < 0 or self.jacobian_weight <= 0 or self.curvature_weight < 0 or self.agreement_weight < 0:
-            raise ValueError(
-                "SolverSettings: ridge, curvature_weight and agreement_weight must be >= 0, jacobian_weight > 0"
-            )
+        # One message per field, naming it first (the experiment layer maps it to the config key solver.<field>).
+        bounds = {  # field: (lower bound, bound included)
+            "ridge": (0.0, True),
+            "jacobian_weight": (0.0, False),
+            "curvature_weight": (0.0, True),
+            "agreement_weight": (0.0, True),
+            "max_growth": (1.0, False),
+            "max_residual": (0.0, False),
+        }
+        for name, (low, included) in bounds.items():
+            value = getattr(self, name)
+            if not math.isfinite(value) or (value < low if included else value <= low):
+                raise ValueError(
+                    f"SolverSettings: {name} must be a finite number {'>=' if included else '>'} {low:g}, got {value}"
+                )
+        if self.hessian_clamp is not None and not math.isfinite(self.hessian_clamp):
+            raise ValueError(f"SolverSettings: hessian_clamp must be a finite number or None, got {self.hessian_clamp}")
         if self.factorization not in ("cached", "lstsq"):
             raise ValueError(f"SolverSettings: factorization must be 'cached' or 'lstsq', got {self.factorization!r}")
         if self.targets not in ("eulerian", "semi_lagrangian"):
             raise ValueError(f"SolverSettings: targets must be 'eulerian' or 'semi_lagrangian', got {self.targets!r}")
-        if self.max_growth <= 1 or not 0 < self.max_residual:
-            raise ValueError("SolverSettings: max_growth must be > 1 and max_residual > 0")
 
 
 class Design:

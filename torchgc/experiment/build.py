@@ -7,6 +7,7 @@ from collections.abc import Callable
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from .._checks import matrix
 from ..basis import MixtureBasis, grid
 from ..problem import Problem
 from ..rewards import smoothed
@@ -16,17 +17,25 @@ from .config import ConfigError, solver_settings
 __all__ = ["config_grid", "basis_and_points", "solver_problem", "solve_config"]
 
 
-def config_grid(g: DictConfig, dtype, dev, n: int | None = None) -> torch.Tensor:
-    """The points of a grid block ({low, high, grid}), or of an n^d grid over the same box."""
+def config_grid(g: DictConfig, dtype, dev, n: int | None = None, key: str = "grid") -> torch.Tensor:
+    """The points of a grid block ({low, high, grid}) at config key ``key``, or of an n^d grid over the same
+    box; ConfigError naming the key for counts that are not whole numbers >= 1 or corners that are not finite."""
     counts = list(g.grid) if n is None else [n] * len(g.grid)
-    return grid(list(g.low), list(g.high), counts, dtype=dtype, device=dev)
+    try:
+        return grid(list(g.low), list(g.high), counts, dtype=dtype, device=dev)
+    except ValueError as e:
+        raise ConfigError(f"config key {key!r}: {e}") from None
 
 
 def basis_and_points(cfg: DictConfig, dtype, dev, n: int | None = None) -> tuple[MixtureBasis, torch.Tensor]:
     """The basis and collocation points of the solver block, or of an n^d grid for the sweep."""
     s = cfg.solver
-    centres = config_grid(s.centres, dtype, dev, n)
-    precision = torch.tensor(OmegaConf.to_container(s.precision), dtype=dtype, device=dev)
+    centres = config_grid(s.centres, dtype, dev, n, "solver.centres")
+    d = centres.shape[1]
+    try:
+        precision = matrix("solver.precision", OmegaConf.to_container(s.precision), (d, d), dtype, dev, "positive")
+    except ValueError as e:
+        raise ConfigError(f"config key 'solver.precision': {str(e).removeprefix('solver.precision ')}") from None
     if n is not None and s.sweep_scale_precision:
         # Keep the kernel width in proportion to the grid spacing: spacing scales as 1/(n - 1).
         scale = torch.tensor([(n - 1) / (g - 1) for g in s.centres.grid], dtype=dtype, device=dev)
@@ -34,11 +43,8 @@ def basis_and_points(cfg: DictConfig, dtype, dev, n: int | None = None) -> tuple
     if s.collocation_points is None or n is not None:
         points = centres
     else:
-        points = config_grid(s.collocation_points, dtype, dev)
-    try:
-        return MixtureBasis(centres, precision), points
-    except ValueError as e:
-        raise ConfigError(f"config block 'solver': {e}") from None
+        points = config_grid(s.collocation_points, dtype, dev, key="solver.collocation_points")
+    return MixtureBasis(centres, precision), points
 
 
 def solver_problem(cfg: DictConfig, problem: Problem) -> Problem:

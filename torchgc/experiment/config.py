@@ -10,12 +10,14 @@ Every key is documented in docs/CONFIG.md. A typo or a wrong type fails with the
 from __future__ import annotations
 
 import dataclasses
+import re
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
 
 import torch
+import yaml
 from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
@@ -92,14 +94,27 @@ def _key_error(e: OmegaConfBaseException) -> ConfigError:
 
 def _read_with_parents(path: Path, seen: tuple[Path, ...] = ()) -> list[DictConfig]:
     """The YAML at ``path`` preceded by the file its ``extends:`` key names (relative to it), recursively."""
+    if path.is_dir():
+        raise ConfigError(f"config file {path} is a directory; pass a YAML file such as configs/lqr.yaml")
     if not path.is_file():
         raise ConfigError(f"config file {path} does not exist")
     if path.resolve() in seen:
         raise ConfigError(f"config file {path}: 'extends' forms a cycle")
-    raw = OmegaConf.load(path)
+    try:
+        raw = OmegaConf.load(path)
+    except yaml.YAMLError as e:
+        where = getattr(e, "problem_mark", None)
+        line = f" at line {where.line + 1}, column {where.column + 1}" if where is not None else ""
+        raise ConfigError(f"config file {path}: not valid YAML{line}: {getattr(e, 'problem', None) or e}") from None
+    except (OmegaConfBaseException, UnicodeDecodeError) as e:
+        raise ConfigError(f"config file {path}: {str(e).splitlines()[0]}") from None
+    if not isinstance(raw, DictConfig):
+        raise ConfigError(f"config file {path}: the top level must be a mapping of keys (name:, problem:, ...)")
     parent = raw.pop("extends", None)
     if parent is None:
         return [raw]
+    if not isinstance(parent, str):
+        raise ConfigError(f"config key 'extends' in {path}: must be a file path, got {parent!r}")
     return _read_with_parents(path.parent / parent, (*seen, path.resolve())) + [raw]
 
 
@@ -109,6 +124,12 @@ def load_config(path: str | Path | None, overrides: list[str] = (), base: DictCo
     Also checks what the schema cannot: the problem names a system, dtype and device are valid, and grids
     match the problem's dimension where it is known.
     """
+    for item in overrides:
+        key = item.split("=", 1)[0].strip()
+        if "=" not in item or not key:
+            raise ConfigError(
+                f"override {item!r} is not key=value: write e.g. solver.ridge=1e-10 (key=null to unset a key)"
+            )
     try:
         schema = OmegaConf.structured(RunConfig)
         layers = [schema]
@@ -116,11 +137,24 @@ def load_config(path: str | Path | None, overrides: list[str] = (), base: DictCo
             layers.append(base)
         if path is not None:
             layers += _read_with_parents(Path(path))
-        layers.append(OmegaConf.from_dotlist(list(overrides)))
         cfg = OmegaConf.merge(*layers)
+        for item in overrides:
+            key = item.split("=", 1)[0].strip()
+            try:
+                cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([item]))
+            except yaml.YAMLError as e:
+                problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+                raise ConfigError(f"config key {key!r}: the override's value is not valid YAML ({problem})") from None
+            except TypeError:  # e.g. "list[0].key=v": OmegaConf cannot merge a mapping into a list
+                raise ConfigError(
+                    f"config key {key!r}: an override cannot set an entry inside a list; set the whole list, "
+                    "e.g. problem.obstacles=[{start: [1, 2], alpha: 10, covariance: [[1, 0], [0, 1]]}]"
+                ) from None
         OmegaConf.to_container(cfg, throw_on_missing=True)
     except OmegaConfBaseException as e:
         raise _key_error(e) from None
+    if not isinstance(cfg.problem, DictConfig):
+        raise ConfigError(f"config key 'problem': must be a mapping (system: ..., and its keys), got {cfg.problem!r}")
     if "system" not in cfg.problem:
         raise ConfigError("config key 'problem.system' is missing: name a system (see torchgc.systems.SYSTEMS)")
     if cfg.dtype not in ("float32", "float64"):
@@ -138,13 +172,20 @@ def load_config(path: str | Path | None, overrides: list[str] = (), base: DictCo
     return cfg
 
 
+def settings_error(e: ValueError, fields: list[str], block: str) -> ConfigError:
+    """A settings dataclass' ValueError as a ConfigError naming ``block.<field>``, the first field it names."""
+    message = str(e)
+    named = sorted((message.find(f), f) for f in fields if re.search(rf"\b{f}\b", message))
+    return ConfigError(f"config key '{block}.{named[0][1]}': {message}" if named else f"config block {block!r}: {e}")
+
+
 def solver_settings(solver: DictConfig) -> SolverSettings:
-    """The SolverSettings part of the solver block."""
-    names = {f.name for f in dataclasses.fields(SolverSettings)}
+    """The SolverSettings part of the solver block; ConfigError naming the key ``solver.<field>``."""
+    names = [f.name for f in dataclasses.fields(SolverSettings)]
     try:
         return SolverSettings(**{k: v for k, v in OmegaConf.to_container(solver).items() if k in names})
     except ValueError as e:
-        raise ConfigError(f"config block 'solver': {e}") from None
+        raise settings_error(e, names, "solver") from None
 
 
 def torch_dtype(cfg: DictConfig) -> torch.dtype:

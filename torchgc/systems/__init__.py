@@ -1,7 +1,8 @@
 """Ready-made problems, found by name: a config's ``problem.system`` key maps to one entry of SYSTEMS.
 
 Each entry is a module with ``Config`` (a dataclass: the keys of the config's ``problem`` block) and
-``build(config, dtype, device) -> Problem``.
+``build(config, dtype, device) -> Problem``, and optionally ``well_posed(config)``: what a run demands beyond
+a valid problem (ValueError naming the key otherwise).
 """
 
 from __future__ import annotations
@@ -13,8 +14,8 @@ from typing import Any
 
 import torch
 from omegaconf import DictConfig, OmegaConf
-from omegaconf.errors import OmegaConfBaseException
 
+from .._structured import SchemaError, to_dataclass
 from ..policy import MixturePolicy, load_policy
 from ..problem import Problem
 
@@ -52,12 +53,9 @@ def system_config(name: str, config: Any) -> Any:
     fields = OmegaConf.to_container(config) if isinstance(config, DictConfig) else dict(config)
     fields.pop("system", None)
     try:
-        merged = OmegaConf.merge(OmegaConf.structured(module.Config), fields)
-        return OmegaConf.to_object(merged)
-    except OmegaConfBaseException as e:
-        key = getattr(e, "full_key", None)
-        where = f"problem.{key}" if key else "problem"
-        raise ValueError(f"{where}: {e.msg if hasattr(e, 'msg') else e} (system {name!r})") from None
+        return to_dataclass(module.Config, fields, "problem")
+    except SchemaError as e:
+        raise SchemaError(e.key, f"{e.message} (system {name!r})") from None
 
 
 def config_dict(config: Any) -> dict[str, Any]:
