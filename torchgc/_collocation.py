@@ -71,6 +71,15 @@ class SolverSettings:
         targets: "eulerian" differentiates the advection term J_p' f at the points; "semi_lagrangian"
             evaluates p_s and J_ps at x + dt f(x) instead, which needs the basis at moved points each step but
             no second derivatives of the fitted field in the advection.
+        scheme: "clamped_jacobian" fits p and its Jacobian to the pointwise targets, kept finite by the
+            Hessian clamp; "lax_friedrichs" fits p alone, by value rows on the collocation grid refined
+            ``refinement`` times per axis, to Rusanov targets on stencils of the fitted field
+            (numerical_hamiltonian.py; no Jacobian or curvature rows, no clamp), sub-stepping dt where the CFL
+            number exceeds ``cfl`` (docs/scheme.md).
+        refinement: value rows per centre spacing and axis of the "lax_friedrichs" scheme (its stencil
+            spacing is the collocation spacing / refinement).
+        cfl: the largest CFL number dt sum_j alpha_j / delta_j of one "lax_friedrichs" sub-step (1: the
+            monotonicity bound).
     """
 
     ridge: float = 1e-12
@@ -82,6 +91,9 @@ class SolverSettings:
     max_residual: float = 0.9
     factorization: str = "cached"
     targets: str = "eulerian"
+    scheme: str = "clamped_jacobian"
+    refinement: int = 2
+    cfl: float = 1.0
 
     def __post_init__(self) -> None:
         # One message per field, naming it first (the experiment layer maps it to the config key solver.<field>).
@@ -92,6 +104,7 @@ class SolverSettings:
             "agreement_weight": (0.0, True),
             "max_growth": (1.0, False),
             "max_residual": (0.0, False),
+            "cfl": (0.0, False),
         }
         for name, (low, included) in bounds.items():
             value = getattr(self, name)
@@ -105,6 +118,14 @@ class SolverSettings:
             raise ValueError(f"SolverSettings: factorization must be 'cached' or 'lstsq', got {self.factorization!r}")
         if self.targets not in ("eulerian", "semi_lagrangian"):
             raise ValueError(f"SolverSettings: targets must be 'eulerian' or 'semi_lagrangian', got {self.targets!r}")
+        if self.scheme not in ("clamped_jacobian", "lax_friedrichs"):
+            raise ValueError(
+                f"SolverSettings: scheme must be 'clamped_jacobian' or 'lax_friedrichs', got {self.scheme!r}"
+            )
+        if self.cfl > 1:
+            raise ValueError(f"SolverSettings: cfl must be in (0, 1] (1: the monotonicity bound), got {self.cfl}")
+        if isinstance(self.refinement, bool) or not isinstance(self.refinement, int) or self.refinement < 1:
+            raise ValueError(f"SolverSettings: refinement must be an integer >= 1, got {self.refinement!r}")
 
 
 class Design:
@@ -340,17 +361,15 @@ def backward_pass(
 ) -> tuple[Tensor, dict[str, Tensor], Tensor | None]:
     """Run the fits from n = N down to 0 and watch the weights for divergence.
 
-    Returns the weights (N+1, *scheme.weight_shape), the (N+1,) diagnostics (residual, weight_norm,
-    max_hessian_eigenvalue, clamped_fraction) and the per-point sum over the fits of what the Hessian clamp
-    removed (None when the scheme's fits have no clamp step).
+    Returns the weights (N+1, *scheme.weight_shape), the (N+1,) diagnostics (residual, weight_norm and the
+    scheme's own: max_hessian_eigenvalue and clamped_fraction for the clamp, cfl and substeps for the Rusanov
+    step) and the per-point sum over the fits of what the Hessian clamp removed (None when the scheme's fits
+    have no clamp step).
     """
     N, dt = problem.n_steps, problem.dt
     like = scheme.design.A
     weights = like.new_empty(N + 1, *scheme.weight_shape)
-    diag = {
-        key: torch.zeros(N + 1, dtype=torch.float64)
-        for key in ("residual", "weight_norm", "max_hessian_eigenvalue", "clamped_fraction")
-    }
+    diag: dict[str, Tensor] = {}
     clamp_removed = None
     W, info = _fit(scheme, *scheme.terminal(), N, dt, settings.max_residual)
     reference_norm = info["weight_norm"]
@@ -360,13 +379,18 @@ def backward_pass(
             if n == N - 1:
                 reference_norm = max(reference_norm, info["weight_norm"])
             elif info["weight_norm"] > settings.max_growth * max(reference_norm, torch.finfo(like.dtype).tiny):
+                if "max_hessian_eigenvalue" in info:
+                    hint = (
+                        f"the largest target Hessian eigenvalue was {info['max_hessian_eigenvalue']:.3g}; enable or "
+                        "lower solver.hessian_clamp, raise solver.curvature_weight, or use a smaller dt"
+                    )
+                else:
+                    hint = f"the CFL number was {info.get('cfl', float('nan')):.3g}; use a smaller dt"
                 raise DivergenceError(
                     n,
                     n * dt,
                     f"the weights grew by a factor {info['weight_norm'] / reference_norm:.3g} "
-                    f"(max_growth {settings.max_growth:g}); the largest target Hessian eigenvalue was "
-                    f"{info['max_hessian_eigenvalue']:.3g}; enable or lower solver.hessian_clamp, raise "
-                    "solver.curvature_weight, or use a smaller dt",
+                    f"(max_growth {settings.max_growth:g}); {hint}",
                     scheme.method,
                 )
         weights[n] = W.reshape(scheme.weight_shape)
@@ -374,7 +398,7 @@ def backward_pass(
         if removed is not None:
             clamp_removed = removed if clamp_removed is None else clamp_removed + removed
         for key, value in info.items():
-            diag[key][n] = value
+            diag.setdefault(key, torch.zeros(N + 1, dtype=torch.float64))[n] = value
         if callback is not None:
             callback(n, info)
     return weights, diag, clamp_removed

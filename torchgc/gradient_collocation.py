@@ -24,16 +24,22 @@ growth of the Hessian at a kink finite (docs/method.md).
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
-from ._collocation import Design, HJBTerms, SolverSettings, clamp_hessian
+from ._collocation import Design, DivergenceError, HJBTerms, SolverSettings, clamp_hessian
 from .basis import MixtureBasis
 from .derivatives import jet
+from .numerical_hamiltonian import StencilHamiltonian, refined_grid
 from .policy import GradientPolicy
 from .problem import Problem
 
-__all__ = ["GradientCollocation"]
+__all__ = ["GradientCollocation", "RusanovCollocation", "gradient_scheme"]
+
+# Beyond this many sub-steps of one step the fitted field's flow speed, not the scheme, is the problem.
+MAX_SUBSTEPS = 1000
 
 
 class GradientCollocation:
@@ -108,3 +114,60 @@ class GradientCollocation:
         py0, py1 = Py[0] @ W, torch.einsum("PjK,Ki->Pij", Py[1], W)
         F = py0 - (1.0 - decay) * p0 + dt * src
         return self._targets(F, py1 + dt * py1 @ Jf - (1.0 - decay) * p1 + dt * Jsrc)
+
+
+class RusanovCollocation:
+    """The same model fitted to Rusanov targets (numerical_hamiltonian.py, docs/scheme.md): value rows on the
+    collocation grid X refined ``settings.refinement`` times per axis (the points ``self.X``), with the
+    agreement rows below them, and no Jacobian rows, curvature rows or clamp. A step whose CFL number
+    exceeds ``settings.cfl`` is split into equal sub-steps, each one fit of the same factored design."""
+
+    method = "gradient collocation (lax_friedrichs)"
+    policy_class = GradientPolicy
+
+    def __init__(self, problem: Problem, basis: MixtureBasis, X: Tensor, settings: SolverSettings):
+        if basis.degree != 1:
+            raise ValueError("solve: gradient collocation needs a degree-1 basis (local linear features)")
+        if problem.n_goals > 1:
+            raise ValueError("solve: the lax_friedrichs scheme solves one goal at a time; pass problem.for_goal(g)")
+        self.problem, self.basis, self.settings = problem, basis, settings
+        self.X, spacing = refined_grid(X, settings.refinement)
+        P, d = self.X.shape
+        self.weight_shape = (basis.n_features, d)
+        blocks = [basis.features(self.X)]
+        if settings.agreement_weight > 0:
+            blocks.append(settings.agreement_weight * basis.neighbour_agreement())
+        self.design = Design(blocks, P, settings)
+        self.terms = HJBTerms(problem, self.X)
+        self.stencils = StencilHamiltonian(problem, basis, self.X, spacing)
+
+    def terminal(self) -> tuple[Tensor, dict]:
+        return self.design.targets(jet(self.problem.terminal_reward, self.X, 1)[1]), {}
+
+    def step(self, n: int, W: Tensor) -> tuple[Tensor, dict]:
+        dt, tau = self.problem.dt, self.problem.discount
+        g1 = self.terms.reward(n)[1]
+        p, grad_h, rate = self.stencils.evaluate(W)
+        cfl = float(dt * rate)
+        substeps = max(1, math.ceil(cfl / self.settings.cfl - 1e-9))
+        if substeps > MAX_SUBSTEPS:
+            raise DivergenceError(
+                n,
+                n * dt,
+                f"CFL number {cfl:.3g} = dt * max sum_j |f_j| / delta_j would need {substeps} sub-steps (more than "
+                f"{MAX_SUBSTEPS}) to stay below solver.cfl = {self.settings.cfl}: the fitted flow speed exploded, "
+                "or dt is far too large for the grid spacing",
+                self.method,
+            )
+        k = dt / substeps
+        decay = 1.0 if tau is None else 1.0 - k / tau
+        for _ in range(substeps - 1):  # the intermediate sub-steps; backward_pass fits the last
+            W = self.design.solve(self.design.targets(decay * p + k * (g1 + grad_h)))
+            p, grad_h, _ = self.stencils.evaluate(W)
+        return self.design.targets(decay * p + k * (g1 + grad_h)), {"cfl": cfl, "substeps": float(substeps)}
+
+
+def gradient_scheme(problem: Problem, basis: MixtureBasis, X: Tensor, settings: SolverSettings):
+    """The gradient-collocation scheme that ``settings.scheme`` names (the entry of solver.SOLVERS)."""
+    cls = RusanovCollocation if settings.scheme == "lax_friedrichs" else GradientCollocation
+    return cls(problem, basis, X, settings)

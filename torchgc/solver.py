@@ -28,7 +28,7 @@ from torch import Tensor
 
 from ._collocation import DivergenceError, SolverSettings, backward_pass, check_inputs, clamp_hessian
 from .basis import MixtureBasis
-from .gradient_collocation import GradientCollocation
+from .gradient_collocation import gradient_scheme
 from .policy import MixturePolicy
 from .problem import Problem
 from .value_collocation import ValueCollocation
@@ -37,7 +37,7 @@ __all__ = ["SOLVERS", "SolverSettings", "Solution", "DivergenceError", "clamp_he
 
 # method name -> scheme class, called as cls(problem, basis, points, settings) (_collocation.Scheme).
 SOLVERS: dict[str, Callable] = {
-    "gradient_collocation": GradientCollocation,
+    "gradient_collocation": gradient_scheme,
     "value_collocation": functools.partial(ValueCollocation, residual="hjb"),
     "value_collocation_derivatives": functools.partial(ValueCollocation, residual="derivatives"),
 }
@@ -114,7 +114,7 @@ def solve(
         policy=policies[0],
         policies=policies,
         diagnostics=diagnostics,
-        collocation_points=X,
+        collocation_points=scheme.X,
         clamp_removed=removed,
         condition_number=scheme.design.condition_number,
         effective_rank=scheme.design.effective_rank,

@@ -65,6 +65,10 @@ class ValueCollocation:
                 "value collocation implements the Eulerian targets of eq. 13 only, got solver.targets="
                 f"{settings.targets!r}; set solver.targets: eulerian"
             )
+        if settings.scheme != "clamped_jacobian":
+            raise ValueError(
+                f"value collocation has the pointwise targets of eq. 13 only, got solver.scheme={settings.scheme!r}"
+            )
         if problem.n_goals > 1:
             raise ValueError("value collocation solves one goal at a time; pass problem.for_goal(g)")
         if basis.degree == 1:

@@ -26,7 +26,8 @@ SYSTEM_FIGURES: dict[str, str] = {
 
 
 def fit_diagnostics(ctx: RunContext) -> Figure:
-    """Per-step fit residual, weight norm, largest target Hessian eigenvalue and clamped share against t."""
+    """Per-step fit diagnostics against t: residual, weight norm and the scheme's own (the largest target
+    Hessian eigenvalue and the clamped share, or the Rusanov step's CFL number and sub-steps)."""
     diag = ctx.solution.diagnostics
     t = torch.arange(diag["residual"].shape[0]) * ctx.problem.dt
     fig, axes = plt.subplots(2, 2, figsize=(9, 6), sharex=True)
@@ -35,8 +36,10 @@ def fit_diagnostics(ctx: RunContext) -> Figure:
         ("weight_norm", "weight norm", True),
         ("max_hessian_eigenvalue", "largest target Hessian eigenvalue (before clamp)", False),
         ("clamped_fraction", "share of points clamped", False),
+        ("cfl", "CFL number dt sum_j alpha_j / delta_j", False),
+        ("substeps", "sub-steps", False),
     ]
-    for ax, (key, title, log) in zip(axes.flat, panels):
+    for ax, (key, title, log) in zip(axes.flat, [p for p in panels if p[0] in diag]):
         ax.plot(t, diag[key])
         ax.set_title(title, fontsize=9)
         if log:

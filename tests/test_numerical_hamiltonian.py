@@ -1,0 +1,165 @@
+"""The Rusanov scheme (torchgc.numerical_hamiltonian, solver.scheme="lax_friedrichs") against closed forms."""
+
+import math
+
+import pytest
+import torch
+
+from torchgc.baselines.riccati import linear_riccati_policy
+from torchgc.basis import MixtureBasis, grid
+from torchgc.numerical_hamiltonian import refined_grid, rusanov_gradient, stencil_offsets
+from torchgc.problem import Problem, ProblemShapeError
+from torchgc.solver import DivergenceError, SolverSettings, solve
+from torchgc.systems import build_problem
+from torchgc.systems.linear import Config
+
+from .test_solver import max_relative_gradient_error
+
+F64 = dict(dtype=torch.float64)
+LAX_FRIEDRICHS = SolverSettings(scheme="lax_friedrichs")
+
+
+def test_central_difference_is_exact_on_a_quadratic_hamiltonian():
+    # p linear, M constant, a linear: h = 1/2 p'Mp + a'p is quadratic, its central difference exact and
+    # the second differences of p zero, so the estimate is grad h itself.
+    g = torch.Generator().manual_seed(0)
+    d, m = 3, 5
+    P, c = torch.randn(d, d, generator=g, **F64), torch.randn(d, generator=g, **F64)
+    A, L = torch.randn(d, d, generator=g, **F64), torch.randn(d, d, generator=g, **F64)
+    M = L @ L.mT
+    spacing = torch.tensor([0.3, 0.2, 0.5], **F64)
+    X = torch.randn(m, d, generator=g, **F64)
+    Y = X[None] + stencil_offsets(spacing)[:, None]  # (2d+1, m, d)
+    p = Y @ P.mT + c
+    h = 0.5 * ((p @ M) * p).sum(-1) + ((Y @ A.mT) * p).sum(-1)
+    f = Y @ A.mT + p @ M
+    estimate, rate = rusanov_gradient(p, h, f, spacing)
+    x_p = X @ P.mT + c
+    exact = x_p @ M @ P + (X @ A.mT) @ P + x_p @ A  # grad of 1/2 p'Mp + (Ax)'p
+    assert torch.allclose(estimate, exact, rtol=1e-12, atol=1e-12)
+    alpha = f.abs().amax(0)  # every axis: the max over its own 3 points is at most the max over all 2d+1
+    assert (rate <= (alpha / spacing).sum(-1) + 1e-12).all() and (rate > 0).all()
+
+
+def test_dissipation_is_alpha_delta_over_two_times_the_second_derivative():
+    # 1-D: h = 0 and p = x^2 on the stencil, a constant flow speed c: the estimate is the dissipation alone,
+    # c / (2 delta) (p(x+delta) - 2 p(x) + p(x-delta)) = c delta, and the CFL rate is c / delta.
+    delta, c = 0.25, 3.0
+    x = torch.tensor([[-1.0], [0.5], [2.0]], **F64)
+    Y = x[None] + stencil_offsets(torch.tensor([delta], **F64))[:, None]  # (3, 3, 1)
+    p, h, f = Y**2, torch.zeros(3, 3, **F64), torch.full((3, 3, 1), -c, **F64)
+    estimate, rate = rusanov_gradient(p, h, f, torch.tensor([delta], **F64))
+    assert torch.allclose(estimate, torch.full((3, 1), c * delta, **F64), rtol=1e-14)
+    assert torch.allclose(rate, torch.full((3,), c / delta, **F64), rtol=1e-14)
+
+
+def inward_lq(dtype=torch.float64, device="cpu", **overrides):
+    """A stable LQ problem whose closed-loop flow -x - P x enters every face of a box centred at 0."""
+    config = Config(
+        A=[[-1.0, 0.0], [0.0, -1.0]],
+        B=[[1.0, 0.0], [0.0, 1.0]],
+        Q=[[1.0, 0.2], [0.2, 0.5]],
+        R=[[1.0, 0.0], [0.0, 2.0]],
+        Qf=[[2.0, 0.5], [0.5, 1.0]],
+        horizon=1.0,
+        dt=0.01,
+        **overrides,
+    )
+    like = dict(dtype=dtype, device=device)
+    basis = MixtureBasis(grid([-2.0, -2.0], [2.0, 2.0], [7, 7], **like), 3.0 * torch.eye(2, **like))
+    return config, build_problem("linear", config, **like), basis
+
+
+@pytest.mark.parametrize(
+    "overrides", [{}, {"discount": 1.5}, {"C": [[0.3, 0.0], [0.1, 0.2]]}], ids=["plain", "discounted", "noisy"]
+)
+def test_lq_matches_riccati_at_every_step(overrides):
+    config, problem, basis = inward_lq(**overrides)
+    solution = solve(problem, basis, settings=LAX_FRIEDRICHS)
+    exact = linear_riccati_policy(problem, config)
+    inner = grid([-1.5, -1.5], [1.5, 1.5], [5, 5], **F64)
+    assert max_relative_gradient_error(solution.policy, exact, problem, inner) < 1e-6
+    assert max_relative_gradient_error(solution.policy, exact, problem, solution.collocation_points) < 1e-6
+    assert solution.clamp_removed is None  # no clamp in this scheme
+
+
+@pytest.mark.parametrize(
+    "device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA"))]
+)
+def test_float32_follows_the_inputs_and_stays_near_riccati(device):
+    config, problem, basis = inward_lq(dtype=torch.float32, device=device)
+    solution = solve(problem, basis, settings=LAX_FRIEDRICHS)
+    assert solution.policy.weights.dtype == torch.float32 and solution.policy.weights.device.type == device
+    exact = linear_riccati_policy(problem, config)
+    inner = grid([-1.5, -1.5], [1.5, 1.5], [5, 5], dtype=torch.float32, device=device)
+    assert max_relative_gradient_error(solution.policy, exact, problem, inner) < 1e-4
+
+
+LAM, HORIZON, HALF_WIDTH = 1.0, 1.0, 3.0
+
+
+def kinked_problem(dt: float = 0.01) -> Problem:
+    """dx/dt = u, reward -1/2 u^2, terminal max(-lam (x-1)^2, -lam (x+1)^2): p jumps at x = 0."""
+    return Problem(
+        state_dim=1,
+        drift=torch.zeros_like,
+        control_matrix=lambda x: torch.ones(x.shape[0], 1, 1, dtype=x.dtype, device=x.device),
+        control_cost=torch.eye(1, **F64),
+        state_reward=lambda t, x: torch.zeros_like(x[:, 0]),
+        terminal_reward=lambda x: torch.maximum(-LAM * (x[:, 0] - 1) ** 2, -LAM * (x[:, 0] + 1) ** 2),
+        horizon=HORIZON,
+        dt=dt,
+    )
+
+
+def kink_error(n: int, settings: SolverSettings) -> float:
+    """Mean |p - p_exact| at t = 0 over [-2, 2] for n centres at S h^2 = 0.4; the exact
+    p(t, x) = -2 lam (x - sign x) / (1 + 2 lam (T - t))."""
+    problem = kinked_problem()
+    h = 2 * HALF_WIDTH / (n - 1)
+    basis = MixtureBasis(grid([-HALF_WIDTH], [HALF_WIDTH], [n], **F64), torch.tensor([[0.4 / h**2]], **F64))
+    policy = solve(problem, basis, settings=settings).policy
+    x = torch.linspace(-2.0, 2.0, 401, **F64)[:, None]
+    exact = -2 * LAM * (x - torch.sign(x)) / (1 + 2 * LAM * HORIZON)
+    return float((policy.value_gradient_at_step(0, x) - exact).abs().mean())
+
+
+def test_kinked_value_converges_at_first_order():
+    # Measured: 0.130, 0.061, 0.029 at 17, 33, 65 centres (order 1.09); the clamped scheme stays at 0.47.
+    ns = [17, 33, 65]
+    errors = [kink_error(n, LAX_FRIEDRICHS) for n in ns]
+    order = -math.log(errors[-1] / errors[0]) / math.log((ns[-1] - 1) / (ns[0] - 1))
+    assert errors[0] > errors[1] > errors[2]
+    assert order >= 0.9
+    assert errors[-1] < 0.1 * kink_error(ns[-1], SolverSettings(scheme="clamped_jacobian"))
+
+
+def test_cfl_violation_beyond_the_substep_limit_is_an_error():
+    # p = -2e6 x at the terminal time: the CFL number dt |p| / delta is far beyond what sub-steps may fix.
+    problem = Problem(
+        state_dim=1,
+        drift=torch.zeros_like,
+        control_matrix=lambda x: torch.ones(x.shape[0], 1, 1, dtype=x.dtype, device=x.device),
+        control_cost=torch.eye(1, **F64),
+        state_reward=lambda t, x: torch.zeros_like(x[:, 0]),
+        terminal_reward=lambda x: -1e6 * x[:, 0] ** 2,
+        horizon=0.1,
+        dt=0.01,
+    )
+    basis = MixtureBasis(grid([-1.0], [1.0], [9], **F64), torch.tensor([[25.0]], **F64))
+    with pytest.raises(DivergenceError, match="CFL number") as info:
+        solve(problem, basis, settings=LAX_FRIEDRICHS)
+    assert info.value.step == problem.n_steps - 1
+
+
+def test_refined_grid_and_its_errors():
+    X = grid([0.0, -1.0], [2.0, 1.0], [3, 5], **F64)
+    fine, spacing = refined_grid(X, 2)
+    assert fine.shape == (5 * 9, 2) and torch.allclose(spacing, torch.tensor([0.5, 0.25], **F64))
+    assert torch.equal(fine, grid([0.0, -1.0], [2.0, 1.0], [5, 9], **F64))
+    with pytest.raises(ProblemShapeError, match="tensor grid"):
+        refined_grid(X[:-1], 2)
+    with pytest.raises(ValueError, match="scheme"):
+        SolverSettings(scheme="godunov")
+    with pytest.raises(ValueError, match="cfl"):
+        SolverSettings(cfl=1.5)
