@@ -216,3 +216,52 @@ def test_summarize_counts_contact_along_trajectories(arm_problem):
     # the last segment centre lies 1/500 short of the tip, on the centre: clearance 0.002 / 0.3
     assert out["min_clearance"] == pytest.approx(0.002 / 0.3, rel=1e-6)
     assert out["fk_configurations"] == 3 * (N + 1) and out["fk_seconds"] > 0
+
+
+def test_closed_form_reward_gradients_match_closed_form_planar_formula(arm_problem):
+    theta = random_angles(40, seed=3)
+    t = torch.zeros(40, dtype=torch.float64)
+    (_, dg, _), (_, dgT, _) = closed_form_rewards(theta)
+    torch.testing.assert_close(arm_problem.state_reward_gradient(t, theta), dg, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(arm_problem.terminal_reward_gradient(theta), dgT, rtol=1e-12, atol=1e-12)
+
+
+# No rpy offsets: pytorch-kinematics parses them in float32, so their rotations are orthogonal to ~1e-8 only.
+SPATIAL_URDF = """<?xml version="1.0"?>
+<robot name="spatial">
+  <link name="base"/><link name="a"/><link name="b"/><link name="c"/><link name="tip"/>
+  <joint name="j1" type="revolute"><parent link="base"/><child link="a"/>
+    <origin xyz="0 0 0.5"/><axis xyz="0 0 1"/><limit lower="-3" upper="3" effort="1" velocity="1"/></joint>
+  <joint name="j2" type="revolute"><parent link="a"/><child link="b"/>
+    <origin xyz="0.5 0 0"/><axis xyz="0 1 0"/><limit lower="-3" upper="3" effort="1" velocity="1"/></joint>
+  <joint name="mid" type="fixed"><parent link="b"/><child link="c"/><origin xyz="0.25 0.25 0"/></joint>
+  <joint name="j3" type="revolute"><parent link="c"/><child link="tip"/>
+    <origin xyz="0.75 0 0"/><axis xyz="1 0 1"/><limit lower="-3" upper="3" effort="1" velocity="1"/></joint>
+</robot>
+"""
+
+
+@pytest.mark.parametrize("world_dim", [2, 3])
+def test_pullback_matches_reverse_mode_and_pytorch_kinematics_jacobian(tmp_path, world_dim):
+    import pytorch_kinematics as pk
+
+    from torchgc.systems.planar_arm import ArmKinematics, load_chain
+
+    urdf = tmp_path / "spatial.urdf"
+    urdf.write_text(SPATIAL_URDF)
+    chain = load_chain(str(urdf), "tip")
+    arm = ArmKinematics(chain, 37, world_dim)
+    theta = random_angles(12, d=3, seed=4)
+    gen = torch.Generator().manual_seed(5)
+    A = torch.randn(12, 37, world_dim, generator=gen, dtype=torch.float64)
+    c = torch.randn(12, world_dim, generator=gen, dtype=torch.float64)
+    # H = sum_j A_j . psi_j^2 + c . psi^3: gradients 2 A_j psi_j and 3 c psi^2
+    ours = arm.pullback(theta, lambda p: 2 * A * p, lambda e: 3 * c * e**2)
+    y = theta.clone().requires_grad_(True)
+    H = (A * arm.world_points(y) ** 2).sum() + (c * arm.end_effector(y) ** 3).sum()
+    torch.testing.assert_close(ours, torch.autograd.grad(H, y)[0], rtol=1e-12, atol=1e-12)
+    # the end effector's rows of the geometric Jacobian
+    J = pk.SerialChain.jacobian(chain, theta)[:, :world_dim]  # (B, w, d)
+    for k, unit in enumerate(torch.eye(world_dim, dtype=torch.float64)):
+        pulled = arm.pullback(theta, end_gradient=lambda e, unit=unit: unit.expand_as(e))
+        torch.testing.assert_close(pulled, J[:, k], rtol=0, atol=1e-12)

@@ -205,11 +205,13 @@ class Problem:
                 raise ProblemShapeError(
                     f"{self.name}: {fn} returned shape {tuple(out.shape)}, expected {tuple(x.shape)}"
                 )
-            scale = float(ref.abs().max()) + 1e-30
-            if not torch.allclose(out, ref, rtol=1e-6, atol=1e-9 * scale):
+            # both are rounded differently: allow a hundred ulps of the largest entry in float32
+            scale = (float(ref.abs().max()) + 1e-30) * max(1e-9, 100 * torch.finfo(x.dtype).eps)
+            if not torch.allclose(out, ref, rtol=1e-6, atol=scale):
                 raise ProblemShapeError(
                     f"{self.name}: {fn} differs from the reverse-mode gradient of its reward by up to "
-                    f"{float((out - ref).abs().max()):.3g} (largest entry {scale:.3g}); fix it or leave it None"
+                    f"{float((out - ref).abs().max()):.3g} (largest entry {float(ref.abs().max()):.3g}); "
+                    "fix it or leave it None"
                 )
 
 

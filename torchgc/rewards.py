@@ -160,3 +160,9 @@ class BoundaryPenalty:
         lo = torch.exp(-(((x - self.low + self.offset) / self.width) ** 2))
         hi = torch.exp(-(((x - self.high - self.offset) / self.width) ** 2))
         return -self.weight * (lo + hi).sum(-1)
+
+    def gradient(self, x: Tensor) -> Tensor:
+        """d penalty / dx: (B, d)."""
+        a = (x - self.low + self.offset) / self.width
+        b = (x - self.high - self.offset) / self.width
+        return 2.0 * self.weight / self.width * (a * torch.exp(-(a**2)) + b * torch.exp(-(b**2)))

@@ -19,8 +19,14 @@ configuration and the points' arc lengths s_j = (j - 1/2) L / z are fixed along 
 Derivatives: the solver differentiates g and g_T by nested forward-mode ``torch.func.jvp``
 (derivatives.jet). The FK is therefore always called with ``analytical_grad=False``: pytorch-kinematics'
 default attaches a custom first-order backward that detaches the angles, which gives silently wrong
-second derivatives under autograd (ECOSYSTEM.md). ``torch.func.vmap`` over the FK fails (it writes in
-place); jet needs no vmap because the FK is already batched over configurations.
+second derivatives under autograd. ``torch.func.vmap`` over the FK fails (it writes in place); jet needs no
+vmap because the FK is already batched over configurations.
+
+Controllers that need grad g and grad g_T at every step (the potential field) get them in closed form
+(``ArmKinematics.pullback``): with revolute joints, joint k (axis a_k and position p_k in the world) moves
+every origin after it by d o_f / d theta_k = a_k x (o_f - p_k), the geometric Jacobian, so a gradient F_f
+with respect to the origins pulls back to d / d theta_k = a_k . sum_{f after k} (o_f - p_k) x F_f. That is
+one FK and a few (F, B, 3) products, in place of a reverse-mode pass through the chain.
 
 Precision: pytorch-kinematics 0.10 parses URDF origins as float32 (urdf.py, _convert_transform), so moving
 the chain to float64 keeps link offsets rounded to float32 (relative error ~1e-8 for lengths such as 0.7).
@@ -32,6 +38,7 @@ from __future__ import annotations
 import importlib.resources
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -147,6 +154,12 @@ class ArmKinematics:
         if self.length <= 0:
             raise ValueError("ArmKinematics: the chain has zero length; the URDF joints have no offsets")
         self.interpolation = self._interpolation(lengths, n_points)
+        # joint k drives the frame at position joint_frames[k] of self.frames, about joint_axes[k] in that frame
+        joints = sorted(
+            (int(chain.joint_indices[f]), i) for i, f in enumerate(self.frames.tolist()) if chain.joint_type_indices[f]
+        )
+        self.joint_frames = torch.tensor([i for _, i in joints], device=chain.device)
+        self.joint_axes = chain.axes[[k for k, _ in joints]]  # (d, 3)
 
     @staticmethod
     def _interpolation(lengths: Tensor, n_points: int) -> Tensor:
@@ -162,12 +175,15 @@ class ArmKinematics:
         weights[rows, seg + 1] = frac
         return weights
 
-    def origins(self, theta: Tensor) -> Tensor:
-        """o_f(theta): (F, B, w)."""
+    def transforms(self, theta: Tensor) -> Tensor:
+        """T_f(theta), the world transforms of the frames root to end: (F, B, 4, 4)."""
         if theta.ndim != 2 or theta.shape[1] != self.n_joints:
             raise ValueError(f"ArmKinematics: angles must be (B, {self.n_joints}), got {tuple(theta.shape)}")
-        T = self.chain.forward_kinematics_tensor(theta, analytical_grad=False)
-        return T[self.frames, :, : self.world_dim, 3]
+        return self.chain.forward_kinematics_tensor(theta, analytical_grad=False)[self.frames]
+
+    def origins(self, theta: Tensor) -> Tensor:
+        """o_f(theta): (F, B, w)."""
+        return self.transforms(theta)[..., : self.world_dim, 3]
 
     def world_points(self, theta: Tensor) -> Tensor:
         """psi_j(theta): (B, z, w)."""
@@ -176,6 +192,36 @@ class ArmKinematics:
     def end_effector(self, theta: Tensor) -> Tensor:
         """psi(theta): (B, w)."""
         return self.origins(theta)[-1]
+
+    def pullback(
+        self,
+        theta: Tensor,
+        point_gradient: Callable[[Tensor], Tensor] | None = None,
+        end_gradient: Callable[[Tensor], Tensor] | None = None,
+    ) -> Tensor:
+        """grad_theta h for h(theta) = H(psi_1(theta), ..., psi_z(theta), psi(theta)), in closed form: (B, d).
+
+        Args:
+            theta: (B, d) angles.
+            point_gradient: dH / dpsi_j as a function of the world points, (B, z, w) -> (B, z, w).
+            end_gradient: dH / dpsi as a function of the end effector, (B, w) -> (B, w).
+        """
+        T = self.transforms(theta)
+        o = T[..., :3, 3]  # (F, B, 3): the cross products need the third coordinate
+        w = self.world_dim
+        forces = o.new_zeros(o.shape[0], o.shape[1], w)  # F_f = dH / do_f
+        if point_gradient is not None:
+            points = torch.einsum("zf,fbw->bzw", self.interpolation, o[..., :w])
+            forces = forces + torch.einsum("zf,bzw->fbw", self.interpolation, point_gradient(points))
+        if end_gradient is not None:
+            forces[-1] = forces[-1] + end_gradient(o[-1, :, :w])
+        forces = torch.nn.functional.pad(forces, (0, 3 - w))
+        # suffix sums over the frames from each joint's own to the end of the chain
+        tail_force = forces.flip(0).cumsum(0).flip(0)[self.joint_frames]  # (d, B, 3)
+        tail_moment = torch.linalg.cross(o, forces).flip(0).cumsum(0).flip(0)[self.joint_frames]
+        p = o[self.joint_frames]  # joint positions
+        axes = torch.einsum("kbij,kj->kbi", T[self.joint_frames, :, :3, :3], self.joint_axes)
+        return (axes * (tail_moment - torch.linalg.cross(p, tail_force))).sum(-1).mT
 
 
 def kinematics(config: Config, dtype: torch.dtype = torch.float64, device=None) -> ArmKinematics:
@@ -207,6 +253,10 @@ def build(config: Config, dtype=torch.float64, device="cpu") -> Problem:
         g = obs(t, arm.world_points(theta)) if obs is not None else theta.new_zeros(theta.shape[0])
         return g + limits(theta) if limits is not None else g
 
+    def state_reward_gradient(t: Tensor, theta: Tensor) -> Tensor:
+        grad = limits.gradient(theta) if limits is not None else torch.zeros_like(theta)
+        return grad + arm.pullback(theta, point_gradient=lambda p: obs.gradient(t, p)) if obs is not None else grad
+
     eye = torch.eye(d, **f)
     return Problem(
         state_dim=d,
@@ -219,6 +269,8 @@ def build(config: Config, dtype=torch.float64, device="cpu") -> Problem:
         dt=config.dt,
         discount=config.discount,
         reward_depends_on_time=obs is not None and obs.moving,
+        state_reward_gradient=state_reward_gradient,
+        terminal_reward_gradient=lambda theta: arm.pullback(theta, end_gradient=goal.gradient),
         name="planar_arm",
     )
 
