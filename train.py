@@ -5,6 +5,8 @@
     python train.py --config configs/lqr.yaml         # any config
     python train.py --config configs/lqr.yaml --run-dir runs/mine solver.ridge=1e-10 evaluation.samples=16
     python train.py --evaluate runs/mine             # re-evaluate the exported policy.pt2 of a finished run
+    python train.py --config configs/lqr.yaml --sweep solver.hessian_clamp=1,10 --sweep solver.centres.grid=[7,7],[9,9]
+                                                      # every combination, each run a Ray task (when installed)
 
 Outputs go to runs/<name>-<timestamp>/ (config.yaml, metrics.json, tensorboard events, policy files, PNGs);
 watch them with ``tensorboard --logdir runs``. Config keys: docs/CONFIG.md.
@@ -27,8 +29,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--evaluate", type=Path, metavar="RUN_DIR", help="re-evaluate a finished run's exported policy.pt2 and exit"
     )
+    parser.add_argument(
+        "--sweep",
+        action="append",
+        metavar="KEY=V1,V2",
+        help="run every combination of these values (repeatable); --run-dir is then the sweep directory",
+    )
+    parser.add_argument("--ray-address", metavar="ADDRESS", help="join this Ray cluster instead of a local instance")
     parser.add_argument("overrides", nargs="*", help="dotted config overrides, e.g. solver.ridge=1e-10")
     args = parser.parse_args(argv)
+    if args.sweep:
+        return run_sweep(args)
 
     from torchgc.experiment.config import ConfigError, load_config
     from torchgc.experiment.runner import new_run_dir, reevaluate, run
@@ -47,6 +58,10 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 0 if same else 1
 
+    if args.ray_address is not None:
+        from torchgc.experiment.sweep import init_ray
+
+        init_ray(args.ray_address)  # for the methods that run tasks (methods.potential_field.ray)
     try:
         cfg = load_config(args.config, args.overrides)
         run_dir = args.run_dir or new_run_dir(cfg)
@@ -69,6 +84,25 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  sweep {'x'.join(map(str, row['grid'])):>7}: {shown}")
     print(f"total {metrics['total_seconds']:.1f} s")
     return 0
+
+
+def run_sweep(args: argparse.Namespace) -> int:
+    """--sweep: every combination as its own run; prints the summary table. 0 when every run finished."""
+    from torchgc.experiment.config import ConfigError
+    from torchgc.experiment.sweep import SweepError, ray_available, sweep
+
+    if not ray_available():
+        print('Ray is not installed (pip install -e ".[ray]"): the runs go one after another in this process')
+    try:
+        summary = sweep(args.config, args.overrides, args.sweep, args.run_dir, address=args.ray_address)
+    except (ConfigError, SweepError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    rows = summary["rows"]
+    sweep_dir = Path(rows[0]["run_dir"]).parent
+    print((sweep_dir / "sweep.md").read_text())
+    print(f"sweep directory: {sweep_dir} (sweep.md, sweep.json; tensorboard --logdir {sweep_dir})")
+    return 0 if all(r["status"] == "ok" for r in rows) else 1
 
 
 if __name__ == "__main__":

@@ -9,12 +9,16 @@ Notation (problem.py for the problem's):
 The search simulates every pair from every start with the same simulator and metric as every other method
 (rollout.py). Rows are pair-major: row r holds pair r // (S B). They are simulated in chunks of whole pairs,
 ``max_rows`` rows at a time: one batch of all P * S * B = 63,206 rows on scenario A ran 4-15x slower per row
-than chunks of a few thousand, whose per-step tensors stay in the CPU cache.
+than chunks of a few thousand, whose per-step tensors stay in the CPU cache. The chunks are independent
+(a stochastic problem draws each chunk's noise from its own generator, seeded by ``seed`` and the chunk's
+first pair), so ``map_chunks`` may run them in parallel, e.g. as Ray tasks (experiment.sweep.map_runs),
+with the same numbers as in one process.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -78,6 +82,10 @@ class PotentialFieldSearch:
         return self.evaluation.avg_reward
 
 
+def _serial(fn: Callable, items: list) -> list:
+    return [fn(item) for item in items]
+
+
 def check_kinematic(problem: Problem, states: Tensor) -> None:
     """Raise unless b(x) = I at ``states``: a potential field's gradient is a velocity command."""
     b = problem.control_matrix(states)
@@ -90,6 +98,18 @@ def check_kinematic(problem: Problem, states: Tensor) -> None:
 
 
 @torch.no_grad()
+def _chunk_averages(chunk: tuple[Problem, Tensor, Tensor, Tensor, int | None]) -> Tensor:
+    """Average returns (k,) of k weight pairs (w_o, w_g each (k,)) over the rows of ``block`` (the S * B rows of
+    one pair); a stochastic problem's noise seeded by the last entry."""
+    problem, block, w_o, w_g, seed = chunk
+    rows, k = block.shape[0], len(w_o)
+    generator = None if seed is None else torch.Generator(device=block.device).manual_seed(seed)
+    controller = PotentialField(problem, w_o.repeat_interleave(rows), w_g.repeat_interleave(rows))
+    returns = rollout(problem, controller, block.repeat(k, 1), generator).returns
+    return returns.reshape(k, rows).mean(dim=1)
+
+
+@torch.no_grad()
 def search(
     problem: Problem,
     starts: Tensor,
@@ -99,6 +119,7 @@ def search(
     seed: int = 0,
     max_rows: int = 4096,
     evaluation_samples: int | None = None,
+    map_chunks: Callable[[Callable, list], list] | None = None,
 ) -> PotentialFieldSearch:
     """Evaluate u = grad(w_o g + w_g g_T) for every pair of the two weight grids from every start; return the best.
 
@@ -110,6 +131,9 @@ def search(
         max_rows: rows simulated at once (at least one pair's S * B rows).
         evaluation_samples: draws per start for the winner's reported evaluation (default: ``samples``); the
             search costs P times an evaluation, so it may use fewer draws than the reported number.
+        map_chunks: ``map_chunks(fn, chunks) -> [fn(c) for c in chunks]``, run in any order or in parallel
+            (``functools.partial(experiment.sweep.map_runs, use_ray=None)`` makes each chunk a Ray task);
+            None: one chunk after another here.
     """
     if obstacle_weights.ndim != 1 or goal_weights.ndim != 1 or not len(obstacle_weights) or not len(goal_weights):
         raise ValueError("potential field search: the weight grids must be non-empty 1-D tensors")
@@ -122,14 +146,11 @@ def search(
     block = starts.repeat(S, 1)  # the S * B rows of one pair, draw-major as in evaluate
     rows = block.shape[0]
     per_chunk = max(1, max_rows // rows)
-    generator = torch.Generator(device=starts.device).manual_seed(seed) if problem.stochastic else None
-    averages = []
-    for first in range(0, len(w_o), per_chunk):
-        pairs = slice(first, first + per_chunk)
-        k = len(w_o[pairs])
-        controller = PotentialField(problem, w_o[pairs].repeat_interleave(rows), w_g[pairs].repeat_interleave(rows))
-        returns = rollout(problem, controller, block.repeat(k, 1), generator).returns
-        averages.append(returns.reshape(k, rows).mean(dim=1))
+    chunks = [
+        (problem, block, w_o[i : i + per_chunk], w_g[i : i + per_chunk], seed + i if problem.stochastic else None)
+        for i in range(0, len(w_o), per_chunk)
+    ]
+    averages = (map_chunks or _serial)(_chunk_averages, chunks)
     avg = torch.cat(averages).reshape(len(obstacle_weights), len(goal_weights))
     best = int(torch.argmax(torch.nan_to_num(avg, nan=-torch.inf)))
     i, j = divmod(best, len(goal_weights))

@@ -234,10 +234,11 @@ def run(cfg: DictConfig, run_dir: str | Path, progress: bool = True) -> dict[str
         for name, fig in run_figures(ctx, ctx.results).items():
             fig.savefig(run_dir / f"{name}.png", dpi=110)
             writer.add_figure(f"fig/{name}", fig, close=True)
+        # lists (grids, matrices) as their text, so that a sweep over them shows in the HParams table
         flat = {
-            k: v
+            k: v if isinstance(v, (int, float, str, bool)) else str(v)
             for k, v in _flatten(OmegaConf.to_container(cfg, resolve=True)).items()
-            if isinstance(v, (int, float, str, bool))
+            if v is not None
         }
         writer.add_hparams(
             flat, {f"hparam/{n}/avg_reward": r.metrics["avg_reward"] for n, r in ctx.results.items()}, run_name="."

@@ -6,11 +6,13 @@ Defaults are scenario A's grids (SCENARIOS.md): w_o in {0} U {10^(k/4): k = -12.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 from ...baselines.potential_field import search, weight_grid
 from ..config import ConfigError
 from ..context import MethodResult, RunContext
+from ..sweep import map_runs
 
 
 @dataclass
@@ -31,6 +33,9 @@ class Config:
     # Monte-Carlo draws per start in the search of a stochastic problem (null: evaluation.samples); the winner
     # is always reported with evaluation.samples.
     search_samples: int | None = None
+    # Simulate the chunks as Ray tasks (experiment.sweep.map_runs; in this process when Ray is not installed):
+    # for searches that take minutes, since starting Ray takes seconds.
+    ray: bool = False
 
 
 def run(ctx: RunContext, config: Config) -> MethodResult:
@@ -41,7 +46,8 @@ def run(ctx: RunContext, config: Config) -> MethodResult:
             for g in (config.obstacle_weights, config.goal_weights)
         ]
         samples = config.search_samples or ctx.samples
-        result = search(ctx.problem, ctx.starts, *grids, samples, ctx.seed, config.max_rows, ctx.samples)
+        parallel = functools.partial(map_runs, use_ray=None, cpus=ctx.cfg.threads) if config.ray else None
+        result = search(ctx.problem, ctx.starts, *grids, samples, ctx.seed, config.max_rows, ctx.samples, parallel)
     except ValueError as e:
         raise ConfigError(f"config block 'methods.potential_field': {e}") from None
     metrics = {

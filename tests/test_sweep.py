@@ -1,0 +1,131 @@
+"""Sweeps (train.py --sweep): the Cartesian product of overrides on a local Ray instance with 2 CPUs and
+serially without Ray; each run equals the same run made alone, and bad values are rows, not crashes."""
+
+import functools
+import json
+import math
+
+import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from tensorboard.plugins.hparams import metadata
+
+import train
+from torchgc.baselines.potential_field import search
+from torchgc.experiment import sweep as sweep_module
+from torchgc.experiment.sweep import SweepError, combinations, init_ray, map_runs, split_values
+
+from .helpers import ROOT, config_problem
+
+OPTIONS = ["--config", str(ROOT / "configs" / "lqr.yaml"), "--no-progress"]
+SHORT = "problem.horizon=0.3"  # 30 steps
+GOOD = "[[4.0,0.0],[0.0,4.0]]"
+SWEEP = ["--sweep", "solver.hessian_clamp=1,10", "--sweep", f"solver.precision={GOOD},[[-1,0],[0,-1]]"]
+OK_ROWS = {0: ["solver.hessian_clamp=1"], 2: ["solver.hessian_clamp=10"]}  # the rows with the good precision
+
+
+def test_values_split_at_commas_outside_brackets():
+    assert split_values("1,5,10") == ["1", "5", "10"]
+    assert split_values("[13,13],[21,21]") == ["[13,13]", "[21,21]"]
+    assert split_values("[[1,0],[0,1]],null") == ["[[1,0],[0,1]]", "null"]
+    combos = combinations(["a.b=1,2", "c=[1,2],[3,4]"])
+    assert combos == [["a.b=1", "c=[1,2]"], ["a.b=1", "c=[3,4]"], ["a.b=2", "c=[1,2]"], ["a.b=2", "c=[3,4]"]]
+    for bad, message in [("solver.ridge", "KEY=V1,V2"), ("x=1,,2", "non-empty"), ("x=[1,2", "unbalanced")]:
+        with pytest.raises(SweepError, match=message):
+            combinations([bad])
+    with pytest.raises(SweepError, match="swept twice"):
+        combinations(["x=1", "x=2"])
+
+
+def numbers(tree, prefix=""):
+    """Every number of a metrics.json except timings, by dotted key."""
+    if isinstance(tree, dict):
+        return {k: v for key, sub in tree.items() for k, v in numbers(sub, f"{prefix}{key}.").items()}
+    if isinstance(tree, list):
+        return {k: v for i, sub in enumerate(tree) for k, v in numbers(sub, f"{prefix}{i}.").items()}
+    keep = isinstance(tree, (int, float)) and not isinstance(tree, bool) and not prefix.endswith("seconds.")
+    return {prefix[:-1]: tree} if keep else {}
+
+
+@pytest.fixture(scope="module")
+def alone(tmp_path_factory):
+    """metrics.json of each good combination made alone by train.py."""
+    out = {}
+    for index, overrides in OK_ROWS.items():
+        run_dir = tmp_path_factory.mktemp("alone") / "run"
+        assert train.main([*OPTIONS, "--run-dir", str(run_dir), SHORT, *overrides, f"solver.precision={GOOD}"]) == 0
+        out[index] = json.loads((run_dir / "metrics.json").read_text())
+    return out
+
+
+@pytest.fixture(scope="module")
+def ray_instance():
+    ray = pytest.importorskip("ray")
+    init_ray(num_cpus=2)
+    yield ray
+    ray.shutdown()
+
+
+def check_sweep(sweep_dir, alone, engine):
+    summary = json.loads((sweep_dir / "sweep.json").read_text())
+    rows = summary["rows"]
+    assert summary["engine"] == engine and [r["index"] for r in rows] == [0, 1, 2, 3]
+    assert [r["status"] for r in rows] == ["ok", "invalid", "ok", "invalid"]
+    for r in rows[1::2]:
+        assert "solver" in r["error"] and "positive definite" in r["error"]
+    for index, reference in alone.items():
+        row = rows[index]
+        assert row["overrides"][0] == OK_ROWS[index][0] and row["error"] is None
+        metrics = json.loads((sweep_dir / row["run_dir"].split("/")[-1] / "metrics.json").read_text())
+        ours, theirs = numbers(metrics), numbers(reference)
+        assert ours.keys() == theirs.keys() and len(ours) > 10
+        for key, value in theirs.items():
+            assert math.isclose(ours[key], value, rel_tol=1e-12, abs_tol=1e-12), key
+        assert row["avg_reward"] == {m: v["avg_reward"] for m, v in reference["methods"].items()}
+    table = (sweep_dir / "sweep.md").read_text()
+    assert table.count("| ok |") == 2 and table.count("| invalid |") == 2 and "positive definite" in table
+    # the swept list-valued key is one column of the HParams table
+    events = EventAccumulator(str(sweep_dir / rows[0]["run_dir"].split("/")[-1]))
+    events.Reload()
+    start = metadata.parse_session_start_info_plugin_data(
+        events.SummaryMetadata(metadata.SESSION_START_INFO_TAG).plugin_data.content
+    )
+    assert start.hparams["solver.precision"].string_value == "[[4.0, 0.0], [0.0, 4.0]]"
+    assert start.hparams["solver.hessian_clamp"].number_value == 1.0
+
+
+def test_sweep_on_ray_equals_the_runs_made_alone(ray_instance, alone, tmp_path, capsys):
+    sweep_dir = tmp_path / "sweep"
+    assert train.main([*OPTIONS, "--run-dir", str(sweep_dir), *SWEEP, SHORT]) == 1  # 1: not every run finished
+    check_sweep(sweep_dir, alone, "ray")
+    assert "invalid" in capsys.readouterr().out
+
+
+def test_sweep_without_ray_runs_serially_with_the_same_outputs(alone, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(sweep_module, "ray_available", lambda: False)
+    sweep_dir = tmp_path / "sweep"
+    assert train.main([*OPTIONS, "--run-dir", str(sweep_dir), *SWEEP, SHORT]) == 1
+    check_sweep(sweep_dir, alone, "serial")
+    assert "Ray is not installed" in capsys.readouterr().out
+
+
+def test_a_diverging_run_is_a_failed_row(tmp_path):
+    summary = sweep_module.sweep(
+        ROOT / "configs" / "lqr.yaml",
+        [SHORT, "solver.hessian_clamp=null"],
+        ["problem.Qf=[[-5.0,0.0],[0.0,-5.0]]"],
+        tmp_path / "sweep",
+        use_ray=False,
+    )
+    (row,) = summary["rows"]
+    assert row["status"] == "failed" and row["error"].startswith("DivergenceError") and "step" in row["error"]
+
+
+def test_potential_field_chunks_on_ray_give_the_serial_numbers(ray_instance):
+    _, _, problem, _, _ = config_problem("point_mass_u", ["problem.horizon=0.2", "problem.diffusion=[[0.5,0],[0,0.5]]"])
+    starts = torch.tensor([[0.0, 1.0], [4.0, 5.0]], dtype=torch.float64)
+    weights = torch.tensor([0.0, 0.1, 1.0], dtype=torch.float64), torch.tensor([0.03, 0.3], dtype=torch.float64)
+    serial = search(problem, starts, *weights, samples=2, seed=1, max_rows=8)  # 2 pairs a chunk: 3 chunks
+    tasks = search(problem, starts, *weights, 2, 1, 8, map_chunks=functools.partial(map_runs, use_ray=True))
+    torch.testing.assert_close(tasks.avg_rewards, serial.avg_rewards, rtol=0, atol=0)
+    assert (tasks.obstacle_weight, tasks.goal_weight) == (serial.obstacle_weight, serial.goal_weight)

@@ -1,0 +1,307 @@
+"""Sweeps: the Cartesian product of config overrides, one run each, as Ray tasks or serially in this process.
+
+    python train.py --config configs/lqr.yaml --sweep solver.hessian_clamp=1,10 --sweep solver.centres.grid=[7,7],[9,9]
+
+Layout: ``runs/<name>-sweep-<time>/`` holds one run directory per combination, ``<index>-<tag>/`` (the
+runner's layout: config.yaml, metrics.json, events, policy), and ``sweep.json`` / ``sweep.md`` with one row
+per run: its overrides, status (ok, failed, invalid), error, the average reward and solve seconds of every
+method. ``tensorboard --logdir runs/<name>-sweep-<time>`` shows every finished run's hyperparameters (its
+whole config) against its average rewards in one HParams table.
+
+Every combination's config is loaded and checked before any run starts: a bad value is an ``invalid`` row,
+not a crash. A run that raises (a divergence, a value only the solver rejects) is a ``failed`` row with its
+error; the other runs go on.
+
+Parallelism (``map_runs``): each run is a Ray task that declares ``threads`` CPUs (the config key) and runs
+with that many torch threads, so tasks never oversubscribe the cores. Ray starts a local instance on this
+machine's cores, or joins a cluster (``address``), and ships this torchgc package to its workers. Without
+Ray installed the same runs go one after another in this process, with the same outputs. Ray tasks, not
+Ray Tune trials: a run is already a complete experiment with its own directory, summary row and
+tensorboard events; Tune would add its own results layout, logger and dependencies (pandas, pyarrow) and
+no search algorithm is wanted for a grid.
+"""
+
+from __future__ import annotations
+
+import datetime
+import importlib.util
+import itertools
+import json
+import math
+import re
+import traceback
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+from typing import Any, TypeVar
+
+import torch
+from omegaconf import DictConfig
+
+from .config import ConfigError, device, load_config, solver_settings, torch_dtype
+
+__all__ = [
+    "SweepError",
+    "ray_available",
+    "init_ray",
+    "map_runs",
+    "split_values",
+    "parse_sweep",
+    "combinations",
+    "new_sweep_dir",
+    "sweep",
+    "write_summary",
+]
+
+Item = TypeVar("Item")
+Result = TypeVar("Result")
+
+
+class SweepError(ValueError):
+    """A ``--sweep`` argument is malformed; the message shows the expected form."""
+
+
+def ray_available() -> bool:
+    """Whether Ray is installed (``pip install -e ".[ray]"``)."""
+    return importlib.util.find_spec("ray") is not None
+
+
+def init_ray(address: str | None = None, num_cpus: int | None = None) -> None:
+    """Start a local Ray instance on ``num_cpus`` cores (default: all), or join the cluster at ``address``.
+
+    Ships this process's torchgc package to the workers (Ray's ``py_modules``), so that tasks run the same
+    code as the caller; the cluster's nodes need torchgc's dependencies installed. Does nothing when Ray is
+    already initialised (a sweep's runs, a test's instance).
+    """
+    import ray
+
+    import torchgc
+
+    if ray.is_initialized():
+        return
+    ray.init(
+        address=address,
+        num_cpus=num_cpus if address is None else None,
+        include_dashboard=False,
+        runtime_env={"py_modules": [str(Path(torchgc.__file__).parent)]},
+    )
+
+
+def _call(fn: Callable[[Item], Result], item: Item, threads: int) -> Result:
+    torch.set_num_threads(threads)
+    return fn(item)
+
+
+def map_runs(
+    fn: Callable[[Item], Result],
+    items: Iterable[Item],
+    use_ray: bool | None = None,
+    cpus: int | Sequence[int] = 1,
+    address: str | None = None,
+) -> list[Result]:
+    """``[fn(item) for item in items]``, each call a Ray task or, without Ray, one after another here.
+
+    Args:
+        fn: a picklable function (module level, or a ``functools.partial`` of one) of one item.
+        items: its arguments; picklable.
+        use_ray: True requires Ray, False runs in this process, None uses Ray when it is installed. A single
+            item always runs in this process: a task would only add Ray's start-up.
+        cpus: CPUs each call declares to Ray and the torch threads it runs with (one number, or one per item).
+        address: a Ray cluster to join (``ray start --head`` prints it); None starts a local instance.
+
+    Returns the results in the order of ``items``. An exception in ``fn`` propagates as its own type.
+    """
+    items = list(items)
+    threads = [cpus] * len(items) if isinstance(cpus, int) else list(cpus)
+    if len(threads) != len(items) or min(threads, default=1) < 1:
+        raise ValueError(f"map_runs: cpus must be one positive number or one per item, got {cpus!r}")
+    if use_ray and not ray_available():
+        raise ModuleNotFoundError('map_runs: use_ray=True but Ray is not installed; pip install -e ".[ray]"')
+    if len(items) <= 1 or use_ray is False or not ray_available():
+        before = torch.get_num_threads()
+        try:
+            return [_call(fn, item, n) for item, n in zip(items, threads)]
+        finally:
+            torch.set_num_threads(before)
+    import ray
+
+    init_ray(address)
+    task = ray.remote(_call)
+    refs = [task.options(num_cpus=n).remote(fn, item, n) for item, n in zip(items, threads)]
+    try:
+        return ray.get(refs)
+    except ray.exceptions.RayTaskError as e:
+        raise e.as_instanceof_cause() from None
+
+
+def split_values(text: str) -> list[str]:
+    """Split at the commas outside brackets: ``'1,5,10'`` -> 3 values, ``'[13,13],[21,21]'`` -> 2."""
+    values, depth, start = [], 0, 0
+    for i, ch in enumerate(text):
+        if ch in "[{(":
+            depth += 1
+        elif ch in "]})":
+            depth -= 1
+            if depth < 0:
+                raise SweepError(f"--sweep value {text!r}: unbalanced {ch!r} at position {i}")
+        elif ch == "," and depth == 0:
+            values.append(text[start:i])
+            start = i + 1
+    if depth != 0:
+        raise SweepError(f"--sweep value {text!r}: unbalanced brackets")
+    return values + [text[start:]]
+
+
+def parse_sweep(spec: str) -> tuple[str, list[str]]:
+    """``'KEY=V1,V2'`` -> (KEY, [V1, V2]), each value written as a config override would be."""
+    key, sep, values = spec.partition("=")
+    key = key.strip()
+    parts = split_values(values) if sep else []
+    if not key or not sep or not all(p.strip() for p in parts):
+        raise SweepError(
+            f"--sweep {spec!r}: expected KEY=V1,V2,... with non-empty values, e.g. solver.hessian_clamp=1,5,10 or "
+            "solver.centres.grid=[13,13],[21,21]"
+        )
+    return key, [p.strip() for p in parts]
+
+
+def combinations(specs: Sequence[str]) -> list[list[str]]:
+    """The Cartesian product of ``--sweep`` specs as lists of ``key=value`` overrides (the first spec varies
+    slowest)."""
+    parsed = [parse_sweep(s) for s in specs]
+    keys = [k for k, _ in parsed]
+    repeated = sorted({k for k in keys if keys.count(k) > 1})
+    if repeated:
+        raise SweepError(f"--sweep: key {repeated[0]!r} is swept twice; give all its values in one --sweep")
+    return [list(combo) for combo in itertools.product(*([f"{k}={v}" for v in vs] for k, vs in parsed))]
+
+
+def _tag(overrides: Sequence[str], limit: int = 60) -> str:
+    """A short directory-safe name: the last key component and value of each override (grid=[13,13] -> grid=13x13)."""
+    parts = []
+    for o in overrides:
+        key, _, value = o.partition("=")
+        value = re.sub(r"[\[\]{}() ]", "", value).replace(",", "x")
+        parts.append(f"{key.rsplit('.', 1)[-1]}={value}")
+    tag = re.sub(r"[^A-Za-z0-9=.+-]+", "_", "_".join(parts)).strip("_")
+    return tag[:limit].strip("_") or "base"
+
+
+def new_sweep_dir(cfg: DictConfig, root: str | Path = "runs") -> Path:
+    """runs/<name>-sweep-<timestamp>, never an existing directory."""
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    base = Path(root) / f"{cfg.name}-sweep-{stamp}"
+    path, i = base, 1
+    while path.exists():
+        path, i = base.with_name(f"{base.name}-{i}"), i + 1
+    return path
+
+
+def _check(cfg: DictConfig) -> None:
+    """What can be checked without solving: the solver settings, the problem block and the basis."""
+    from ..systems import system_config
+    from .runner import basis_and_points
+
+    solver_settings(cfg.solver)
+    try:
+        system_config(cfg.problem.system, cfg.problem)
+    except (KeyError, ValueError) as e:
+        raise ConfigError(f"config block 'problem': {e.args[0]}") from None
+    basis_and_points(cfg, torch_dtype(cfg), device(cfg))
+
+
+def _run_one(job: dict[str, Any]) -> dict[str, Any]:
+    """One sweep run (a task): the runner on the job's config; any exception becomes the row's error."""
+    from .runner import run
+
+    row = {k: job[k] for k in ("index", "overrides", "run_dir")}
+    try:
+        metrics = run(job["config"], job["run_dir"], progress=False)
+    except Exception as e:  # noqa: BLE001 -- a sweep reports every failure as a row and goes on
+        return {**row, "status": "failed", "error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc()}
+    return {**row, **_row_metrics(metrics), "status": "ok", "error": None}
+
+
+def _row_metrics(metrics: dict[str, Any]) -> dict[str, Any]:
+    methods = metrics["methods"]
+    return {
+        "avg_reward": {name: m["avg_reward"] for name, m in methods.items()},
+        "solve_seconds": {name: m.get("solve_seconds") for name, m in methods.items()},
+        "total_seconds": metrics["total_seconds"],
+    }
+
+
+def sweep(
+    config: str | Path,
+    overrides: Sequence[str],
+    specs: Sequence[str],
+    sweep_dir: str | Path | None = None,
+    use_ray: bool | None = None,
+    address: str | None = None,
+) -> dict[str, Any]:
+    """Run every combination of ``specs`` (``KEY=V1,V2`` strings) over the config file and its overrides.
+
+    Returns sweep.json's content: ``{"config", "overrides", "sweep", "engine": "ray" | "serial", "rows"}``,
+    rows in combination order. ``use_ray`` and ``address`` as in ``map_runs``.
+    """
+    combos = combinations(specs)
+    base = load_config(config, overrides)  # the base config's own errors are the caller's, not a row's
+    sweep_dir = Path(sweep_dir) if sweep_dir is not None else new_sweep_dir(base)
+    if sweep_dir.exists() and any(sweep_dir.iterdir()):
+        raise ConfigError(f"sweep directory {sweep_dir} exists and is not empty; pass another --run-dir")
+    width = len(str(len(combos) - 1))
+    rows: list[dict[str, Any] | None] = []
+    jobs = []
+    for i, combo in enumerate(combos):
+        run_dir = sweep_dir / f"{i:0{width}d}-{_tag(combo)}"
+        try:
+            cfg = load_config(config, [*overrides, *combo])
+            _check(cfg)
+        except ConfigError as e:
+            rows.append({"index": i, "overrides": combo, "run_dir": str(run_dir), "status": "invalid", "error": str(e)})
+            continue
+        rows.append(None)
+        jobs.append({"index": i, "overrides": combo, "run_dir": str(run_dir), "config": cfg})
+    sweep_dir.mkdir(parents=True, exist_ok=True)
+    engine = "ray" if len(jobs) > 1 and use_ray is not False and ray_available() else "serial"
+    for done in map_runs(_run_one, jobs, use_ray, [int(j["config"].threads) for j in jobs], address):
+        rows[done["index"]] = done
+    summary = {
+        "config": str(config),
+        "overrides": list(overrides),
+        "sweep": list(specs),
+        "engine": engine,
+        "rows": rows,
+    }
+    write_summary(sweep_dir, summary)
+    return summary
+
+
+def _number(x: float | None) -> str:
+    return "" if x is None else "nan" if isinstance(x, float) and math.isnan(x) else f"{x:.6g}"
+
+
+def write_summary(sweep_dir: str | Path, summary: dict[str, Any]) -> None:
+    """sweep.json (everything, tracebacks included) and sweep.md (one table row per run)."""
+    sweep_dir = Path(sweep_dir)
+    (sweep_dir / "sweep.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
+    rows = summary["rows"]
+    methods = list(dict.fromkeys(m for r in rows for m in r.get("avg_reward", {})))
+    lines = [
+        f"# Sweep of {summary['config']}" + (f" with {' '.join(summary['overrides'])}" if summary["overrides"] else ""),
+        "",
+        f"{len(rows)} runs ({summary['engine']}): " + " x ".join(f"`{s}`" for s in summary["sweep"]),
+        "",
+        "| run | overrides | status | " + " | ".join(f"{m} avg reward | {m} solve s" for m in methods) + " | error |",
+        "|---|---|---|" + "---|---|" * len(methods) + "---|",
+    ]
+    for r in rows:
+        cells = [
+            f"{_number(r.get('avg_reward', {}).get(m))} | {_number(r.get('solve_seconds', {}).get(m))}" for m in methods
+        ]
+        error = (r["error"] or "").replace("|", "\\|").replace("\n", " ")
+        lines.append(
+            f"| {Path(r['run_dir']).name} | {' '.join(f'`{o}`' for o in r['overrides'])} | {r['status']} | "
+            + " | ".join(cells)
+            + f" | {error} |"
+        )
+    (sweep_dir / "sweep.md").write_text("\n".join(lines) + "\n")
