@@ -1,7 +1,7 @@
 """Gradient collocation against value collocation, every method against a grid-DP optimum, and how the solve
 time grows with the number of centres k and the state dimension d (issue 6; the paper's Sec. V claim).
 
-    python benchmarks/compare_solvers.py [--configs lqr point_mass_u ...] [--dp-nodes 61 121] [--quick]
+    python benchmarks/compare_solvers.py [--configs lqr point_mass_u ...] [--dp-nodes 61 121] [--quick] [--ray]
 
 1. For each experiment config (default: those of EXPERIMENTS that exist in configs/), each
    backward pass of ``runner.SOLVERS`` at the config's centre grid n and at n - 4 (and n + 4 when n <= 9) per
@@ -17,11 +17,15 @@ time grows with the number of centres k and the state dimension d (issue 6; the 
 
 Writes benchmarks/results/compare_solvers.md, .json and .png. Timings are wall-clock on whatever machine
 runs it, with one torch thread; on a shared machine they are noisy (the scaling runs take the best of two).
+``--ray`` runs part 1 and 2, one experiment config per Ray task (torchgc.experiment.sweep.map_runs), at the
+same time on this machine's cores or on the cluster at ``--ray-address``; the scaling runs of part 3 stay in
+this process, one at a time, so that their timings do not share cores.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import os
@@ -44,6 +48,7 @@ from torchgc.experiment.context import MethodResult, RunContext  # noqa: E402
 from torchgc.experiment.methods import grid_dp as grid_dp_method  # noqa: E402
 from torchgc.experiment.methods import run_method  # noqa: E402
 from torchgc.experiment.runner import SOLVERS, basis_and_points  # noqa: E402
+from torchgc.experiment.sweep import map_runs  # noqa: E402
 from torchgc.rollout import evaluate  # noqa: E402
 from torchgc.solver import DivergenceError, SolverSettings, _Design  # noqa: E402
 from torchgc.systems import build_problem, system_config  # noqa: E402
@@ -147,6 +152,16 @@ def experiment(name: str, dp_nodes: list[int], writer) -> dict:
             out["dp"].append(dp)
             print(f"  grid DP {n}x{n}: {dp['avg_reward']:.6g} ({dp['solve_seconds']:.1f} s solve)", flush=True)
     return out
+
+
+def experiment_with_writer(name: str, dp_nodes: list[int]) -> dict:
+    """``experiment`` with a throw-away tensorboard writer for the methods: one task of ``--ray``."""
+    with tempfile.TemporaryDirectory() as tmp:
+        writer = SummaryWriter(tmp)
+        try:
+            return experiment(name, dp_nodes, writer)
+        finally:
+            writer.close()
 
 
 def fitted_exponent(xs: list[float], ys: list[float]) -> float:
@@ -380,6 +395,8 @@ def main() -> None:
     parser.add_argument("--configs", nargs="*", default=None)
     parser.add_argument("--dp-nodes", nargs=2, type=int, default=[61, 101], help="nodes per axis of the two DPs")
     parser.add_argument("--quick", action="store_true", help="tiny scaling runs and coarse DP, to check the script")
+    parser.add_argument("--ray", action="store_true", help="the experiments as Ray tasks (pip install -e '.[ray]')")
+    parser.add_argument("--ray-address", help="with --ray: join this Ray cluster instead of a local instance")
     args = parser.parse_args()
     torch.set_num_threads(1)
     begin = time.perf_counter()
@@ -391,10 +408,8 @@ def main() -> None:
         random_lq(2, torch.Generator().manual_seed(0)),
         MixtureBasis(grid([-1, -1], [1, 1], [3, 3], dtype=F64), torch.eye(2, dtype=F64)),
     )
-    with tempfile.TemporaryDirectory() as tmp:
-        writer = SummaryWriter(tmp)
-        experiments = [experiment(n, dp_nodes, writer) for n in names]
-        writer.close()
+    task = functools.partial(experiment_with_writer, dp_nodes=dp_nodes)
+    experiments = map_runs(task, names, use_ray=args.ray, address=args.ray_address)
     print("== scaling", flush=True)
     repeats = 1 if args.quick else 2
     rows_k = scaling_k([5, 7] if args.quick else [5, 7, 9, 11, 13, 15], repeats)

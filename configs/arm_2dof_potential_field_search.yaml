@@ -7,3 +7,4 @@ methods:
   potential_field:
     obstacle_weights: {low: -10, high: 2, per_decade: 2, zero: true}
     goal_weights: {low: -6, high: 2, per_decade: 2, zero: false}
+    ray: true                  # 126 pairs in 32 chunks: each chunk a Ray task when Ray is installed
