@@ -39,10 +39,10 @@ SOLVERS = {
 }
 
 
-def new_run_dir(cfg: DictConfig, root: str | Path = "runs") -> Path:
-    """runs/<name>-<timestamp>, never an existing directory."""
+def new_run_dir(cfg: DictConfig, root: str | Path = "runs", kind: str = "") -> Path:
+    """runs/<name>[-<kind>]-<timestamp> (kind: e.g. "sweep"), never an existing directory."""
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    base = Path(root) / f"{cfg.name}-{stamp}"
+    base = Path(root) / "-".join(filter(None, (cfg.name, kind, stamp)))
     path, i = base, 1
     while path.exists():
         path, i = base.with_name(f"{base.name}-{i}"), i + 1

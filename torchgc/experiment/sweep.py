@@ -23,7 +23,6 @@ no search algorithm is wanted for a grid.
 
 from __future__ import annotations
 
-import datetime
 import importlib.util
 import itertools
 import json
@@ -37,7 +36,9 @@ from typing import Any, TypeVar
 import torch
 from omegaconf import DictConfig
 
+from ..systems import system_config
 from .config import ConfigError, device, load_config, solver_settings, torch_dtype
+from .runner import basis_and_points, new_run_dir, run
 
 __all__ = [
     "SweepError",
@@ -47,7 +48,6 @@ __all__ = [
     "split_values",
     "parse_sweep",
     "combinations",
-    "new_sweep_dir",
     "sweep",
     "write_summary",
 ]
@@ -186,21 +186,8 @@ def _tag(overrides: Sequence[str], limit: int = 60) -> str:
     return tag[:limit].strip("_") or "base"
 
 
-def new_sweep_dir(cfg: DictConfig, root: str | Path = "runs") -> Path:
-    """runs/<name>-sweep-<timestamp>, never an existing directory."""
-    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    base = Path(root) / f"{cfg.name}-sweep-{stamp}"
-    path, i = base, 1
-    while path.exists():
-        path, i = base.with_name(f"{base.name}-{i}"), i + 1
-    return path
-
-
 def _check(cfg: DictConfig) -> None:
     """What can be checked without solving: the solver settings, the problem block and the basis."""
-    from ..systems import system_config
-    from .runner import basis_and_points
-
     solver_settings(cfg.solver)
     try:
         system_config(cfg.problem.system, cfg.problem)
@@ -211,8 +198,6 @@ def _check(cfg: DictConfig) -> None:
 
 def _run_one(job: dict[str, Any]) -> dict[str, Any]:
     """One sweep run (a task): the runner on the job's config; any exception becomes the row's error."""
-    from .runner import run
-
     row = {k: job[k] for k in ("index", "overrides", "run_dir")}
     try:
         metrics = run(job["config"], job["run_dir"], progress=False)
@@ -245,7 +230,7 @@ def sweep(
     """
     combos = combinations(specs)
     base = load_config(config, overrides)  # the base config's own errors are the caller's, not a row's
-    sweep_dir = Path(sweep_dir) if sweep_dir is not None else new_sweep_dir(base)
+    sweep_dir = Path(sweep_dir) if sweep_dir is not None else new_run_dir(base, kind="sweep")
     if sweep_dir.exists() and any(sweep_dir.iterdir()):
         raise ConfigError(f"sweep directory {sweep_dir} exists and is not empty; pass another --run-dir")
     width = len(str(len(combos) - 1))
