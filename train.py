@@ -92,6 +92,12 @@ def run_sweep(args: argparse.Namespace) -> int:
     from torchgc.experiment.sweep import SweepError, ray_available, sweep
 
     if not ray_available():
+        if args.ray_address is not None:
+            print(
+                f'error: --ray-address {args.ray_address}: Ray is not installed; pip install -e ".[ray]"',
+                file=sys.stderr,
+            )
+            return 2
         print('Ray is not installed (pip install -e ".[ray]"): the runs go one after another in this process')
     try:
         summary = sweep(args.config, args.overrides, args.sweep, args.run_dir, address=args.ray_address)

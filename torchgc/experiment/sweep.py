@@ -27,6 +27,7 @@ import importlib.util
 import itertools
 import json
 import math
+import os
 import re
 import traceback
 from collections.abc import Callable, Iterable, Sequence
@@ -72,12 +73,17 @@ def init_ray(address: str | None = None, num_cpus: int | None = None) -> None:
     code as the caller; the cluster's nodes need torchgc's dependencies installed. Does nothing when Ray is
     already initialised (a sweep's runs, a test's instance).
     """
+    if not ray_available():
+        raise ModuleNotFoundError('Ray is not installed; pip install -e ".[ray]"')
     import ray
 
     import torchgc
 
     if ray.is_initialized():
         return
+    # Ray lowers its workers' priority (nice 15), which starves them on a machine that runs other work; the
+    # tasks are the work, so a local instance gives them the caller's priority (RAY_worker_niceness overrides).
+    os.environ.setdefault("RAY_worker_niceness", "0")
     ray.init(
         address=address,
         num_cpus=num_cpus if address is None else None,
