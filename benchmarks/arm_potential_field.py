@@ -5,7 +5,8 @@ Jacobian (planar_arm.ArmKinematics.pullback) against reverse mode through the fo
 
 One batch is what the search simulates at once (configs/arm_2dof.yaml: max_rows 1024, i.e. 4 weight pairs of
 the 15 x 15 starts), over the whole horizon, with one torch thread. The two ways alternate, so that a shared
-machine's load falls on both alike; the ratio of medians is the figure to quote. Writes
+machine's load falls on both alike; the ratio of median CPU seconds (this process's, which other processes
+on a shared machine inflate less than the wall clock) is the figure to quote. Writes
 benchmarks/results/arm_potential_field.md.
 """
 
@@ -50,16 +51,18 @@ def main() -> None:
     w_o, w_g = (w.reshape(-1)[first : first + args.pairs].repeat_interleave(len(starts)) for w in (w_o, w_g))
     block = starts.repeat(args.pairs, 1)
     seconds: dict[str, list[float]] = {"closed form": [], "reverse mode": []}
+    cpu: dict[str, list[float]] = {"closed form": [], "reverse mode": []}
     returns = {}
     with torch.no_grad():
         for _ in range(args.repeats):
             for name, problem in (("reverse mode", reverse), ("closed form", closed)):
-                begin = time.perf_counter()
+                begin, begin_cpu = time.perf_counter(), time.process_time()
                 returns[name] = rollout(problem, PotentialField(problem, w_o, w_g), block).returns
                 seconds[name].append(time.perf_counter() - begin)
+                cpu[name].append(time.process_time() - begin_cpu)
     diff = float((returns["closed form"] - returns["reverse mode"]).abs().max())
     scale = float(returns["reverse mode"].abs().max())
-    median = {k: statistics.median(v) for k, v in seconds.items()}
+    median = {k: statistics.median(v) for k, v in cpu.items()}
     lines = [
         "# The arm's potential-field search: closed-form reward gradients against reverse mode",
         "",
@@ -69,12 +72,16 @@ def main() -> None:
         f"One batch: {args.pairs} weight pairs x {len(starts)} starts = {len(block)} trajectories, "
         f"{closed.n_steps} steps, {cfg.problem.n_points} points along the arm.",
         "",
-        "| gradients | seconds per batch (median) | all repeats |",
-        "|---|---|---|",
-        *(f"| {k} | {median[k]:.2f} | {', '.join(f'{s:.2f}' for s in v)} |" for k, v in seconds.items()),
+        "| gradients | CPU seconds per batch (median) | CPU seconds, all repeats | wall seconds, all repeats |",
+        "|---|---|---|---|",
+        *(
+            f"| {k} | {median[k]:.2f} | {', '.join(f'{s:.2f}' for s in cpu[k])} | "
+            f"{', '.join(f'{s:.2f}' for s in seconds[k])} |"
+            for k in seconds
+        ),
         "",
-        f"Speed-up {median['reverse mode'] / median['closed form']:.2f}x; largest difference of the returns "
-        f"{diff:.2e} (largest return magnitude {scale:.3g}).",
+        f"Speed-up {median['reverse mode'] / median['closed form']:.2f}x in CPU seconds; largest difference of the "
+        f"returns {diff:.2e} (largest return magnitude {scale:.3g}).",
     ]
     text = "\n".join(lines) + "\n"
     print(text)

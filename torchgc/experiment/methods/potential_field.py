@@ -7,12 +7,13 @@ Defaults are scenario A's grids (SCENARIOS.md): w_o in {0} U {10^(k/4): k = -12.
 from __future__ import annotations
 
 import functools
+import warnings
 from dataclasses import dataclass, field
 
 from ...baselines.potential_field import search, weight_grid
 from ..config import ConfigError
 from ..context import MethodResult, RunContext
-from ..sweep import map_runs
+from ..sweep import map_runs, ray_available
 
 
 @dataclass
@@ -46,6 +47,12 @@ def run(ctx: RunContext, config: Config) -> MethodResult:
             for g in (config.obstacle_weights, config.goal_weights)
         ]
         samples = config.search_samples or ctx.samples
+        if config.ray and not ray_available():
+            warnings.warn(
+                'methods.potential_field.ray: Ray is not installed (pip install -e ".[ray]"); the search runs its '
+                "chunks one after another in this process",
+                stacklevel=2,
+            )
         parallel = functools.partial(map_runs, use_ray=None, cpus=ctx.cfg.threads) if config.ray else None
         result = search(ctx.problem, ctx.starts, *grids, samples, ctx.seed, config.max_rows, ctx.samples, parallel)
     except ValueError as e:
