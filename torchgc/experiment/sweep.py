@@ -38,8 +38,9 @@ import torch
 from omegaconf import DictConfig
 
 from ..systems import system_config
+from .build import basis_and_points
 from .config import ConfigError, device, load_config, solver_settings, torch_dtype
-from .runner import basis_and_points, new_run_dir, run
+from .runner import new_run_dir, run
 
 __all__ = [
     "SweepError",

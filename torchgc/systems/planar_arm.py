@@ -10,7 +10,7 @@ Notation (problem.py for the problem's):
     I      (z, F) fixed interpolation weights, so psi_j(theta) = sum_f I[j, f] o_f(theta): points (B, z, w)
     psi    the end effector, o_{F-1}(theta): (B, w)
 
-    g(t, theta)  = obstacles(t, psi_j(theta)) + joint-limit penalty(theta)       (eq. 11, SCENARIOS B)
+    g(t, theta)  = obstacles(t, psi_j(theta)) + joint-limit penalty(theta)       (eq. 11, docs/scenarios.md B)
     g_T(theta)   = -(psi(theta) - x*)' Lambda (psi(theta) - x*)
 
 With revolute joints the segment o_f o_{f+1} is rigid in frame f, so its length is the same in every
@@ -19,8 +19,8 @@ configuration and the points' arc lengths s_j = (j - 1/2) L / z are fixed along 
 Derivatives: the solver differentiates g and g_T by nested forward-mode ``torch.func.jvp``
 (derivatives.jet). The FK is therefore always called with ``analytical_grad=False``: pytorch-kinematics'
 default attaches a custom first-order backward that detaches the angles, which gives silently wrong
-second derivatives under autograd. ``torch.func.vmap`` over the FK fails (it writes in place); jet needs no
-vmap because the FK is already batched over configurations.
+second derivatives under autograd (docs/stack.md). ``torch.func.vmap`` over the FK fails (it writes in
+place); jet needs no vmap because the FK is already batched over configurations.
 
 Controllers that need grad g and grad g_T at every step (the potential field) get them in closed form
 (``ArmKinematics.pullback``): with revolute joints, joint k (axis a_k and position p_k in the world) moves
@@ -45,11 +45,22 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from .. import rewards
 from ..problem import Problem, time_grid
 from ..rewards import BoundaryPenalty, QuadraticGoal
 from .point_mass import ObstacleLine, obstacles
 
-__all__ = ["Config", "JointLimits", "ArmKinematics", "load_chain", "kinematics", "build", "clearance", "summarize"]
+__all__ = [
+    "Config",
+    "JointLimits",
+    "ArmKinematics",
+    "load_chain",
+    "kinematics",
+    "build",
+    "with_goals",
+    "clearance",
+    "summarize",
+]
 
 Matrix = list[list[float]]
 
@@ -273,6 +284,13 @@ def build(config: Config, dtype=torch.float64, device="cpu") -> Problem:
         terminal_reward_gradient=lambda theta: arm.pullback(theta, end_gradient=goal.gradient),
         name="planar_arm",
     )
+
+
+def with_goals(problem: Problem, config: Config, goals: list[list[float]]) -> Problem:
+    """``problem`` (built from ``config``) with one terminal reward per end-effector goal in ``goals`` (G, w)
+    (``torchgc.rewards.with_goals``): G problems solved in one backward pass."""
+    arm = kinematics(config, problem.dtype, problem.device)
+    return rewards.with_goals(problem, goals, torch.tensor(config.goal_weight), arm.end_effector)
 
 
 def clearance(obs, t: Tensor, points: Tensor) -> Tensor:
