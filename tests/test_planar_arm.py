@@ -132,18 +132,22 @@ def test_world_points_are_evenly_spaced_segment_centres():
     assert pts[:, 1].abs().max() < 1e-15
 
 
-THREE_LINK_URDF = """<?xml version="1.0"?>
-<robot name="three_link">
-  <link name="base"/><link name="a"/><link name="b"/><link name="c"/><link name="tip"/>
-  <joint name="j1" type="revolute"><parent link="base"/><child link="a"/>
-    <origin xyz="0 0 0"/><axis xyz="0 0 1"/><limit lower="-3" upper="3" effort="1" velocity="1"/></joint>
-  <joint name="j2" type="revolute"><parent link="a"/><child link="b"/>
-    <origin xyz="0.5 0 0"/><axis xyz="0 0 1"/><limit lower="-3" upper="3" effort="1" velocity="1"/></joint>
-  <joint name="j3" type="revolute"><parent link="b"/><child link="c"/>
-    <origin xyz="0.75 0 0"/><axis xyz="0 0 1"/><limit lower="-3" upper="3" effort="1" velocity="1"/></joint>
-  <joint name="end" type="fixed"><parent link="c"/><child link="tip"/><origin xyz="0.25 0 0"/></joint>
-</robot>
-"""
+def serial_urdf(name, joints):
+    """A serial chain base -> l1 -> ... -> tip: joints are (xyz of the origin, axis or None for fixed)."""
+    links = ["base"] + [f"l{i}" for i in range(1, len(joints))] + ["tip"]
+    body = "".join(f'<link name="{link}"/>' for link in links) + "".join(
+        f'<joint name="j{i}" type="{"fixed" if axis is None else "revolute"}"><parent link="{links[i]}"/>'
+        f'<child link="{links[i + 1]}"/><origin xyz="{xyz}"/>'
+        + ("" if axis is None else f'<axis xyz="{axis}"/><limit lower="-3" upper="3" effort="1" velocity="1"/>')
+        + "</joint>"
+        for i, (xyz, axis) in enumerate(joints)
+    )
+    return f'<?xml version="1.0"?><robot name="{name}">{body}</robot>'
+
+
+THREE_LINK_URDF = serial_urdf(
+    "three_link", [("0 0 0", "0 0 1"), ("0.5 0 0", "0 0 1"), ("0.75 0 0", "0 0 1"), ("0.25 0 0", None)]
+)
 
 
 def test_any_serial_chain_three_links(tmp_path):
@@ -227,18 +231,9 @@ def test_closed_form_reward_gradients_match_closed_form_planar_formula(arm_probl
 
 
 # No rpy offsets: pytorch-kinematics parses them in float32, so their rotations are orthogonal to ~1e-8 only.
-SPATIAL_URDF = """<?xml version="1.0"?>
-<robot name="spatial">
-  <link name="base"/><link name="a"/><link name="b"/><link name="c"/><link name="tip"/>
-  <joint name="j1" type="revolute"><parent link="base"/><child link="a"/>
-    <origin xyz="0 0 0.5"/><axis xyz="0 0 1"/><limit lower="-3" upper="3" effort="1" velocity="1"/></joint>
-  <joint name="j2" type="revolute"><parent link="a"/><child link="b"/>
-    <origin xyz="0.5 0 0"/><axis xyz="0 1 0"/><limit lower="-3" upper="3" effort="1" velocity="1"/></joint>
-  <joint name="mid" type="fixed"><parent link="b"/><child link="c"/><origin xyz="0.25 0.25 0"/></joint>
-  <joint name="j3" type="revolute"><parent link="c"/><child link="tip"/>
-    <origin xyz="0.75 0 0"/><axis xyz="1 0 1"/><limit lower="-3" upper="3" effort="1" velocity="1"/></joint>
-</robot>
-"""
+SPATIAL_URDF = serial_urdf(
+    "spatial", [("0 0 0.5", "0 0 1"), ("0.5 0 0", "0 1 0"), ("0.25 0.25 0", None), ("0.75 0 0", "1 0 1")]
+)
 
 
 @pytest.mark.parametrize("world_dim", [2, 3])
