@@ -178,6 +178,12 @@ class BoundaryPenalty:
         hi = torch.exp(-(((x - self.high - self.offset) / self.width) ** 2))
         return -self.weight * (lo + hi).sum(-1)
 
+    def gradient(self, x: Tensor) -> Tensor:
+        """d penalty / dx: (B, d)."""
+        a = (x - self.low + self.offset) / self.width
+        b = (x - self.high - self.offset) / self.width
+        return 2.0 * self.weight / self.width * (a * torch.exp(-(a**2)) + b * torch.exp(-(b**2)))
+
 
 def gaussian_quadrature(std: Tensor, n: int) -> tuple[Tensor, Tensor]:
     """Nodes (n^d, d) and weights (n^d,) of the tensor-product Gauss-Hermite rule for E[f(x + z)],

@@ -36,10 +36,10 @@ from .validate import validate
 __all__ = ["run", "new_run_dir", "reevaluate", "check_run_dir"]
 
 
-def new_run_dir(cfg: DictConfig, root: str | Path = "runs") -> Path:
-    """runs/<name>-<timestamp>, never an existing directory."""
+def new_run_dir(cfg: DictConfig, root: str | Path = "runs", kind: str = "") -> Path:
+    """runs/<name>[-<kind>]-<timestamp> (kind: e.g. "sweep"), never an existing directory."""
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    base = Path(root) / f"{cfg.name}-{stamp}"
+    base = Path(root) / "-".join(filter(None, (cfg.name, kind, stamp)))
     path, i = base, 1
     while path.exists():
         path, i = base.with_name(f"{base.name}-{i}"), i + 1
@@ -231,10 +231,11 @@ def run(cfg: DictConfig, run_dir: str | Path, progress: bool = True) -> dict[str
         for name, fig in run_figures(ctx, ctx.results).items():
             fig.savefig(run_dir / f"{name}.png", dpi=110)
             writer.add_figure(f"fig/{name}", fig, close=True)
+        # lists (grids, matrices) as their text, so that a sweep over them shows in the HParams table
         flat = {
-            k: v
+            k: v if isinstance(v, (int, float, str, bool)) else str(v)
             for k, v in _flatten(OmegaConf.to_container(cfg, resolve=True)).items()
-            if isinstance(v, (int, float, str, bool))
+            if v is not None
         }
         writer.add_hparams(
             flat, {f"hparam/{n}/avg_reward": r.metrics["avg_reward"] for n, r in ctx.results.items()}, run_name="."

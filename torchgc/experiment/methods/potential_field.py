@@ -6,11 +6,14 @@ Defaults are scenario A's grids (docs/scenarios.md): w_o in {0} U {10^(k/4): k =
 
 from __future__ import annotations
 
+import functools
+import warnings
 from dataclasses import dataclass, field
 
 from ...baselines.potential_field import check_kinematic, search, weight_grid
 from ..config import ConfigError
 from ..context import MethodResult, RunContext
+from ..sweep import map_runs, ray_available
 
 
 @dataclass
@@ -31,6 +34,9 @@ class Config:
     # Monte-Carlo draws per start in the search of a stochastic problem (null: evaluation.samples); the winner
     # is always reported with evaluation.samples.
     search_samples: int | None = None
+    # Simulate the chunks as Ray tasks (experiment.sweep.map_runs; in this process when Ray is not installed):
+    # for searches that take minutes, since starting Ray takes seconds.
+    ray: bool = False
 
 
 def _grids(ctx: RunContext, config: Config) -> list:
@@ -61,7 +67,14 @@ def run(ctx: RunContext, config: Config) -> MethodResult:
     grids = _grids(ctx, config)
     try:
         samples = config.search_samples or ctx.samples
-        result = search(ctx.problem, ctx.starts, *grids, samples, ctx.seed, config.max_rows, ctx.samples)
+        if config.ray and not ray_available():
+            warnings.warn(
+                'methods.potential_field.ray: Ray is not installed (pip install -e ".[ray]"); the search runs its '
+                "chunks one after another in this process",
+                stacklevel=2,
+            )
+        parallel = functools.partial(map_runs, use_ray=None, cpus=ctx.cfg.threads) if config.ray else None
+        result = search(ctx.problem, ctx.starts, *grids, samples, ctx.seed, config.max_rows, ctx.samples, parallel)
     except ValueError as e:
         raise ConfigError(f"config block 'methods.potential_field': {e}") from None
     metrics = {
