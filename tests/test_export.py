@@ -15,10 +15,12 @@ CONFIGS = sorted(p.stem for p in (ROOT / "configs").glob("*.yaml") if "sweep" no
 
 
 def tiny_solution(name):
-    """The config's problem and solver, cut to a few steps and a coarse grid so that each export is quick."""
+    """The config's problem and solver, cut to a few steps and a coarse grid (5 centres per axis in 2-D, 3 in
+    more) so that each export is quick."""
     cfg, _, problem, _, _ = config_problem(name)
     steps = 10 * problem.dt
-    cfg, _, problem, basis, _ = config_problem(name, [f"problem.horizon={steps}", "solver.centres.grid=[5,5]"])
+    n = [5 if problem.state_dim == 2 else 3] * problem.state_dim
+    cfg, _, problem, basis, _ = config_problem(name, [f"problem.horizon={steps}", f"solver.centres.grid={n}"])
     return cfg, problem, solve(problem, basis)
 
 

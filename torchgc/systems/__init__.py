@@ -24,6 +24,7 @@ SYSTEMS: dict[str, str] = {
     "point_mass": "torchgc.systems.point_mass",
     "pendulum": "torchgc.systems.pendulum",
     "planar_arm": "torchgc.systems.planar_arm",
+    "cartpole": "torchgc.systems.cartpole",
 }
 
 

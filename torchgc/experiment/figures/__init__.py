@@ -22,6 +22,7 @@ SYSTEM_FIGURES: dict[str, str] = {
     "pendulum": "torchgc.experiment.figures.pendulum",
     "point_mass": "torchgc.experiment.figures.point_mass",
     "planar_arm": "torchgc.experiment.figures.planar_arm",
+    "cartpole": "torchgc.experiment.figures.cartpole",
 }
 
 

@@ -19,6 +19,7 @@ from ..context import MethodResult, RunContext
 METHODS: dict[str, str] = {
     "riccati": "torchgc.experiment.methods.riccati",
     "ilqr": "torchgc.experiment.methods.ilqr",
+    "mppi": "torchgc.experiment.methods.mppi",
     "potential_field": "torchgc.experiment.methods.potential_field",
     "grid_dp": "torchgc.experiment.methods.grid_dp",
     "frozen_obstacles": "torchgc.experiment.methods.frozen_obstacles",

@@ -1,0 +1,56 @@
+# The 4-D cart-pole swing-up (issue 16): a force on a frictionless cart carrying a pole with a tip mass
+# (Tedrake, Underactuated Robotics, ch. 3). State (x, theta, xdot, thetadot), theta = 0 upright, +-pi hanging
+# down, positive theta tilts the tip towards +x. GC against batched iLQR and MPPI, same rollout and metric.
+name: cartpole
+seed: 0
+problem:
+  system: cartpole
+  cart_mass: 1.0        # m_c
+  pole_mass: 0.1        # m_p, at the tip
+  length: 0.5           # l
+  gravity: 9.81         # g
+  control_cost: 0.1     # q: cost 1/2 q f^2
+  # The track |x| <= 2.4 as a smooth wall: -wall_weight [exp(-((x + 2.5)/0.2)^2) + exp(-((x - 2.5)/0.2)^2)]
+  # per second (bumps centred wall_offset outside the track), negligible inside |x| < 1.9.
+  track: 2.4
+  wall_offset: 0.1
+  wall_width: 0.2
+  wall_weight: 100.0
+  # Terminal reward for upright and still at x = 0, periodic in theta (smooth enough to collocate):
+  #   -position_weight x^2 - 2 angle_weight (1 - cos theta) - velocity_weight xdot^2 - angular_velocity_weight thetadot^2
+  # Hanging still costs 4 angle_weight = 40, far more than a swing-up's force: with q = 0.1 the optimum swings
+  # up, and with forces of a few newtons it must pump (the pole swings back and forth below the horizontal
+  # before it rises; benchmarks/cartpole_swing_up.py counts the swings of iLQR's trajectories).
+  position_weight: 1.0
+  angle_weight: 10.0
+  velocity_weight: 1.0
+  angular_velocity_weight: 1.0
+  horizon: 3.0
+  dt: 0.01
+  discount: null
+solver:
+  # 9^4 centres = collocation points on a box that contains the baselines' trajectories from every start:
+  # x in [-2, 2], theta in [-2 pi, 2 pi] (a start at theta = pi may swing up to 0 or to 2 pi), xdot in
+  # [-3, 3], thetadot in [-10, 10]. Spacings h = (0.5, pi/2, 0.75, 2.5).
+  # NOTE: 9^4 = 6561 centres (K = 32,805 weights) needs the sparse basis and solve of issue 16 part B; the
+  # dense path cannot store its normal matrix. Until then run it with a small override, e.g.
+  #   solver.centres.grid=[5,5,5,5] solver.precision=[[1,0,0,0],[0,0.1013211836,0,0],[0,0,0.4444444444,0],[0,0,0,0.04]]
+  centres: {low: [-2.0, -6.283185307179586, -3.0, -10.0], high: [2.0, 6.283185307179586, 3.0, 10.0], grid: [9, 9, 9, 9]}
+  # S = c diag(1 / h^2) with c = 1: the kernel width equals the centre spacing on every axis.
+  precision:
+    - [4.0, 0.0, 0.0, 0.0]
+    - [0.0, 0.4052847345693511, 0.0, 0.0]
+    - [0.0, 0.0, 1.7777777777777777, 0.0]
+    - [0.0, 0.0, 0.0, 0.16]
+evaluation:
+  # 9 x 4 starts at rest: theta in [-pi, pi] (9 values, pi/4 apart) and x in {-1, -1/3, 1/3, 1}. The x grid has
+  # an even count on purpose: at (x, theta) = (0, +-pi) the problem is mirror-symmetric, the optimal force is
+  # two-valued (swing either way), and a deterministic method started from zero controls or a symmetric fit
+  # stays at that saddle; the grid measures swing-ups, not tie-breaking.
+  starts: {low: [-1.0, -3.141592653589793, 0.0, 0.0], high: [1.0, 3.141592653589793, 0.0, 0.0], grid: [4, 9, 1, 1]}
+methods:
+  ilqr: {}   # one iLQR per start, zero initial forces; headline: the open-loop forces replayed
+  # A receding-horizon MPPI over every start in one batch, each update planning to the horizon; samples,
+  # temperature and noise chosen by the measured search of benchmarks/mppi_settings.py
+  # (benchmarks/results/mppi_settings.md).
+  mppi: {samples: 256, temperature: 0.01}

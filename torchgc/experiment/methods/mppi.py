@@ -1,0 +1,44 @@
+"""MPPI (torchgc.baselines.mppi, ``pytorch-mppi``) as a reported method: a receding-horizon controller run
+inside the common simulator over every start (and Monte-Carlo draw) in one batch.
+
+MPPI plans while it is simulated, so it has no separate solve: ``solve_seconds`` is the time of its updates,
+``eval_seconds`` the whole simulation including them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import field
+
+from ...baselines.mppi import MPPIController, MPPISettings
+from ...rollout import evaluate
+from ..config import ConfigError
+from ..context import MethodResult, RunContext
+
+# The options are MPPISettings' fields (one source of names and defaults).
+Config = dataclasses.make_dataclass(
+    "Config", [(f.name, f.type, field(default=f.default)) for f in dataclasses.fields(MPPISettings)]
+)
+
+
+def run(ctx: RunContext, config) -> MethodResult:
+    try:
+        settings = MPPISettings(**dataclasses.asdict(config))
+    except ValueError as e:
+        raise ConfigError(f"config block 'methods.mppi': {e}") from None
+    try:
+        controller = MPPIController(ctx.problem, settings)
+    except ImportError as e:
+        raise ConfigError(f"config key 'methods.mppi': needs the mppi extra (pip install -e '.[mppi]'): {e}") from None
+    ev = evaluate(ctx.problem, controller, ctx.starts, ctx.samples, ctx.seed)
+    metrics = {
+        "avg_reward": ev.avg_reward,
+        "stderr": ev.stderr,
+        "solve_seconds": controller.seconds,
+        "eval_seconds": ev.seconds,
+        "settings": dataclasses.asdict(settings),
+    }
+    return MethodResult(metrics, ev, controller)
+
+
+__all__ = ["Config", "run"]
