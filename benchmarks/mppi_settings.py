@@ -35,7 +35,7 @@ RESULTS = ROOT / "benchmarks" / "results"
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--samples", type=int, nargs="+", default=[64, 256])
-    parser.add_argument("--temperatures", type=float, nargs="+", default=[0.0003, 0.001, 0.003, 0.01])
+    parser.add_argument("--temperatures", type=float, nargs="+", default=[0.0001, 0.0003, 0.001, 0.003])
     parser.add_argument("--plan-horizon", type=float, default=None, help="seconds; default: to the horizon")
     args = parser.parse_args()
     torch.set_num_threads(1)

@@ -104,6 +104,37 @@ def state_trajectories(ctx: RunContext, results: dict[str, MethodResult]) -> Fig
     return fig
 
 
+def evaluated(results: dict[str, MethodResult]) -> list[tuple[str, MethodResult]]:
+    """The methods that have an evaluation to draw, in order."""
+    return [(n, r) for n, r in results.items() if r.evaluation is not None]
+
+
+def nearest_starts(starts: torch.Tensor, targets, columns: int | None = None) -> list[int]:
+    """Indices of the starts (B, d) nearest to each target (in the first ``columns`` coordinates, or all), in
+    the targets' order, without repeats."""
+    points = starts[:, : columns or starts.shape[1]].cpu()
+    chosen: list[int] = []
+    for target in targets:
+        i = int(((points - torch.tensor(target, dtype=points.dtype)) ** 2).sum(-1).argmin())
+        if i not in chosen:
+            chosen.append(i)
+    return chosen
+
+
+def plot_over_time(axes, problem, evaluation, starts: torch.Tensor, chosen: list[int], rows) -> None:
+    """One column of a time-series figure: in ``axes[r]`` the series ``rows[r]`` of each chosen start, where a
+    series is ("state", k) or ("control", k); the first row's lines are labelled with the start and its return."""
+    t = torch.arange(problem.n_steps + 1) * problem.dt
+    traj, returns, starts = evaluation.trajectories, evaluation.returns[0].cpu(), starts.cpu()
+    for i in chosen:
+        label = f"x0 = ({', '.join(f'{v:.2f}' for v in starts[i].tolist()[:2])}), return {returns[i]:.3g}"
+        color = None
+        for ax, (kind, k) in zip(axes, rows):
+            data = traj.states[:, i, k] if kind == "state" else traj.controls[:, i, k]
+            (line,) = ax.plot(t[: data.shape[0]], data.cpu(), color=color, label=label if color is None else None)
+            color = line.get_color()
+
+
 def run_figures(ctx: RunContext, results: dict[str, MethodResult]) -> dict[str, Figure]:
     figs = {"fit_diagnostics": fit_diagnostics(ctx)}
     if ctx.problem.state_dim == 2 and ctx.solution.clamp_removed is not None:

@@ -16,6 +16,7 @@ from matplotlib.animation import FuncAnimation, PillowWriter
 from matplotlib.figure import Figure
 
 from ..context import MethodResult, RunContext
+from . import evaluated, nearest_starts, plot_over_time
 
 __all__ = ["figures", "time_series", "phase_portrait", "animate_swing_up", "showcase_starts"]
 
@@ -26,37 +27,19 @@ GIF_STRIDE = 5  # simulation steps per animation frame
 GIF_FPS = 20
 
 
-def _methods(results: dict[str, MethodResult]) -> list[tuple[str, MethodResult]]:
-    return [(n, r) for n, r in results.items() if r.evaluation is not None]
-
-
 def showcase_starts(starts: torch.Tensor) -> list[int]:
     """Indices of the starts nearest to _SHOWCASE in (x, theta), without repeats, in that order."""
-    xt = starts[:, :2].cpu()
-    chosen: list[int] = []
-    for s in _SHOWCASE:
-        i = int(((xt - torch.tensor(s, dtype=xt.dtype)) ** 2).sum(-1).argmin())
-        if i not in chosen:
-            chosen.append(i)
-    return chosen
+    return nearest_starts(starts, _SHOWCASE, columns=2)
 
 
 def time_series(ctx: RunContext, results: dict[str, MethodResult]) -> Figure:
     """theta(t) (top), x(t) (middle) and the force (bottom) from the showcase starts, one column per method."""
-    methods = _methods(results)
-    starts = ctx.starts.cpu()
-    chosen = showcase_starts(starts)
-    t = torch.arange(ctx.problem.n_steps + 1) * ctx.problem.dt
+    methods = evaluated(results)
+    chosen = showcase_starts(ctx.starts)
+    rows = [("state", 1), ("state", 0), ("control", 0)]
     fig, axes = plt.subplots(3, len(methods), figsize=(5.5 * len(methods), 8), sharex=True, squeeze=False)
     for col, (name, res) in enumerate(methods):
-        traj = res.evaluation.trajectories
-        returns = res.evaluation.returns[0].cpu()
-        for i in chosen:
-            x0 = starts[i]
-            label = f"x0 = ({x0[0]:.2f}, {x0[1]:.2f}), return {returns[i]:.3g}"
-            (line,) = axes[0, col].plot(t, traj.states[:, i, 1].cpu(), label=label)
-            axes[1, col].plot(t, traj.states[:, i, 0].cpu(), color=line.get_color())
-            axes[2, col].plot(t[:-1], traj.controls[:, i, 0].cpu(), color=line.get_color())
+        plot_over_time(axes[:, col], ctx.problem, res.evaluation, ctx.starts, chosen, rows)
         for k in (-2, 0, 2):
             axes[0, col].axhline(k * math.pi, color="k", ls="--", lw=0.8)
         axes[0, col].set_title(f"{name}: average reward {res.metrics['avg_reward']:.4g}", fontsize=10)
@@ -74,7 +57,7 @@ def time_series(ctx: RunContext, results: dict[str, MethodResult]) -> Figure:
 
 def phase_portrait(ctx: RunContext, results: dict[str, MethodResult]) -> Figure:
     """Each method's trajectories from every start in (theta, thetadot), one panel per method."""
-    methods = _methods(results)
+    methods = evaluated(results)
     B = ctx.starts.shape[0]
     fig, axes = plt.subplots(1, len(methods), figsize=(5.5 * len(methods), 4.8), squeeze=False, sharey=True)
     for ax, (name, res) in zip(axes[0], methods):

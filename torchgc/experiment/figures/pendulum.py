@@ -12,20 +12,17 @@ import torch
 from matplotlib.figure import Figure
 
 from ..context import MethodResult, RunContext
+from . import evaluated, nearest_starts, plot_over_time
 
 # Starts shown over time: hanging at rest (the pumping swing-up), hanging with some speed, already upright
 # at -pi (a full turn to the goal's branch), and at 2 pi (half a turn back).
 _SHOWCASE = ((0.0, 0.0), (0.0, 2.5), (-math.pi, 0.0), (2 * math.pi, 0.0))
 
 
-def _methods(results: dict[str, MethodResult]) -> list[tuple[str, MethodResult]]:
-    return [(n, r) for n, r in results.items() if r.evaluation is not None]
-
-
 def phase_portrait(ctx: RunContext, results: dict[str, MethodResult]) -> Figure:
     """Each method's trajectories in (theta, thetadot), every 4th start for legibility; under GC's panel its
     torque u(0, x) (iLQR has no policy field: its controls belong to one start each)."""
-    methods = _methods(results)
+    methods = evaluated(results)
     c = ctx.cfg.solver.centres
     n = 121
     th, om = torch.meshgrid(
@@ -58,19 +55,11 @@ def phase_portrait(ctx: RunContext, results: dict[str, MethodResult]) -> Figure:
 
 def time_series(ctx: RunContext, results: dict[str, MethodResult]) -> Figure:
     """theta(t) (top) and torque(t) (bottom) from a few starts, one column per method."""
-    methods = _methods(results)
-    starts = ctx.starts.cpu()
-    chosen = [int(((starts - torch.tensor(s, dtype=starts.dtype)) ** 2).sum(-1).argmin()) for s in _SHOWCASE]
-    t = torch.arange(ctx.problem.n_steps + 1) * ctx.problem.dt
+    methods = evaluated(results)
+    chosen = nearest_starts(ctx.starts, _SHOWCASE)
     fig, axes = plt.subplots(2, len(methods), figsize=(6 * len(methods), 6.5), sharex=True, squeeze=False)
     for col, (name, res) in enumerate(methods):
-        traj = res.evaluation.trajectories
-        returns = res.evaluation.returns[0].cpu()
-        for i in chosen:
-            x0 = starts[i]
-            label = f"x0 = ({x0[0]:.2f}, {x0[1]:.2f}), return {returns[i]:.3g}"
-            (line,) = axes[0, col].plot(t, traj.states[:, i, 0].cpu(), label=label)
-            axes[1, col].plot(t[:-1], traj.controls[:, i, 0].cpu(), color=line.get_color())
+        plot_over_time(axes[:, col], ctx.problem, res.evaluation, ctx.starts, chosen, [("state", 0), ("control", 0)])
         axes[0, col].axhline(math.pi, color="k", ls="--", lw=0.8)
         axes[0, col].set_title(f"{name}", fontsize=10)
         axes[0, col].set_ylabel("theta [rad]  (goal pi, dashed)")
