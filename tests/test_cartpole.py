@@ -3,13 +3,14 @@ by torch.func, an independent derivation), energy conservation without force, th
 closed forms, the shape contract and the config schema."""
 
 import math
+from types import SimpleNamespace
 
 import pytest
 import torch
 from torch.func import grad, hessian, jacfwd, vmap
 
 from torchgc.systems import build_problem, system_config
-from torchgc.systems.cartpole import Config, wrap_angle
+from torchgc.systems.cartpole import Config, summarize, wrap_angle
 
 CFG = Config(cart_mass=1.3, pole_mass=0.4, length=0.7, gravity=9.5)
 
@@ -121,3 +122,15 @@ def test_config_errors_name_the_key():
         system_config("cartpole", {"pole_mas": 0.1})
     with pytest.raises(ValueError, match="problem.length"):
         build_problem("cartpole", {"length": 0.0})
+
+
+def test_summarize_counts_upright_ends_and_track_exits():
+    p = build_problem("cartpole", {})
+    states = torch.zeros(3, 3, 4, dtype=torch.float64)  # (N+1, B, 4)
+    states[-1, 0] = torch.tensor([0.5, 2 * math.pi - 0.1, 0.0, 0.5])  # upright (a full turn on), slow
+    states[-1, 1] = torch.tensor([0.0, 0.1, 0.0, 2.0])  # upright but spinning
+    states[1, 2, 0] = -2.5  # leaves the track and comes back hanging
+    states[:, 2, 1] = math.pi
+    evaluation = SimpleNamespace(trajectories=SimpleNamespace(states=states))
+    summary = summarize(Config(), p, evaluation)
+    assert summary == {"upright_fraction": 1 / 3, "off_track_fraction": 1 / 3, "max_abs_position": 2.5}
