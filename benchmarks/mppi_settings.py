@@ -6,7 +6,8 @@
 Each row: MPPI's average reward over the config's starts (torchgc.rollout.evaluate, the run's metric), the
 share of starts that end upright, and the seconds of the simulation (MPPI plans while it is simulated).
 The temperature also sets the control noise, Sigma = lambda q^{-1} / dt (torchgc/baselines/mppi.py).
-Writes benchmarks/results/mppi_settings.{md,json}, a row at a time.
+Writes benchmarks/results/mppi_settings.{md,json} after every row; rows of earlier runs with other settings
+are kept, so several runs build one table.
 """
 
 from __future__ import annotations
@@ -45,37 +46,39 @@ def main() -> None:
     e = cfg.evaluation.starts
     starts = grid(e.low, e.high, e.grid, dtype=torch.float64)
     RESULTS.mkdir(parents=True, exist_ok=True)
-    header = (
-        f"# MPPI settings on configs/cartpole.yaml ({starts.shape[0]} starts, plan horizon "
-        f"{args.plan_horizon or 'to the end'}, one thread, shared 2-core machine)\n\n"
-        "| samples | temperature | noise std | avg reward | upright | seconds |\n|---|---|---|---|---|---|\n"
-    )
-    (RESULTS / "mppi_settings.md").write_text(header)
-    rows = []
+    path = RESULTS / "mppi_settings.json"
+    rows = json.loads(path.read_text()) if path.is_file() else []
     for samples in args.samples:
         for temperature in args.temperatures:
             settings = MPPISettings(samples=samples, temperature=temperature, plan_horizon=args.plan_horizon)
             ev = evaluate(problem, MPPIController(problem, settings), starts)
             upright = summarize(sys_cfg, problem, ev)["upright_fraction"]
             noise = (temperature / (problem.dt * sys_cfg.control_cost)) ** 0.5
-            row = dict(
-                samples=samples,
-                temperature=temperature,
-                noise_std=noise,
-                avg_reward=ev.avg_reward,
-                upright_fraction=upright,
-                seconds=ev.seconds,
-                plan_horizon=args.plan_horizon,
+            key = dict(samples=samples, temperature=temperature, plan_horizon=args.plan_horizon)
+            rows = [r for r in rows if {k: r[k] for k in key} != key]
+            rows.append(
+                key | dict(noise_std=noise, avg_reward=ev.avg_reward, upright_fraction=upright, seconds=ev.seconds)
             )
-            rows.append(row)
-            line = (
-                f"| {samples} | {temperature:g} | {noise:.3g} | {ev.avg_reward:.4f} | {upright:.2f} | "
-                f"{ev.seconds:.0f} |\n"
+            rows.sort(key=lambda r: (r["plan_horizon"] or 0.0, r["samples"], r["temperature"]))
+            print(
+                f"samples {samples}, temperature {temperature:g}: {ev.avg_reward:.4f} ({ev.seconds:.0f} s)", flush=True
             )
-            with open(RESULTS / "mppi_settings.md", "a") as f:
-                f.write(line)
-            print(line, end="", flush=True)
-            (RESULTS / "mppi_settings.json").write_text(json.dumps(rows, indent=2) + "\n")
+            path.write_text(json.dumps(rows, indent=2) + "\n")
+            _write_table(rows, starts.shape[0])
+
+
+def _write_table(rows: list[dict], n_starts: int) -> None:
+    lines = [
+        f"# MPPI settings on configs/cartpole.yaml ({n_starts} starts; one thread, shared 2-core machine)\n",
+        "| samples | temperature | noise std | plan horizon | avg reward | upright | seconds |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['samples']} | {r['temperature']:g} | {r['noise_std']:.3g} | {r['plan_horizon'] or 'to the end'} | "
+            f"{r['avg_reward']:.4f} | {r['upright_fraction']:.2f} | {r['seconds']:.0f} |"
+        )
+    (RESULTS / "mppi_settings.md").write_text("\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":
