@@ -50,7 +50,7 @@ evaluation:
   starts: {low: [-1.0, -3.141592653589793, 0.0, 0.0], high: [1.0, 3.141592653589793, 0.0, 0.0], grid: [4, 9, 1, 1]}
 methods:
   ilqr: {}   # one iLQR per start, zero initial forces; headline: the open-loop forces replayed
-  # A receding-horizon MPPI over every start in one batch, each update planning to the horizon; samples,
-  # temperature and noise chosen by the measured search of benchmarks/mppi_settings.py
-  # (benchmarks/results/mppi_settings.md).
+  # A receding-horizon MPPI over every start in one batch, each update planning to the horizon; samples and
+  # temperature (which also sets the control noise) chosen by the measured search of
+  # benchmarks/mppi_settings.py (benchmarks/results/mppi_settings.md).
   mppi: {samples: 256, temperature: 0.0001}

@@ -10,7 +10,8 @@ Notation (problem.py for the problem's):
     Sigma  = lambda q^{-1} / dt, the covariance of the per-step control noise
     plan cost of a sample  = - sum_{s=n+1}^{e-1} w_s dt g(t_s, x_s) - w_e g_T(x_e)
 
-simulated with the same explicit Euler step as torchgc.rollout. The control cost is not in the sampled cost:
+simulated with the same explicit Euler step as torchgc.rollout (noise-free: with a diffusion, each row's plan
+ignores it and the simulator applies it). The control cost is not in the sampled cost:
 with Sigma = lambda q^{-1} / dt (the path-integral condition lambda Sigma^{-1} = q dt) the library's
 perturbation term, lambda U' Sigma^{-1} noise, and the sampling distribution supply it, and the update
 estimates the optimal controls of the problem's own objective from step n on (Williams et al. 2017), less
@@ -70,7 +71,8 @@ class MPPIController:
     """u = the first control of the MPPI plan from each row's state: ``(t: (B,), x: (B, d)) -> (B, m)``.
 
     Stateful: call it on the time grid in order, t = 0, dt, 2 dt, ..., as torchgc.rollout does; a call at
-    t = 0 starts new plans (zero controls) for the batch it is given. ``seconds`` sums the time of the updates.
+    t = 0 starts new plans (zero controls) for the batch it is given. ``seconds`` sums the time of the updates
+    since then.
     """
 
     def __init__(self, problem: Problem, settings: MPPISettings | None = None):
@@ -87,6 +89,7 @@ class MPPIController:
         p, s = self.problem, self.settings
         m = p.control_dim
         H = p.n_steps if s.plan_horizon is None else min(max(round(s.plan_horizon / p.dt), 1), p.n_steps)
+        self.seconds = 0.0
         self._mppi = self._batched(
             self._dynamics,
             self._cost,
