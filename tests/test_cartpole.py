@@ -1,5 +1,5 @@
 """The cart-pole system: a(x) + b(x) f against the Euler-Lagrange equations of its Lagrangian (differentiated
-by torch.func, an independent derivation), energy conservation without force, the wall and terminal rewards'
+by autograd, an independent derivation), energy conservation without force, the wall and terminal rewards'
 closed forms, the shape contract and the config schema."""
 
 import math
@@ -7,7 +7,6 @@ from types import SimpleNamespace
 
 import pytest
 import torch
-from torch.func import grad, hessian, jacfwd, vmap
 
 from torchgc.systems import build_problem, system_config
 from torchgc.systems.cartpole import Config, summarize, wrap_angle
@@ -22,20 +21,24 @@ def _states(n: int = 64, dtype=torch.float64) -> torch.Tensor:
 
 
 def _lagrangian(q: torch.Tensor, qdot: torch.Tensor) -> torch.Tensor:
-    """Tip at (x + l sin theta, l cos theta), theta = 0 upright."""
+    """Per row of q, qdot (B, 2): tip at (x + l sin theta, l cos theta), theta = 0 upright."""
     mc, mp, length, g = CFG.cart_mass, CFG.pole_mass, CFG.length, CFG.gravity
-    tip_velocity = torch.stack([qdot[0] + length * torch.cos(q[1]) * qdot[1], -length * torch.sin(q[1]) * qdot[1]])
-    kinetic = 0.5 * mc * qdot[0] ** 2 + 0.5 * mp * (tip_velocity**2).sum()
-    return kinetic - mp * g * length * torch.cos(q[1])
+    tip_vx = qdot[:, 0] + length * torch.cos(q[:, 1]) * qdot[:, 1]
+    tip_vy = -length * torch.sin(q[:, 1]) * qdot[:, 1]
+    kinetic = 0.5 * mc * qdot[:, 0] ** 2 + 0.5 * mp * (tip_vx**2 + tip_vy**2)
+    return kinetic - mp * g * length * torch.cos(q[:, 1])
 
 
 def _euler_lagrange(state: torch.Tensor, force: torch.Tensor) -> torch.Tensor:
-    """(qdot, qddot) from M(q) qddot = dL/dq - (d^2 L / dqdot dq) qdot + (f, 0), M = d^2 L / dqdot^2."""
-    q, qdot = state[:2], state[2:]
-    mass = hessian(_lagrangian, argnums=1)(q, qdot)
-    mixed = jacfwd(grad(_lagrangian, argnums=1), argnums=0)(q, qdot)
-    rhs = grad(_lagrangian, argnums=0)(q, qdot) - mixed @ qdot + torch.stack([force[0], torch.zeros_like(force[0])])
-    return torch.cat([qdot, torch.linalg.solve(mass, rhs)])
+    """(qdot, qddot) from M(q) qddot = dL/dq - (d^2 L / dqdot dq) qdot + (f, 0), M = d^2 L / dqdot^2, by autograd
+    (the rows are independent, so derivatives of sums are per-row derivatives)."""
+    q, qdot = state[:, :2].clone().requires_grad_(True), state[:, 2:].clone().requires_grad_(True)
+    dq, dqdot = torch.autograd.grad(_lagrangian(q, qdot).sum(), (q, qdot), create_graph=True)
+    rows = [torch.autograd.grad(dqdot[:, j].sum(), (qdot, q), retain_graph=True) for j in range(2)]
+    mass = torch.stack([r[0] for r in rows], dim=1)  # (B, 2, 2): d^2 L / dqdot_j dqdot_k
+    mixed = torch.stack([r[1] for r in rows], dim=1)  # (B, 2, 2): d^2 L / dqdot_j dq_k
+    rhs = dq - (mixed @ qdot.unsqueeze(-1)).squeeze(-1) + torch.cat([force, torch.zeros_like(force)], dim=1)
+    return torch.cat([qdot, torch.linalg.solve(mass, rhs)], dim=1).detach()
 
 
 def test_dynamics_match_the_euler_lagrange_equations():
@@ -43,7 +46,7 @@ def test_dynamics_match_the_euler_lagrange_equations():
     x = _states()
     f = 5 * torch.randn(x.shape[0], 1, generator=torch.Generator().manual_seed(1), dtype=x.dtype)
     xdot = p.drift(x) + (p.control_matrix(x) @ f.unsqueeze(-1)).squeeze(-1)
-    torch.testing.assert_close(xdot, vmap(_euler_lagrange)(x, f), rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(xdot, _euler_lagrange(x, f), rtol=1e-12, atol=1e-12)
 
 
 def test_energy_is_conserved_without_force():
