@@ -53,4 +53,4 @@ methods:
   # A receding-horizon MPPI over every start in one batch, each update planning to the horizon; samples and
   # temperature (which also sets the control noise) chosen by the measured search of
   # benchmarks/mppi_settings.py (benchmarks/results/mppi_settings.md).
-  mppi: {samples: 1024, temperature: 0.0001}
+  mppi: {samples: 1024, temperature: 0.0003}
