@@ -113,7 +113,7 @@ def test_a_diverging_run_is_a_failed_row(tmp_path):
     summary = sweep_module.sweep(
         ROOT / "configs" / "lqr.yaml",
         [SHORT, "solver.hessian_clamp=null"],
-        ["problem.Qf=[[-5.0,0.0],[0.0,-5.0]]"],
+        ["solver.max_residual=1e-300"],
         tmp_path / "sweep",
         use_ray=False,
     )

@@ -37,10 +37,9 @@ from typing import Any, TypeVar
 import torch
 from omegaconf import DictConfig
 
-from ..systems import system_config
-from .build import basis_and_points
-from .config import ConfigError, device, load_config, solver_settings, torch_dtype
+from .config import ConfigError, load_config
 from .runner import new_run_dir, run
+from .validate import validate
 
 __all__ = [
     "SweepError",
@@ -194,13 +193,8 @@ def _tag(overrides: Sequence[str], limit: int = 60) -> str:
 
 
 def _check(cfg: DictConfig) -> None:
-    """What can be checked without solving: the solver settings, the problem block and the basis."""
-    solver_settings(cfg.solver)
-    try:
-        system_config(cfg.problem.system, cfg.problem)
-    except (KeyError, ValueError) as e:
-        raise ConfigError(f"config block 'problem': {e.args[0]}") from None
-    basis_and_points(cfg, torch_dtype(cfg), device(cfg))
+    """Everything that can be checked without solving: the runner's whole-config validation."""
+    validate(cfg)
 
 
 def _run_one(job: dict[str, Any]) -> dict[str, Any]:
