@@ -12,10 +12,19 @@ Notation:
 A model is linear in its weights W: (K, n_out), so ``features(x) @ W`` is (B, n_out). Features are written
 in the local coordinates x - mu_k: per centre they span the same space as the paper's [1, x], but the fit
 is far better conditioned on domains away from the origin.
+
+Compact support (``truncation`` = tol > 0, centres on a grid): a kernel is dropped where its unnormalised
+weight exp(-(x - mu)'S(x - mu)) is below tol, i.e. outside the ellipsoid (x - mu)'S(x - mu) <= -ln tol, and the
+softmax runs over the centres that remain (always at least the nearest one, so that alpha stays defined far
+from the grid). The ellipsoid's bounding box spans a fixed number of grid cells per axis, so the candidates of
+a point are a fixed window of n_window centres located in closed form from its cell index: evaluation costs
+O(B n_window) instead of O(B k), and with a fixed window size it exports with torch.export (a gather, no
+sparse tensors). tol = 0 keeps every centre: the dense basis.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -43,9 +52,11 @@ class MixtureBasis(nn.Module):
         centres: (k, d).
         precision: (d, d) SPD kernel precision S.
         degree: 1 for local linear features (the gradient model), 2 for local quadratic (value model).
+        truncation: tol of the compact support (module docstring); 0 keeps every kernel. tol > 0 needs
+            centres on a grid (``grid(low, high, n)``).
     """
 
-    def __init__(self, centres: Tensor, precision: Tensor, degree: int = 1):
+    def __init__(self, centres: Tensor, precision: Tensor, degree: int = 1, truncation: float = 0.0):
         super().__init__()
         if centres.ndim != 2:
             raise ValueError(f"MixtureBasis: centres must have shape (k, d), got {tuple(centres.shape)}")
@@ -56,13 +67,89 @@ class MixtureBasis(nn.Module):
             raise ValueError("MixtureBasis: precision must be symmetric positive definite")
         if degree not in (1, 2):
             raise ValueError(f"MixtureBasis: degree must be 1 or 2, got {degree}")
+        if not 0.0 <= truncation < 1.0:
+            raise ValueError(f"MixtureBasis: truncation must be in [0, 1), got {truncation}")
         self.degree = degree
+        self.truncation = float(truncation)
         self.register_buffer("centres", centres)
         self.register_buffer("precision", precision.to(centres))
         # Separate storages: torch.export saves buffers that share one storage badly.
         rows, cols = torch.triu_indices(d, d, device=centres.device)
         self.register_buffer("_pair_rows", rows.clone(), persistent=False)
         self.register_buffer("_pair_cols", cols.clone(), persistent=False)
+        if self.truncation > 0:
+            self._init_window()
+
+    def _init_window(self) -> None:
+        """The grid of the centres and the window of candidate neighbours of a point (module docstring)."""
+        mu, S = self.centres, self.precision
+        k, d = mu.shape
+        axes = [torch.unique(mu[:, i]) for i in range(d)]
+        n = [len(a) for a in axes]
+        low = torch.stack([a[0] for a in axes])
+        step = torch.stack([(a[-1] - a[0]) / max(len(a) - 1, 1) for a in axes])
+        step = torch.where(step > 0, step, torch.ones_like(step))
+        on_grid = math.prod(n) == k and torch.allclose(mu, grid(low.tolist(), [float(a[-1]) for a in axes], n).to(mu))
+        if not on_grid:
+            raise ValueError(
+                "MixtureBasis: truncation > 0 needs centres on a grid, as basis.grid(low, high, n) returns them "
+                "(row-major); use truncation=0 for other centre sets"
+            )
+        radius2 = -math.log(self.truncation)  # kept where (x - mu)'S(x - mu) <= radius2
+        half = torch.sqrt(radius2 * torch.diagonal(torch.linalg.inv(S)))  # the ellipsoid's bounding box
+        width = [min(ni, int(math.floor(float(2 * hw / h))) + 1) for ni, hw, h in zip(n, half, step)]
+        offsets = torch.cartesian_prod(*[torch.arange(w, device=mu.device) for w in width]).reshape(-1, d)
+        strides = [math.prod(n[i + 1 :]) for i in range(d)]
+        self.radius2 = radius2
+        self.register_buffer("_grid_low", low.clone(), persistent=False)
+        self.register_buffer("_grid_step", step.clone(), persistent=False)
+        self.register_buffer("_window_half", half.to(mu).clone(), persistent=False)
+        strides = torch.tensor(strides, device=mu.device)
+        last = torch.tensor([ni - w for ni, w in zip(n, width)], device=mu.device)
+        self.register_buffer("_window_last", last, persistent=False)
+        self.register_buffer("_window_offsets", (offsets * strides).sum(-1), persistent=False)
+        self.register_buffer("_grid_strides", strides.clone(), persistent=False)
+
+    @property
+    def truncated(self) -> bool:
+        """True when kernels have compact support (truncation > 0)."""
+        return self.truncation > 0
+
+    @property
+    def n_window(self) -> int:
+        """Candidate neighbours per point: k for the dense basis, the window size when truncated."""
+        return self._window_offsets.shape[0] if self.truncated else self.n_centres
+
+    def neighbourhood(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """The candidate centres of each point and which of them the truncation keeps.
+
+        Returns idx (B, n_window) long, centre indices (every centre, in order, for the dense basis), and
+        keep (B, n_window) bool: weight >= tol, or the point's nearest candidate. Tensor operations only.
+        """
+        B = x.shape[0]
+        if not self.truncated:
+            idx = torch.arange(self.n_centres, device=x.device).expand(B, -1)
+            return idx, torch.ones(idx.shape, dtype=torch.bool, device=x.device)
+        first = torch.ceil((x - self._grid_low - self._window_half) / self._grid_step).long()
+        first = torch.minimum(first.clamp_min(0), self._window_last)
+        idx = (first * self._grid_strides).sum(-1, keepdim=True) + self._window_offsets  # (B, n_window)
+        quad = self._quadratic_form(x, idx)
+        keep = (quad <= self.radius2) | (quad == quad.amin(-1, keepdim=True))
+        return idx, keep
+
+    def _quadratic_form(self, x: Tensor, idx: Tensor) -> Tensor:
+        """(x - mu_idx)'S(x - mu_idx): (B, n) for candidate indices idx (B, n)."""
+        diff = x[:, None, :] - self.centres[idx]
+        return ((diff @ self.precision) * diff).sum(-1)
+
+    def local_features(self, x: Tensor, idx: Tensor, keep: Tensor) -> Tensor:
+        """alpha_k(x) phi(x - mu_k) for the candidates idx (B, n) of ``neighbourhood``: (B, n, n_local_features).
+
+        The neighbourhood is an argument, so that derivatives in x (``jet``) hold it fixed.
+        """
+        logits = torch.where(keep, -self._quadratic_form(x, idx), -torch.inf)
+        alpha = torch.softmax(logits, dim=-1)
+        return alpha[..., None] * self._local(x[:, None, :] - self.centres[idx])
 
     @property
     def n_centres(self) -> int:
@@ -87,6 +174,11 @@ class MixtureBasis(nn.Module):
         -(x - mu)'S(x - mu) = -x'Sx + 2 x'S mu - mu'S mu, and the softmax ignores the per-row -x'Sx, so the
         logits are one (B, d) x (d, k) product.
         """
+        if self.truncated:
+            idx, keep = self.neighbourhood(x)
+            logits = torch.where(keep, -self._quadratic_form(x, idx), -torch.inf)
+            alpha = x.new_zeros(x.shape[0], self.n_centres)
+            return alpha.scatter_(1, idx, torch.softmax(logits, dim=-1))
         Smu = self.centres @ self.precision  # (k, d); S is symmetric
         logits = 2.0 * (x @ Smu.mT) - (Smu * self.centres).sum(-1)
         return torch.softmax(logits, dim=-1)
@@ -128,6 +220,11 @@ class MixtureBasis(nn.Module):
 
     def features(self, x: Tensor) -> Tensor:
         """Phi(x): (B, K)."""
+        if self.truncated:
+            idx, keep = self.neighbourhood(x)
+            local = self.local_features(x, idx, keep)
+            Phi = x.new_zeros(x.shape[0], self.n_centres, local.shape[-1])
+            return Phi.scatter_(1, idx[..., None].expand_as(local), local).reshape(x.shape[0], -1)
         alpha = self.responsibilities(x)
         phi = self._local(x[:, None, :] - self.centres)
         return (alpha[..., None] * phi).reshape(x.shape[0], -1)
@@ -143,9 +240,13 @@ class MixtureBasis(nn.Module):
         Degree 1 never forms Phi: sum_k alpha_k (w0_k + w1_k'(x - mu_k)) = alpha @ (w0 - w1'mu) + x'(alpha @ w1),
         two (B, k) products instead of a (B, K) basis.
         """
+        k, d = self.centres.shape
+        if self.truncated:  # O(B n_window): the window's local models, gathered
+            idx, keep = self.neighbourhood(x)
+            w = weights.reshape(k, self.n_local_features, -1)[idx]  # (B, n, L, n_out)
+            return torch.einsum("bnl,bnlo->bo", self.local_features(x, idx, keep), w)
         if self.degree != 1:
             return self.features(x) @ weights
-        k, d = self.centres.shape
         w = weights.reshape(k, d + 1, -1)
         alpha = self.responsibilities(x)
         offset = w[:, 0] - torch.einsum("ki,kio->ko", self.centres, w[:, 1:])
