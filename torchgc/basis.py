@@ -183,33 +183,61 @@ class MixtureBasis(nn.Module):
         logits = 2.0 * (x @ Smu.mT) - (Smu * self.centres).sum(-1)
         return torch.softmax(logits, dim=-1)
 
-    def neighbour_agreement(self) -> Tensor:
-        """A (R, K) matrix D with D @ W = 0 when neighbouring local models agree.
+    def neighbour_agreement(self, sparse: bool = False) -> Tensor:
+        """A (R, K) matrix D with D @ W = 0 when neighbouring local models agree (a sparse COO one if ``sparse``).
 
         Centres closer than 1.5 times the median nearest-neighbour spacing h are neighbours (on a grid: the
         8-neighbourhood in 2-D). Per pair, rows compare the two local models at the midpoint: their values,
         and their derivatives up to the features' degree, the n-th times h^n so that every row is in units
         of the model's values. Every global polynomial of the features' degree satisfies D @ W = 0, so a
         penalty on it leaves linear-quadratic problems exact; it removes the combinations of overlapping
-        kernels that cancel at the collocation points.
+        kernels that cancel at the collocation points. Each row has 2 n_local_features nonzeros.
         """
         mu = self.centres
         k, d = mu.shape
         if k < 2:
             raise ValueError("MixtureBasis.neighbour_agreement: needs at least two centres")
-        dist = (mu[:, None] - mu[None]).norm(dim=-1)  # not cdist: its matmul form is inexact for equal points
-        h = dist.fill_diagonal_(torch.inf).amin(1).median()
-        i, j = torch.nonzero(torch.triu(dist <= 1.5 * h, diagonal=1), as_tuple=True)
+        i, j, h = self._neighbour_pairs(1.5)
         mid, P, L = 0.5 * (mu[i] + mu[j]), len(i), self.n_local_features
-        pairs, rows = torch.arange(P, device=mu.device), []
+        local = torch.arange(L, device=mu.device)
         jets = [jet(self._local, mid - mu[c], self.degree) for c in (i, j)]  # entry n: (P, L, *(d,) * n)
+        rows, cols, values, offset = [], [], [], 0
         for n, (di, dj) in enumerate(zip(*jets)):
-            di, dj = (t.reshape(P, L, -1).transpose(1, 2) * h**n for t in (di, dj))  # derivative axes to rows
-            block = mu.new_zeros(P, di.shape[1], k, L)
-            block[pairs, :, i] = di
-            block[pairs, :, j] = -dj
-            rows.append(block.reshape(-1, k * L))
-        return torch.cat(rows)
+            di, dj = (t.reshape(P, L, -1).transpose(1, 2) * h**n for t in (di, dj))  # (P, E, L): derivatives to rows
+            E = di.shape[1]
+            row = offset + (torch.arange(P * E, device=mu.device).reshape(P, E, 1)).expand(P, E, L)
+            for c, v in ((i, di), (j, -dj)):
+                rows.append(row.reshape(-1))
+                cols.append((c[:, None, None] * L + local).expand(P, E, L).reshape(-1))
+                values.append(v.reshape(-1))
+            offset += P * E
+        index = torch.stack([torch.cat(rows), torch.cat(cols)])
+        D = torch.sparse_coo_tensor(index, torch.cat(values), (offset, k * L), check_invariants=False).coalesce()
+        return D if sparse else D.to_dense()
+
+    def _neighbour_pairs(self, factor: float) -> tuple[Tensor, Tensor, Tensor]:
+        """Pairs i < j of centres closer than ``factor`` times the median nearest-neighbour distance h, and h.
+
+        Distances are taken in chunks of rows (memory O(chunk k), not O(k^2)); not cdist, whose matmul form is
+        inexact for equal points.
+        """
+        mu = self.centres
+        k = mu.shape[0]
+        chunk = max(1, 2**22 // (k * mu.shape[1]))
+
+        def distances(start: int) -> Tensor:
+            dist = (mu[start : start + chunk, None] - mu[None]).norm(dim=-1)
+            rows = torch.arange(dist.shape[0], device=mu.device)
+            dist[rows, start + rows] = torch.inf
+            return dist
+
+        h = torch.cat([distances(s).amin(1) for s in range(0, k, chunk)]).median()
+        pairs = []
+        for s in range(0, k, chunk):
+            a, b = torch.nonzero(distances(s) <= factor * h, as_tuple=True)
+            pairs.append(torch.stack([a + s, b])[:, a + s < b])
+        i, j = torch.cat(pairs, 1)
+        return i, j, h
 
     def _local(self, diff: Tensor) -> Tensor:
         """phi(x - mu_k) for rows of differences (..., d): (..., n_local_features)."""

@@ -1,0 +1,139 @@
+"""Ridge least squares with a sparse design, factored once: the sparse backward pass's linear algebra.
+
+Notation:
+
+    A      the stacked design: (R, K), a torch sparse COO matrix (sparse.py builds it)
+    N      the ridge normal matrix A'A + rho I: (K, K), sparse, symmetric positive definite
+    rho    ridge * lambda_max(A'A), lambda_max by power iteration (the dense path takes it from eigh)
+    Y      targets: (R, n_out)           W = N^{-1} A'Y: (K, n_out)
+
+The design is the same at every step of the backward pass, so N is factored once:
+
+    "sparse"  a sparse Cholesky factor of N (cholespy, CPU and CUDA; several right-hand sides at once);
+              each step is one sparse product A'Y and two triangular solves.
+    "cg"      conjugate gradients on N with a Jacobi preconditioner, warm-started from the previous step's
+              solution (the next fit differs little): no factor, so no fill-in; each iteration is two
+              sparse products.
+
+Both work on the device of A. torch's sparse products go through its beta CSR kernels, whose one-time
+warning is silenced here.
+"""
+
+from __future__ import annotations
+
+import warnings
+from contextlib import contextmanager
+
+import torch
+from torch import Tensor
+
+__all__ = ["SparseRidgeSolver", "largest_eigenvalue", "LINEAR_SOLVERS"]
+
+LINEAR_SOLVERS = ("auto", "dense", "sparse", "cg")
+
+
+@contextmanager
+def _quiet_sparse():
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta", category=UserWarning)
+        yield
+
+
+def largest_eigenvalue(matvec, size: int, like: Tensor, iterations: int = 200, rtol: float = 1e-10) -> float:
+    """lambda_max of a symmetric positive semi-definite operator ``matvec`` on R^size, by power iteration from
+    the all-ones vector (deterministic), stopped when the Rayleigh quotient changes by less than rtol."""
+    v = like.new_ones(size, 1) / size**0.5
+    estimate = 0.0
+    for _ in range(iterations):
+        w = matvec(v)
+        new = float((v * w).sum())
+        norm = w.norm()
+        if norm == 0:
+            return 0.0
+        v = w / norm
+        if abs(new - estimate) <= rtol * abs(new):
+            return new
+        estimate = new
+    return estimate
+
+
+class SparseRidgeSolver:
+    """W = (A'A + rho I)^{-1} A'Y for a fixed sparse design A (R, K), factored once (module docstring).
+
+    Args:
+        A: (R, K) sparse COO design.
+        ridge: rho relative to the largest eigenvalue of A'A.
+        method: "sparse" (Cholesky) or "cg".
+        cg_tolerance: relative residual at which CG stops.
+    """
+
+    def __init__(self, A: Tensor, ridge: float, method: str = "sparse", cg_tolerance: float = 1e-12):
+        if method not in ("sparse", "cg"):
+            raise ValueError(f"SparseRidgeSolver: method must be 'sparse' or 'cg', got {method!r}")
+        self.method = method
+        self.cg_tolerance = cg_tolerance
+        K = A.shape[1]
+        with _quiet_sparse():
+            self.A = A.coalesce().to_sparse_csr()
+            self.At = A.t().coalesce().to_sparse_csr()
+            if method == "sparse":
+                normal = torch.sparse.mm(A.t().coalesce(), A.coalesce()).coalesce()
+                top = largest_eigenvalue(lambda v: torch.sparse.mm(normal, v), K, A)
+            else:
+                top = largest_eigenvalue(self._normal_product, K, A)
+        self.rho = ridge * top
+        self.top_eigenvalue = top
+        if method == "sparse":
+            from cholespy import CholeskySolverD, CholeskySolverF, MatrixType
+
+            eye = torch.arange(K, device=A.device)
+            idx = torch.cat([normal.indices(), torch.stack([eye, eye])], 1)
+            vals = torch.cat([normal.values(), normal.values().new_full((K,), self.rho)])
+            normal = torch.sparse_coo_tensor(idx, vals, (K, K)).coalesce()
+            self.nnz_normal = normal.values().numel()
+            factor = CholeskySolverD if A.dtype == torch.float64 else CholeskySolverF
+            rows, cols = normal.indices().to(torch.int32)
+            self._factor = factor(K, rows.contiguous(), cols.contiguous(), normal.values().contiguous(), MatrixType.COO)
+        else:
+            with _quiet_sparse():
+                diagonal = (A.coalesce() ** 2).sum(0).to_dense()
+            self._preconditioner = 1.0 / (diagonal + self.rho).clamp_min(torch.finfo(A.dtype).tiny)
+            self._previous: Tensor | None = None
+            self.iterations: list[int] = []
+
+    def _normal_product(self, v: Tensor) -> Tensor:
+        with _quiet_sparse():
+            return self.At @ (self.A @ v)
+
+    def solve(self, Y: Tensor) -> Tensor:
+        """W (K, n_out) for targets Y (R, n_out)."""
+        with _quiet_sparse():
+            rhs = self.At @ Y
+        if self.method == "sparse":
+            W = torch.empty_like(rhs)
+            self._factor.solve(rhs.contiguous(), W)
+            return W
+        return self._cg(rhs)
+
+    def _cg(self, rhs: Tensor) -> Tensor:
+        """Preconditioned CG, one system per column of rhs (K, n_out), warm-started from the last solve."""
+        x = rhs.new_zeros(rhs.shape) if self._previous is None or self._previous.shape != rhs.shape else self._previous
+        r = rhs - self._normal_product(x) - self.rho * x
+        z = self._preconditioner[:, None] * r
+        p, rz = z, (r * z).sum(0)
+        target = self.cg_tolerance * rhs.norm(dim=0).clamp_min(torch.finfo(rhs.dtype).tiny)
+        n_iter = 0
+        for n_iter in range(1, 10 * rhs.shape[0] + 1):  # noqa: B007 (reported below)
+            if bool((r.norm(dim=0) <= target).all()):
+                break
+            Np = self._normal_product(p) + self.rho * p
+            step = rz / (p * Np).sum(0).clamp_min(torch.finfo(rhs.dtype).tiny)
+            x = x + step * p
+            r = r - step * Np
+            z = self._preconditioner[:, None] * r
+            rz_new = (r * z).sum(0)
+            p = z + (rz_new / rz.clamp_min(torch.finfo(rhs.dtype).tiny)) * p
+            rz = rz_new
+        self.iterations.append(n_iter)
+        self._previous = x
+        return x
