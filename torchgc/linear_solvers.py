@@ -27,9 +27,19 @@ from contextlib import contextmanager
 import torch
 from torch import Tensor
 
-__all__ = ["SparseRidgeSolver", "largest_eigenvalue", "LINEAR_SOLVERS"]
+__all__ = ["SparseRidgeSolver", "largest_eigenvalue", "use_sparse", "LINEAR_SOLVERS", "SPARSE_MIN_FEATURES"]
 
 LINEAR_SOLVERS = ("auto", "dense", "sparse", "cg")
+# "auto" goes sparse from this basis size on, for a truncated basis: below it the dense eigendecomposition and
+# its cached (K, R) solve matrix are faster (measured by benchmarks/speed.py, results there).
+SPARSE_MIN_FEATURES = 2000
+
+
+def use_sparse(basis, linear_solver: str) -> bool:
+    """Whether the design of ``basis`` (a MixtureBasis) is built and solved sparse under ``linear_solver``."""
+    if linear_solver == "auto":
+        return basis.truncated and basis.n_features >= SPARSE_MIN_FEATURES
+    return linear_solver in ("sparse", "cg")
 
 
 @contextmanager
@@ -42,7 +52,7 @@ def _quiet_sparse():
 def largest_eigenvalue(matvec, size: int, like: Tensor, iterations: int = 200, rtol: float = 1e-10) -> float:
     """lambda_max of a symmetric positive semi-definite operator ``matvec`` on R^size, by power iteration from
     the all-ones vector (deterministic), stopped when the Rayleigh quotient changes by less than rtol."""
-    v = like.new_ones(size, 1) / size**0.5
+    v = torch.ones(size, 1, dtype=like.dtype, device=like.device) / size**0.5
     estimate = 0.0
     for _ in range(iterations):
         w = matvec(v)
@@ -89,7 +99,7 @@ class SparseRidgeSolver:
             eye = torch.arange(K, device=A.device)
             idx = torch.cat([normal.indices(), torch.stack([eye, eye])], 1)
             vals = torch.cat([normal.values(), normal.values().new_full((K,), self.rho)])
-            normal = torch.sparse_coo_tensor(idx, vals, (K, K)).coalesce()
+            normal = torch.sparse_coo_tensor(idx, vals, (K, K), check_invariants=False).coalesce()
             self.nnz_normal = normal.values().numel()
             factor = CholeskySolverD if A.dtype == torch.float64 else CholeskySolverF
             rows, cols = normal.indices().to(torch.int32)
@@ -100,6 +110,11 @@ class SparseRidgeSolver:
             self._preconditioner = 1.0 / (diagonal + self.rho).clamp_min(torch.finfo(A.dtype).tiny)
             self._previous: Tensor | None = None
             self.iterations: list[int] = []
+
+    def product(self, W: Tensor) -> Tensor:
+        """A @ W: (R, n_out)."""
+        with _quiet_sparse():
+            return self.A @ W
 
     def _normal_product(self, v: Tensor) -> Tensor:
         with _quiet_sparse():

@@ -118,6 +118,7 @@ class MixturePolicy(FeedbackPolicy):
                 "centres": self.basis.centres,
                 "precision": self.basis.precision,
                 "degree": self.basis.degree,
+                "truncation": self.basis.truncation,
                 "weights": self.weights,
                 "control_cost": self.control_cost,
                 "dt": self.dt,
@@ -141,9 +142,13 @@ class GradientPolicy(MixturePolicy):
             )
 
     def value_gradient(self, t: Tensor, x: Tensor) -> Tensor:
-        """p(t, x): (B, d)."""
-        w = self.weights[self.step_index(t)]  # (B, K, d)
-        return torch.einsum("bk,bkd->bd", self.basis.features(self._in_domain(x)), w)
+        """p(t, x): (B, d); with a truncated basis, from each point's window of neighbours only."""
+        x, n = self._in_domain(x), self.step_index(t)
+        if self.basis.truncated:
+            idx, keep = self.basis.neighbourhood(x)
+            w = self.weights.reshape(self.n_steps + 1, self.basis.n_centres, -1, self.basis.dim)[n[:, None], idx]
+            return torch.einsum("bnl,bnld->bd", self.basis.local_features(x, idx, keep), w)
+        return torch.einsum("bk,bkd->bd", self.basis.features(x), self.weights[n])
 
     def value_gradient_at_step(self, n: int, x: Tensor) -> Tensor:
         # One shared weight matrix instead of a (B, K, d) gather: the rollout's hot path.
@@ -173,7 +178,7 @@ def load_policy(
             dtype=state["weights"].dtype,
             device=state["weights"].device,
         ).control_matrix
-    basis = MixtureBasis(state["centres"], state["precision"], state["degree"])
+    basis = MixtureBasis(state["centres"], state["precision"], state["degree"], state.get("truncation", 0.0))
     cls = GradientPolicy
     if state["degree"] == 2:  # a value model, written by value collocation (imported here: it imports this module)
         from .value_collocation import ValuePolicy as cls

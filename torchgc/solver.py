@@ -21,7 +21,10 @@ Step (s = t + dt, p_s known), SPEC section 2:
 
 The design matrix [Phi; w_j dPhi; w_c d2Phi; w_a D] at the fixed points is the same at every step, so it is
 factored once (a ridge-regularised eigendecomposition of its normal matrix) and each step is a handful of
-einsums and one matrix product.
+einsums and one matrix product. With a compact-support basis (MixtureBasis truncation) the design and the
+stacked basis derivatives are sparse matrices (sparse.py), the normal matrix is factored once by a sparse
+Cholesky or solved by warm-started CG (linear_solvers.py), and each step is sparse products
+(settings.linear_solver).
 
 Stabilisation (SPEC section 7): the fitted field's curvature is penalised (curvature_weight), neighbouring
 local models are pulled together (agreement_weight, the smoothness prior SPEC section 7 suggests), and the
@@ -49,8 +52,10 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
+from . import sparse
 from .basis import MixtureBasis
 from .derivatives import jet
+from .linear_solvers import LINEAR_SOLVERS, SparseRidgeSolver, use_sparse
 from .policy import FeedbackPolicy, GradientPolicy
 from .problem import Problem, ProblemShapeError
 
@@ -98,6 +103,10 @@ class SolverSettings:
             filter applied to the state reward g in the targets (module docstring); None: the raw reward.
         reward_smoothing_nodes: Gauss-Hermite nodes per dimension of that filter: the reward's derivatives
             are evaluated nodes^d times as often.
+        linear_solver: "dense" (the eigendecomposition above), "sparse" (the design as a sparse matrix, its
+            normal matrix factored once by a sparse Cholesky), "cg" (sparse, warm-started conjugate gradients,
+            no factor), or "auto": sparse for a truncated basis above the size where it is faster
+            (linear_solvers.use_sparse). The sparse paths need factorization "cached".
     """
 
     ridge: float = 1e-12
@@ -112,6 +121,7 @@ class SolverSettings:
     agreement_weight: float = 0.02
     reward_smoothing: list[float] | None = None
     reward_smoothing_nodes: int = 3
+    linear_solver: str = "auto"
 
     def __post_init__(self) -> None:
         if self.ridge < 0 or self.jacobian_weight <= 0 or self.curvature_weight < 0 or self.agreement_weight < 0:
@@ -129,6 +139,12 @@ class SolverSettings:
                 f"SolverSettings: reward_smoothing must be None or a non-empty list of standard deviations >= 0, "
                 f"got {self.reward_smoothing!r}"
             )
+        if self.linear_solver not in LINEAR_SOLVERS:
+            raise ValueError(
+                f"SolverSettings: linear_solver must be one of {LINEAR_SOLVERS}, got {self.linear_solver!r}"
+            )
+        if self.linear_solver in ("sparse", "cg") and self.factorization != "cached":
+            raise ValueError(f"SolverSettings: linear_solver {self.linear_solver!r} needs factorization 'cached'")
         if self.reward_smoothing_nodes < 1:
             raise ValueError(f"SolverSettings: reward_smoothing_nodes must be >= 1, got {self.reward_smoothing_nodes}")
 
@@ -141,7 +157,8 @@ class Solution:
     and Jacobian rows), ``weight_norm``, ``max_hessian_eigenvalue`` (before the clamp) and
     ``clamped_fraction`` (share of collocation points whose target Hessian was clamped).
     ``condition_number`` is that of the ridge-regularised fit (the square root of the normal matrix's, with
-    the ridge added), ``effective_rank`` the number of design directions the ridge does not suppress.
+    the ridge added), ``effective_rank`` the number of design directions the ridge does not suppress; both
+    need the normal matrix's spectrum, so the sparse solvers report nan and None.
     ``clamp_removed`` (m,) sums over the pass what the Hessian clamp took off the target Hessian's
     eigenvalues at each of the ``collocation_points`` (m, d): it marks where the stabiliser changed the
     problem (None when the fits have no clamp step: value collocation without derivative rows).
@@ -152,7 +169,7 @@ class Solution:
     collocation_points: Tensor
     clamp_removed: Tensor | None
     condition_number: float
-    effective_rank: int
+    effective_rank: int | None
     n_parameters: int
     solve_seconds: float
     setup_seconds: float = 0.0
@@ -165,6 +182,12 @@ class _Design:
     def __init__(self, blocks: list[Tensor], settings: SolverSettings):
         self.A = torch.cat(blocks, dim=0)  # (R, K)
         self.settings = settings
+        self.sparse_solver = None
+        if self.A.is_sparse:  # linear_solvers.py: factored once, no spectrum
+            method = "cg" if settings.linear_solver == "cg" else "sparse"
+            self.sparse_solver = SparseRidgeSolver(self.A, settings.ridge, method)
+            self.condition_number, self.effective_rank = float("nan"), None
+            return
         normal = self.A.mT @ self.A
         evals, evecs = torch.linalg.eigh(normal)
         top = evals[-1]
@@ -180,6 +203,8 @@ class _Design:
             self.A_ridge = torch.cat([self.A, torch.sqrt(rho) * eye])
 
     def solve(self, Y: Tensor) -> Tensor:
+        if self.sparse_solver is not None:
+            return self.sparse_solver.solve(Y)
         if self.settings.factorization == "cached":
             return self.solve_matrix @ Y
         Y_ridge = torch.cat([Y, Y.new_zeros(self.A.shape[1], Y.shape[1])])
@@ -189,7 +214,7 @@ class _Design:
         """Weights for targets Y (R, n_out), checked: finite, and explaining the first n_target_rows rows
         (the ones with nonzero targets) to within settings.max_residual."""
         W = self.solve(Y)
-        fitted = self.A[:n_target_rows] @ W
+        fitted = self.sparse_solver.product(W)[:n_target_rows] if self.sparse_solver else self.A[:n_target_rows] @ W
         residual = float((fitted - Y[:n_target_rows]).norm() / Y[:n_target_rows].norm().clamp_min(1e-300))
         info = {"residual": residual, "weight_norm": float(W.norm())}
         if not torch.isfinite(W).all():
@@ -438,6 +463,39 @@ def _solution(
     )
 
 
+def _sparse_design(basis: MixtureBasis, X: Tensor, order: int, settings: SolverSettings) -> tuple[list[Tensor], Tensor]:
+    """The design [Phi; w_j dPhi; w_c d2Phi; w_a D] as one sparse (R, K) block and the stacked basis derivatives
+    Phi_stack (m n_rows, K), sparse, in the row layouts of the dense path of ``solve``."""
+    m, d = X.shape
+    K = basis.n_features
+    jets = sparse.features_jet(basis, X, order)  # order n: (point i, entry e, column, value)
+    offsets = [0, 1, 1 + d, 1 + d + d * d]
+    n_rows = offsets[order + 1] if order < 3 else offsets[3] + d**3
+    stack = [(i * n_rows + offsets[n] + e, col, v) for n, (i, e, col, v) in enumerate(jets)]
+    Phi_stack = sparse.to_sparse(*(torch.cat(parts) for parts in zip(*stack)), (m * n_rows, K))
+    (i0, _, c0, v0), (i1, e1, c1, v1) = jets[0], jets[1]
+    rows, cols, values = [i0, m + i1 * d + e1], [c0, c1], [v0, settings.jacobian_weight * v1]
+    n_design = m * (1 + d)
+    if settings.curvature_weight > 0:
+        upper_r, upper_c = torch.triu_indices(d, d, device=X.device)
+        pair = torch.full((d * d,), -1, dtype=torch.long, device=X.device)
+        pair[upper_r * d + upper_c] = torch.arange(len(upper_r), device=X.device)
+        i2, e2, c2, v2 = jets[2]
+        upper = pair[e2] >= 0
+        rows.append(n_design + i2[upper] * len(upper_r) + pair[e2[upper]])
+        cols.append(c2[upper])
+        values.append(settings.curvature_weight * v2[upper])
+        n_design += m * len(upper_r)
+    if settings.agreement_weight > 0:
+        D = basis.neighbour_agreement(sparse=True)
+        rows.append(n_design + D.indices()[0])
+        cols.append(D.indices()[1])
+        values.append(settings.agreement_weight * D.values())
+        n_design += D.shape[0]
+    A = sparse.to_sparse(torch.cat(rows), torch.cat(cols), torch.cat(values), (n_design, K))
+    return [A], Phi_stack
+
+
 def solve(
     problem: Problem,
     basis: MixtureBasis,
@@ -472,21 +530,25 @@ def solve(
     method = "gradient collocation"
 
     # Constants at the fixed points: basis derivatives and time-invariant problem terms.
-    Phi = basis.features_jet(X, 3 if stochastic else 2)
-    rows, cols = torch.triu_indices(d, d, device=X.device)
-    blocks = [Phi[0], settings.jacobian_weight * Phi[1].reshape(m * d, -1)]
-    if settings.curvature_weight > 0:
-        blocks.append(settings.curvature_weight * Phi[2][:, rows, cols].reshape(m * len(rows), -1))
-    if settings.agreement_weight > 0:
-        blocks.append(settings.agreement_weight * basis.neighbour_agreement())
+    order = 3 if stochastic else 2
+    n_rows = 1 + d + d * d + (d**3 if stochastic else 0)
+    if use_sparse(basis, settings.linear_solver):
+        blocks, Phi_stack = _sparse_design(basis, X, order, settings)
+    else:
+        Phi = basis.features_jet(X, order)
+        rows, cols = torch.triu_indices(d, d, device=X.device)
+        blocks = [Phi[0], settings.jacobian_weight * Phi[1].reshape(m * d, -1)]
+        if settings.curvature_weight > 0:
+            blocks.append(settings.curvature_weight * Phi[2][:, rows, cols].reshape(m * len(rows), -1))
+        if settings.agreement_weight > 0:
+            blocks.append(settings.agreement_weight * basis.neighbour_agreement())
+        # Basis values and derivatives stacked, so that one product gives p, J_p, d2 p (and d3 p) at X.
+        stack = [Phi[0][:, None], Phi[1]] + [P.reshape(m, d**k, -1) for k, P in enumerate(Phi) if k >= 2]
+        Phi_stack = torch.cat(stack, 1).reshape(m * n_rows, -1)
     design = _Design(blocks, settings)
     n_target_rows = m * (1 + d)
     zeros_curv = X.new_zeros(design.A.shape[0] - n_target_rows, d)
     terms = _HJBTerms(problem, X, settings)
-    # Basis values and derivatives stacked, so that one product gives p, J_p, d2 p (and d3 p) at X.
-    n_rows = 1 + d + d * d + (d**3 if stochastic else 0)
-    Phi_stack = torch.cat([Phi[0][:, None], Phi[1]] + [P.reshape(m, d**k, -1) for k, P in enumerate(Phi) if k >= 2], 1)
-    Phi_stack = Phi_stack.reshape(m * n_rows, -1)
 
     def fit(n: int, F: Tensor, JF: Tensor) -> tuple[Tensor, dict[str, float]]:
         t_n = n * dt

@@ -150,7 +150,7 @@ def solve_value(
         )
     start = time.perf_counter()
     if basis.degree == 1:
-        basis = MixtureBasis(basis.centres, basis.precision, degree=2)
+        basis = MixtureBasis(basis.centres, basis.precision, degree=2, truncation=basis.truncation)
     X = _check_inputs(problem, basis, collocation_points, "solve_value")
     method = f"value collocation ({residual})"
 

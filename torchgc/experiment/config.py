@@ -47,6 +47,7 @@ SolverConfig = dataclasses.make_dataclass(
         ("centres", GridConfig, field(default=MISSING)),
         ("collocation_points", Optional[GridConfig], field(default=None)),  # noqa: UP045 (OmegaConf needs Optional)
         ("precision", list[list[float]], field(default=MISSING)),
+        ("truncation", float, field(default=0.0)),
         ("sweep", Optional[list[int]], field(default=None)),  # noqa: UP045
         ("sweep_scale_precision", bool, field(default=True)),
     ]

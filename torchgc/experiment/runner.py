@@ -68,7 +68,7 @@ def basis_and_points(cfg: DictConfig, dtype, dev, n: int | None = None) -> tuple
     else:
         points = _grid(s.collocation_points, dtype, dev)
     try:
-        return MixtureBasis(centres, precision), points
+        return MixtureBasis(centres, precision, truncation=s.truncation), points
     except ValueError as e:
         raise ConfigError(f"config block 'solver': {e}") from None
 
