@@ -113,7 +113,7 @@ def test_lq_stays_exact_with_a_truncated_basis_and_the_sparse_solve(d, n):
     """Truncated kernels still sum to one, so identical local models reproduce a linear p exactly."""
     problem, config = linear_problem(d)
     h = 3.0 / (n - 1)
-    basis = MixtureBasis(grid([-1.5] * d, [1.5] * d, [n] * d, **F64), 3.0 / h**2 * torch.eye(d, **F64), truncation=1e-3)
+    basis = MixtureBasis(grid([-1.5] * d, [1.5] * d, [n] * d, **F64), 6.0 / h**2 * torch.eye(d, **F64), truncation=1e-3)
     assert basis.n_window < basis.n_centres
     solution = solve(problem, basis, settings=SolverSettings(linear_solver="sparse"))
     exact = linear_riccati_policy(problem, config)

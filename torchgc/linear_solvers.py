@@ -15,17 +15,15 @@ The design is the same at every step of the backward pass, so N is factored once
               solution (the next fit differs little): no factor, so no fill-in; each iteration is two
               sparse products.
 
-Both work on the device of A. torch's sparse products go through its beta CSR kernels, whose one-time
-warning is silenced here.
+Both work on the device of A. Products use torch's CSR kernels (beta; their warning is silenced).
 """
 
 from __future__ import annotations
 
-import warnings
-from contextlib import contextmanager
-
 import torch
 from torch import Tensor
+
+from .sparse import quiet_csr
 
 __all__ = ["SparseRidgeSolver", "largest_eigenvalue", "use_sparse", "LINEAR_SOLVERS", "SPARSE_MIN_FEATURES"]
 
@@ -42,14 +40,7 @@ def use_sparse(basis, linear_solver: str) -> bool:
     return linear_solver in ("sparse", "cg")
 
 
-@contextmanager
-def _quiet_sparse():
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta", category=UserWarning)
-        yield
-
-
-def largest_eigenvalue(matvec, size: int, like: Tensor, iterations: int = 200, rtol: float = 1e-10) -> float:
+def largest_eigenvalue(matvec, size: int, like: Tensor, iterations: int = 100, rtol: float = 1e-6) -> float:
     """lambda_max of a symmetric positive semi-definite operator ``matvec`` on R^size, by power iteration from
     the all-ones vector (deterministic), stopped when the Rayleigh quotient changes by less than rtol."""
     v = torch.ones(size, 1, dtype=like.dtype, device=like.device) / size**0.5
@@ -83,14 +74,12 @@ class SparseRidgeSolver:
         self.method = method
         self.cg_tolerance = cg_tolerance
         K = A.shape[1]
-        with _quiet_sparse():
+        with quiet_csr():  # CSR: its products are an order of magnitude faster than COO's
             self.A = A.coalesce().to_sparse_csr()
             self.At = A.t().coalesce().to_sparse_csr()
+            top = largest_eigenvalue(self._normal_product, K, A)
             if method == "sparse":
-                normal = torch.sparse.mm(A.t().coalesce(), A.coalesce()).coalesce()
-                top = largest_eigenvalue(lambda v: torch.sparse.mm(normal, v), K, A)
-            else:
-                top = largest_eigenvalue(self._normal_product, K, A)
+                normal = (self.At @ self.A).to_sparse_coo().coalesce()
         self.rho = ridge * top
         self.top_eigenvalue = top
         if method == "sparse":
@@ -105,7 +94,7 @@ class SparseRidgeSolver:
             rows, cols = normal.indices().to(torch.int32)
             self._factor = factor(K, rows.contiguous(), cols.contiguous(), normal.values().contiguous(), MatrixType.COO)
         else:
-            with _quiet_sparse():
+            with quiet_csr():
                 diagonal = (A.coalesce() ** 2).sum(0).to_dense()
             self._preconditioner = 1.0 / (diagonal + self.rho).clamp_min(torch.finfo(A.dtype).tiny)
             self._previous: Tensor | None = None
@@ -113,16 +102,16 @@ class SparseRidgeSolver:
 
     def product(self, W: Tensor) -> Tensor:
         """A @ W: (R, n_out)."""
-        with _quiet_sparse():
+        with quiet_csr():
             return self.A @ W
 
     def _normal_product(self, v: Tensor) -> Tensor:
-        with _quiet_sparse():
+        with quiet_csr():
             return self.At @ (self.A @ v)
 
     def solve(self, Y: Tensor) -> Tensor:
         """W (K, n_out) for targets Y (R, n_out)."""
-        with _quiet_sparse():
+        with quiet_csr():
             rhs = self.At @ Y
         if self.method == "sparse":
             W = torch.empty_like(rhs)

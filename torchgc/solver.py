@@ -472,7 +472,7 @@ def _sparse_design(basis: MixtureBasis, X: Tensor, order: int, settings: SolverS
     offsets = [0, 1, 1 + d, 1 + d + d * d]
     n_rows = offsets[order + 1] if order < 3 else offsets[3] + d**3
     stack = [(i * n_rows + offsets[n] + e, col, v) for n, (i, e, col, v) in enumerate(jets)]
-    Phi_stack = sparse.to_sparse(*(torch.cat(parts) for parts in zip(*stack)), (m * n_rows, K))
+    Phi_stack = sparse.to_sparse(*(torch.cat(parts) for parts in zip(*stack)), (m * n_rows, K), csr=True)
     (i0, _, c0, v0), (i1, e1, c1, v1) = jets[0], jets[1]
     rows, cols, values = [i0, m + i1 * d + e1], [c0, c1], [v0, settings.jacobian_weight * v1]
     n_design = m * (1 + d)

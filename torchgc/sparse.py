@@ -14,13 +14,16 @@ stays bounded. Which targets are fitted is the caller's: these are the rows it s
 
 from __future__ import annotations
 
+import warnings
+from contextlib import contextmanager
+
 import torch
 from torch import Tensor
 
 from .basis import MixtureBasis
 from .derivatives import jet
 
-__all__ = ["Triplets", "features_jet", "to_sparse", "chunk_size"]
+__all__ = ["Triplets", "features_jet", "to_sparse", "chunk_size", "quiet_csr"]
 
 Triplets = tuple[Tensor, Tensor, Tensor, Tensor]  # (point i, derivative entry e, column, value), each (nnz,)
 
@@ -58,6 +61,18 @@ def features_jet(basis: MixtureBasis, X: Tensor, order: int) -> list[Triplets]:
     return [tuple(torch.cat(parts) for parts in zip(*chunks)) for chunks in out]
 
 
-def to_sparse(rows: Tensor, cols: Tensor, values: Tensor, shape: tuple[int, int]) -> Tensor:
-    """A coalesced sparse COO matrix from triplets (duplicates are summed)."""
-    return torch.sparse_coo_tensor(torch.stack([rows, cols]), values, shape, check_invariants=False).coalesce()
+def to_sparse(rows: Tensor, cols: Tensor, values: Tensor, shape: tuple[int, int], csr: bool = False) -> Tensor:
+    """A coalesced sparse COO matrix from triplets (duplicates are summed), or CSR (faster products) if ``csr``."""
+    A = torch.sparse_coo_tensor(torch.stack([rows, cols]), values, shape, check_invariants=False).coalesce()
+    if not csr:
+        return A
+    with quiet_csr():
+        return A.to_sparse_csr()
+
+
+@contextmanager
+def quiet_csr():
+    """Silence torch's one-time warning that its sparse CSR kernels are in beta."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta", category=UserWarning)
+        yield
