@@ -89,7 +89,8 @@ class MixtureBasis(nn.Module):
         low = torch.stack([a[0] for a in axes])
         step = torch.stack([(a[-1] - a[0]) / max(len(a) - 1, 1) for a in axes])
         step = torch.where(step > 0, step, torch.ones_like(step))
-        on_grid = math.prod(n) == k and torch.allclose(mu, grid(low.tolist(), [float(a[-1]) for a in axes], n).to(mu))
+        regular = grid(low.tolist(), [float(a[-1]) for a in axes], n, dtype=mu.dtype, device=mu.device)
+        on_grid = math.prod(n) == k and torch.allclose(mu, regular)
         if not on_grid:
             raise ValueError(
                 "MixtureBasis: truncation > 0 needs centres on a grid, as basis.grid(low, high, n) returns them "

@@ -40,7 +40,7 @@ def use_sparse(basis, linear_solver: str) -> bool:
     return linear_solver in ("sparse", "cg")
 
 
-def largest_eigenvalue(matvec, size: int, like: Tensor, iterations: int = 100, rtol: float = 1e-6) -> float:
+def largest_eigenvalue(matvec, size: int, like: Tensor, iterations: int = 50, rtol: float = 1e-4) -> float:
     """lambda_max of a symmetric positive semi-definite operator ``matvec`` on R^size, by power iteration from
     the all-ones vector (deterministic), stopped when the Rayleigh quotient changes by less than rtol."""
     v = torch.ones(size, 1, dtype=like.dtype, device=like.device) / size**0.5
@@ -100,10 +100,16 @@ class SparseRidgeSolver:
             self._previous: Tensor | None = None
             self.iterations: list[int] = []
 
-    def product(self, W: Tensor) -> Tensor:
-        """A @ W: (R, n_out)."""
+    def product(self, W: Tensor, rows: int | None = None) -> Tensor:
+        """A @ W (R, n_out), or only its first ``rows`` rows (a CSR row slice: no work for the others)."""
+        A = self.A
+        if rows is not None and rows < A.shape[0]:
+            crow = A.crow_indices()[: rows + 1]
+            end = int(crow[-1])
+            with quiet_csr():
+                A = torch.sparse_csr_tensor(crow, A.col_indices()[:end], A.values()[:end], (rows, A.shape[1]))
         with quiet_csr():
-            return self.A @ W
+            return A @ W
 
     def _normal_product(self, v: Tensor) -> Tensor:
         with quiet_csr():

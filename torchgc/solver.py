@@ -214,7 +214,7 @@ class _Design:
         """Weights for targets Y (R, n_out), checked: finite, and explaining the first n_target_rows rows
         (the ones with nonzero targets) to within settings.max_residual."""
         W = self.solve(Y)
-        fitted = self.sparse_solver.product(W)[:n_target_rows] if self.sparse_solver else self.A[:n_target_rows] @ W
+        fitted = self.sparse_solver.product(W, n_target_rows) if self.sparse_solver else self.A[:n_target_rows] @ W
         residual = float((fitted - Y[:n_target_rows]).norm() / Y[:n_target_rows].norm().clamp_min(1e-300))
         info = {"residual": residual, "weight_norm": float(W.norm())}
         if not torch.isfinite(W).all():

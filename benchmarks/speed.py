@@ -1,0 +1,310 @@
+"""How fast is the backward pass? Dense against sparse from K = 500 to 30,000, the truncation tolerance,
+scenario A's solve, and gradient collocation against the grid DP on A, B and C (issue 16).
+
+    python benchmarks/speed.py [--sections scaling,truncation,scenario_a,grid_dp] [--device cpu] [--quick]
+
+1. scaling: a kinematic point mass (a = 0, b = I, q = I, g = 0, g_T = -(x - x*)'(x - x*)), n^d centres =
+   collocation points on [-3, 9]^d with S h^2 fixed, 20 steps of dt = 0.01, for d = 2 at n = 13 .. 100
+   (K = 507 .. 30,000) and d = 4 at n = 9 (K = 32,805). Each point runs in its own process, so that its peak
+   memory (resident set on the CPU, allocated memory on CUDA) is its own: setup (basis derivatives, design,
+   factor) and per-step seconds, for the dense solve and the sparse Cholesky (truncated basis), and CG where
+   asked. The dense solve is skipped where its K x K matrices would not fit in --dense-max-gb.
+2. truncation: scenario A (configs/point_mass_u.yaml) with the truncation tolerance from 0 to 1e-2: the
+   policy's largest relative error against the dense basis's at the starts, the average reward, the solve
+   seconds with the dense and the sparse solve.
+3. scenario_a: scenario A's solve (setup + pass) with the config as it is, best of 3.
+4. grid_dp: on A, B and C (configs point_mass_u, arm_2dof, pendulum) the solve seconds and average reward of
+   gradient collocation at the config's resolution against the in-project grid DP at --dp-nodes per axis.
+
+Writes benchmarks/results/speed.md and .json (or --out DIR; speed_cuda.* for a CUDA device); a run of some
+sections replaces those sections of an existing file and keeps the others. Wall-clock seconds with one torch
+thread; on a shared machine they are noisy: compare the ratios of one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from torchgc.baselines.grid_dp import solve_grid_dp  # noqa: E402
+from torchgc.basis import MixtureBasis, grid  # noqa: E402
+from torchgc.experiment.config import load_config, solver_settings  # noqa: E402
+from torchgc.experiment.methods import grid_dp as grid_dp_method  # noqa: E402
+from torchgc.experiment.runner import basis_and_points  # noqa: E402
+from torchgc.problem import Problem  # noqa: E402
+from torchgc.rollout import evaluate  # noqa: E402
+from torchgc.solver import SolverSettings, solve  # noqa: E402
+from torchgc.systems import build_problem, system_config  # noqa: E402
+
+SCENARIOS = {"A": "point_mass_u", "B": "arm_2dof", "C": "pendulum"}
+
+
+def point_mass(d: int, horizon: float, dtype, device) -> Problem:
+    """The kinematic point mass of the scaling section: dx = u dt, reward -1/2 |u|^2, goal at (8, 3, 0, ..)."""
+    goal = torch.zeros(d, dtype=dtype, device=device)
+    goal[:2] = torch.tensor([8.0, 3.0])
+    return Problem(
+        state_dim=d,
+        drift=lambda x: torch.zeros_like(x),
+        control_matrix=lambda x: torch.eye(d, dtype=x.dtype, device=x.device).expand(x.shape[0], d, d),
+        control_cost=torch.eye(d, dtype=dtype, device=device),
+        state_reward=lambda t, x: torch.zeros_like(x[:, 0]),
+        terminal_reward=lambda x: -((x - goal) ** 2).sum(-1),
+        horizon=horizon,
+        dt=0.01,
+        name="point_mass_nd",
+    )
+
+
+def one_point(spec: dict) -> dict:
+    """Solve one scaling point in this process and report its times and peak memory."""
+    torch.set_num_threads(1)
+    dev = torch.device(spec["device"])
+    d, n = spec["d"], spec["n"]
+    h = 12.0 / (n - 1)
+    basis = MixtureBasis(
+        grid([-3.0] * d, [9.0] * d, [n] * d, dtype=torch.float64, device=dev),
+        spec["sh2"] / h**2 * torch.eye(d, dtype=torch.float64, device=dev),
+        truncation=spec["tol"],
+    )
+    problem = point_mass(d, 0.2, torch.float64, dev)
+    solve(point_mass(d, 0.02, torch.float64, dev), MixtureBasis(basis.centres[:2], basis.precision))  # warm-up
+    base_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    if dev.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(dev)
+    sol = solve(problem, basis, settings=SolverSettings(linear_solver=spec["solver"]))
+    if dev.type == "cuda":
+        torch.cuda.synchronize(dev)
+        peak_gb = torch.cuda.max_memory_allocated(dev) / 2**30
+    else:
+        peak_gb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base_rss) / 2**20  # kB -> GB
+    return {
+        **spec,
+        "K": basis.n_features,
+        "window": basis.n_window,
+        "setup_seconds": sol.setup_seconds,
+        "step_ms": 1e3 * (sol.solve_seconds - sol.setup_seconds) / problem.n_steps,
+        "solve_seconds": sol.solve_seconds,
+        "peak_gb": peak_gb,
+        "max_residual": float(sol.diagnostics["residual"].max()),
+    }
+
+
+def scaling(args) -> list[dict]:
+    points = [(2, n) for n in ((13, 25, 41) if args.quick else (13, 25, 41, 71, 100))] + [(4, 9)]
+    rows = []
+    for d, n in points:
+        K = 3 * n**2 if d == 2 else 5 * n**4
+        sh2, tol = (0.4, 1e-6) if d == 2 else (args.sh2_4d, args.tol_4d)
+        solvers = ["sparse"] + (["cg"] if K <= args.cg_max_features else [])
+        # the dense path holds the normal matrix, its eigenvectors and the (K, R) solve matrix
+        if 8 * 3 * K * K * (1 + d) / 2**30 <= args.dense_max_gb:
+            solvers.insert(0, "dense")
+        for solver in solvers:
+            spec = {"d": d, "n": n, "sh2": sh2, "tol": tol if solver != "dense" else 0.0, "solver": solver}
+            spec["device"] = args.device
+            cmd = [sys.executable, __file__, "--one", json.dumps(spec)]
+            run = subprocess.run(cmd, capture_output=True, text=True, timeout=args.point_timeout)
+            if run.returncode != 0:
+                row = {**spec, "K": K, "error": run.stderr.strip().splitlines()[-1] if run.stderr else "failed"}
+            else:
+                row = json.loads(run.stdout.strip().splitlines()[-1])
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+        if "dense" not in solvers:
+            skipped = f"over --dense-max-gb {args.dense_max_gb}"
+            rows.append({"d": d, "n": n, "K": K, "solver": "dense", "skipped": skipped})
+    return rows
+
+
+def config_setup(name: str, device: str, overrides=()):
+    cfg = load_config(ROOT / "configs" / f"{name}.yaml", list(overrides))
+    dev = torch.device(device)
+    problem = build_problem(cfg.problem.system, system_config(cfg.problem.system, cfg.problem), device=dev)
+    basis, points = basis_and_points(cfg, torch.float64, dev)
+    e = cfg.evaluation.starts
+    starts = grid(list(e.low), list(e.high), list(e.grid), dtype=torch.float64, device=dev)
+    return cfg, problem, basis, points, starts
+
+
+def truncation(args) -> list[dict]:
+    cfg, problem, basis, points, starts = config_setup("point_mass_u", args.device)
+    settings = solver_settings(cfg.solver)
+    reference = None
+    rows = []
+    for tol in (0.0, 1e-9, 1e-6, 1e-4, 1e-3, 1e-2):
+        cut = MixtureBasis(basis.centres, basis.precision, truncation=tol)
+        for solver in ("dense", "sparse"):
+            sol = solve(problem, cut, points, SolverSettings(**{**settings.__dict__, "linear_solver": solver}))
+            steps = (0, problem.n_steps // 2, problem.n_steps)
+            p = torch.stack([sol.policy.value_gradient_at_step(n, starts) for n in steps])
+            reference = p if reference is None else reference
+            ev = evaluate(problem, sol.policy, starts)
+            row = {
+                "tol": tol,
+                "solver": solver,
+                "window": cut.n_window,
+                "policy_error": float((p - reference).norm(dim=-1).max() / reference.norm(dim=-1).max()),
+                "avg_reward": ev.avg_reward,
+                "solve_seconds": sol.solve_seconds,
+                "setup_seconds": sol.setup_seconds,
+            }
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    return rows
+
+
+def scenario_a(args) -> dict:
+    cfg, problem, basis, points, starts = config_setup("point_mass_u", args.device)
+    settings = solver_settings(cfg.solver)
+    sols = [solve(problem, basis, points, settings) for _ in range(4)]  # the first warms torch.func up
+    best = min(sols[1:], key=lambda s: s.solve_seconds)
+    row = {"solve_seconds": best.solve_seconds, "setup_seconds": best.setup_seconds}
+    row["first_solve"] = sols[0].solve_seconds
+    print(json.dumps(row), flush=True)
+    return row
+
+
+def versus_grid_dp(args) -> list[dict]:
+    rows = []
+    for label, name in SCENARIOS.items():
+        cfg, problem, basis, points, starts = config_setup(name, args.device)
+        solve(problem, basis, points, solver_settings(cfg.solver))  # warm-up
+        sol = solve(problem, basis, points, solver_settings(cfg.solver))
+        gc = evaluate(problem, sol.policy, starts)
+        low, high = starts.min(0).values, starts.max(0).values
+        pad = grid_dp_method.Config.margin * (high - low)
+        options = cfg.methods.get("grid_dp", {}) if "methods" in cfg else {}
+        low = list(options.get("low") or (low - pad).tolist())
+        high = list(options.get("high") or (high + pad).tolist())
+        begin = time.perf_counter()
+        dp = solve_grid_dp(problem, low, high, [args.dp_nodes] * 2)
+        dp_seconds = time.perf_counter() - begin
+        ref = evaluate(problem, dp.policy, starts)
+        row = {
+            "scenario": label,
+            "config": name,
+            "gc_grid": list(cfg.solver.centres.grid),
+            "gc_solve_seconds": sol.solve_seconds,
+            "gc_avg_reward": gc.avg_reward,
+            "dp_nodes": args.dp_nodes,
+            "dp_solve_seconds": dp_seconds,
+            "dp_avg_reward": ref.avg_reward,
+            "speedup": dp_seconds / sol.solve_seconds,
+        }
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    return rows
+
+
+def markdown(results: dict) -> str:
+    out = [
+        "# Backward-pass speed (benchmarks/speed.py)",
+        "",
+        f"Machine: {results['machine']}; device {results['device']}; one torch thread. Wall-clock seconds; "
+        "a shared machine makes them noisy: compare ratios within this file.",
+        "",
+    ]
+    if "scaling" in results:
+        out += [
+            "## Dense against sparse (kinematic point mass, n^d centres = collocation points, 20 steps)",
+            "",
+            "| d | n | K | solver | tol | S h^2 | window | setup s | ms/step | peak GB | max residual |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for r in results["scaling"]:
+            if "skipped" in r or "error" in r:
+                why = r.get("skipped") or r.get("error")
+                out.append(f"| {r['d']} | {r['n']} | {r['K']} | {r['solver']} | | | | not run: {why} | | | |")
+                continue
+            out.append(
+                f"| {r['d']} | {r['n']} | {r['K']} | {r['solver']} | {r['tol']:g} | {r['sh2']:g} | {r['window']} | "
+                f"{r['setup_seconds']:.3f} | {r['step_ms']:.2f} | {r['peak_gb']:.3f} | {r['max_residual']:.2e} |"
+            )
+        out.append("")
+    if "truncation" in results:
+        out += [
+            "## Truncation tolerance on scenario A (13x13 centres, S = I/2.5, 500 steps)",
+            "",
+            "| tol | solver | window | policy error vs dense | avg reward | solve s | setup s |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for r in results["truncation"]:
+            out.append(
+                f"| {r['tol']:g} | {r['solver']} | {r['window']} | {r['policy_error']:.2e} | {r['avg_reward']:.4f} | "
+                f"{r['solve_seconds']:.3f} | {r['setup_seconds']:.3f} |"
+            )
+        out.append("")
+    if "scenario_a" in results:
+        a = results["scenario_a"]
+        out += [
+            "## Scenario A solve (configs/point_mass_u.yaml as it is)",
+            "",
+            f"Best of 3 after a warm-up solve: {a['solve_seconds']:.3f} s, of which setup {a['setup_seconds']:.3f} s "
+            f"(first solve in the process {a['first_solve']:.3f} s).",
+            "",
+        ]
+    if "grid_dp" in results:
+        out += [
+            "## Gradient collocation against the grid DP",
+            "",
+            "| scenario | GC grid | GC solve s | GC avg reward | DP nodes | DP solve s | DP avg reward | DP s / GC s |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for r in results["grid_dp"]:
+            out.append(
+                f"| {r['scenario']} | {r['gc_grid']} | {r['gc_solve_seconds']:.3f} | {r['gc_avg_reward']:.4f} | "
+                f"{r['dp_nodes']} | {r['dp_solve_seconds']:.2f} | {r['dp_avg_reward']:.4f} | {r['speedup']:.1f} |"
+            )
+        out.append("")
+    return "\n".join(out)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--sections", default="scaling,truncation,scenario_a,grid_dp")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--quick", action="store_true", help="scaling up to K = 5043 only")
+    parser.add_argument("--dense-max-gb", type=float, default=4.0)
+    parser.add_argument("--cg-max-features", type=int, default=2000)
+    parser.add_argument("--sh2-4d", type=float, default=3.0, help="S h^2 of the 4-D point")
+    parser.add_argument("--tol-4d", type=float, default=1e-2, help="truncation of the 4-D point")
+    parser.add_argument("--dp-nodes", type=int, default=121)
+    parser.add_argument("--point-timeout", type=float, default=1800.0)
+    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
+    parser.add_argument("--one", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.one:
+        print(json.dumps(one_point(json.loads(args.one))))
+        return
+    torch.set_num_threads(1)
+    results = {
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}",
+        "device": args.device if args.device == "cpu" else torch.cuda.get_device_name(torch.device(args.device)),
+    }
+    sections = {"scaling": scaling, "truncation": truncation, "scenario_a": scenario_a, "grid_dp": versus_grid_dp}
+    args.out.mkdir(parents=True, exist_ok=True)
+    stem = "speed" if args.device == "cpu" else "speed_cuda"
+    path = args.out / f"{stem}.json"
+    # sections run separately are merged into the existing file, so that each table keeps its own run
+    results = {**(json.loads(path.read_text()) if path.exists() else {}), **results}
+    for name in args.sections.split(","):
+        results[name] = sections[name](args)
+        path.write_text(json.dumps(results, indent=2) + "\n")
+        (args.out / f"{stem}.md").write_text(markdown(results) + "\n")
+
+
+if __name__ == "__main__":
+    main()
