@@ -54,7 +54,7 @@ SCENARIOS = {"A": "point_mass_u", "B": "arm_2dof", "C": "pendulum"}
 def point_mass(d: int, horizon: float, dtype, device) -> Problem:
     """The kinematic point mass of the scaling section: dx = u dt, reward -1/2 |u|^2, goal at (8, 3, 0, ..)."""
     goal = torch.zeros(d, dtype=dtype, device=device)
-    goal[:2] = torch.tensor([8.0, 3.0])
+    goal[:2] = torch.tensor([8.0, 3.0], dtype=dtype, device=device)
     return Problem(
         state_dim=d,
         drift=lambda x: torch.zeros_like(x),

@@ -65,10 +65,18 @@ class SparseRidgeSolver:
         A: (R, K) sparse COO design.
         ridge: rho relative to the largest eigenvalue of A'A.
         method: "sparse" (Cholesky) or "cg".
+        target_rows: targets beyond this row are always zero: A'Y is formed from the first target_rows only.
         cg_tolerance: relative residual at which CG stops.
     """
 
-    def __init__(self, A: Tensor, ridge: float, method: str = "sparse", cg_tolerance: float = 1e-12):
+    def __init__(
+        self,
+        A: Tensor,
+        ridge: float,
+        method: str = "sparse",
+        target_rows: int | None = None,
+        cg_tolerance: float = 1e-12,
+    ):
         if method not in ("sparse", "cg"):
             raise ValueError(f"SparseRidgeSolver: method must be 'sparse' or 'cg', got {method!r}")
         self.method = method
@@ -77,6 +85,8 @@ class SparseRidgeSolver:
         with quiet_csr():  # CSR: its products are an order of magnitude faster than COO's
             self.A = A.coalesce().to_sparse_csr()
             self.At = A.t().coalesce().to_sparse_csr()
+            self.target_rows = A.shape[0] if target_rows is None else target_rows
+            self.At_target = self.At if target_rows is None else self._rows(target_rows).t().to_sparse_csr()
             top = largest_eigenvalue(self._normal_product, K, A)
             if method == "sparse":
                 normal = (self.At @ self.A).to_sparse_coo().coalesce()
@@ -100,14 +110,18 @@ class SparseRidgeSolver:
             self._previous: Tensor | None = None
             self.iterations: list[int] = []
 
-    def product(self, W: Tensor, rows: int | None = None) -> Tensor:
-        """A @ W (R, n_out), or only its first ``rows`` rows (a CSR row slice: no work for the others)."""
+    def _rows(self, rows: int) -> Tensor:
+        """The first ``rows`` rows of A, a CSR slice."""
         A = self.A
-        if rows is not None and rows < A.shape[0]:
-            crow = A.crow_indices()[: rows + 1]
-            end = int(crow[-1])
-            with quiet_csr():
-                A = torch.sparse_csr_tensor(crow, A.col_indices()[:end], A.values()[:end], (rows, A.shape[1]))
+        crow = A.crow_indices()[: rows + 1]
+        end = int(crow[-1])
+        with quiet_csr():
+            shape = (rows, A.shape[1])
+            return torch.sparse_csr_tensor(crow, A.col_indices()[:end], A.values()[:end], shape, check_invariants=False)
+
+    def product(self, W: Tensor, rows: int | None = None) -> Tensor:
+        """A @ W (R, n_out), or only its first ``rows`` rows (no work for the others)."""
+        A = self.A if rows is None or rows >= self.A.shape[0] else self._rows(rows)
         with quiet_csr():
             return A @ W
 
@@ -118,7 +132,7 @@ class SparseRidgeSolver:
     def solve(self, Y: Tensor) -> Tensor:
         """W (K, n_out) for targets Y (R, n_out)."""
         with quiet_csr():
-            rhs = self.At @ Y
+            rhs = self.At_target @ Y[: self.target_rows]
         if self.method == "sparse":
             W = torch.empty_like(rhs)
             self._factor.solve(rhs.contiguous(), W)

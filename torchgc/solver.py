@@ -177,15 +177,20 @@ class Solution:
 
 
 class _Design:
-    """The stacked design matrix at fixed collocation points and its ridge-regularised solve."""
+    """The stacked design matrix at fixed collocation points and its ridge-regularised solve.
 
-    def __init__(self, blocks: list[Tensor], settings: SolverSettings):
+    ``target_rows``: the rows from this one on (the stabilisers') always have zero targets, so the cached solve
+    keeps only the first target_rows columns of the (K, R) solve matrix: less to form and to multiply each step.
+    """
+
+    def __init__(self, blocks: list[Tensor], settings: SolverSettings, target_rows: int | None = None):
         self.A = torch.cat(blocks, dim=0)  # (R, K)
         self.settings = settings
+        self.target_rows = self.A.shape[0] if target_rows is None else target_rows
         self.sparse_solver = None
         if self.A.is_sparse:  # linear_solvers.py: factored once, no spectrum
             method = "cg" if settings.linear_solver == "cg" else "sparse"
-            self.sparse_solver = SparseRidgeSolver(self.A, settings.ridge, method)
+            self.sparse_solver = SparseRidgeSolver(self.A, settings.ridge, method, self.target_rows)
             self.condition_number, self.effective_rank = float("nan"), None
             return
         normal = self.A.mT @ self.A
@@ -197,7 +202,7 @@ class _Design:
         self.condition_number = float(torch.sqrt((top + rho) / (evals[0].clamp_min(0.0) + rho)))
         self.effective_rank = int((evals > max(float(rho), float(top) * torch.finfo(top.dtype).eps)).sum())
         if settings.factorization == "cached":
-            self.solve_matrix = (evecs / (evals + rho)) @ (evecs.mT @ self.A.mT)  # (K, R)
+            self.solve_matrix = (evecs / (evals + rho)) @ (evecs.mT @ self.A[: self.target_rows].mT)  # (K, rows)
         else:
             eye = torch.eye(self.A.shape[1], dtype=self.A.dtype, device=self.A.device)
             self.A_ridge = torch.cat([self.A, torch.sqrt(rho) * eye])
@@ -206,7 +211,7 @@ class _Design:
         if self.sparse_solver is not None:
             return self.sparse_solver.solve(Y)
         if self.settings.factorization == "cached":
-            return self.solve_matrix @ Y
+            return self.solve_matrix @ Y[: self.target_rows]
         Y_ridge = torch.cat([Y, Y.new_zeros(self.A.shape[1], Y.shape[1])])
         return torch.linalg.lstsq(self.A_ridge, Y_ridge, driver="gelsd" if Y.device.type == "cpu" else None).solution
 
@@ -545,8 +550,8 @@ def solve(
         # Basis values and derivatives stacked, so that one product gives p, J_p, d2 p (and d3 p) at X.
         stack = [Phi[0][:, None], Phi[1]] + [P.reshape(m, d**k, -1) for k, P in enumerate(Phi) if k >= 2]
         Phi_stack = torch.cat(stack, 1).reshape(m * n_rows, -1)
-    design = _Design(blocks, settings)
     n_target_rows = m * (1 + d)
+    design = _Design(blocks, settings, n_target_rows)
     zeros_curv = X.new_zeros(design.A.shape[0] - n_target_rows, d)
     terms = _HJBTerms(problem, X, settings)
 
