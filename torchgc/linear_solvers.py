@@ -28,9 +28,9 @@ from .sparse import quiet_csr
 __all__ = ["SparseRidgeSolver", "largest_eigenvalue", "use_sparse", "LINEAR_SOLVERS", "SPARSE_MIN_FEATURES"]
 
 LINEAR_SOLVERS = ("auto", "dense", "sparse", "cg")
-# "auto" goes sparse from this basis size on, for a truncated basis: below it the dense eigendecomposition and
-# its cached (K, R) solve matrix are faster (measured by benchmarks/speed.py, results there).
-SPARSE_MIN_FEATURES = 2000
+# "auto" goes sparse from this basis size on, for a truncated basis: it lies between the sizes where
+# benchmarks/speed.py measured the dense solve faster and where it measured the sparse one faster (results there).
+SPARSE_MIN_FEATURES = 1000
 
 
 def use_sparse(basis, linear_solver: str) -> bool:
