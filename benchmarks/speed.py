@@ -13,7 +13,6 @@ scenario A's solve, and gradient collocation against the grid DP on A, B and C (
    policy's largest relative error against the dense basis's at the starts, the average reward, the solve
    seconds with the dense and the sparse solve.
 3. scenario_a: scenario A's solve (setup + pass) with the config as it is, best of 3.
-5. goals: scenario B with 16 reachable goals in one backward pass against the single-goal solve.
 4. grid_dp: on A, B and C (configs point_mass_u, arm_2dof, pendulum) the solve seconds and average reward of
    gradient collocation at the config's resolution against the in-project grid DP at --dp-nodes per axis.
 
@@ -25,7 +24,6 @@ thread; on a shared machine they are noisy: compare the ratios of one run.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import platform
@@ -47,7 +45,7 @@ from torchgc.experiment.methods import grid_dp as grid_dp_method  # noqa: E402
 from torchgc.experiment.runner import basis_and_points  # noqa: E402
 from torchgc.problem import Problem  # noqa: E402
 from torchgc.rollout import evaluate  # noqa: E402
-from torchgc.solver import SolverSettings, solve, solve_goals  # noqa: E402
+from torchgc.solver import SolverSettings, solve  # noqa: E402
 from torchgc.systems import build_problem, system_config  # noqa: E402
 
 SCENARIOS = {"A": "point_mass_u", "B": "arm_2dof", "C": "pendulum"}
@@ -211,35 +209,6 @@ def versus_grid_dp(args) -> list[dict]:
     return rows
 
 
-def goals(args) -> dict:
-    """Scenario B with 16 goals: the end effector at a 4 x 4 grid of joint angles in [0.4, pi - 0.4]^2 (so each
-    goal is reachable), solved in one shared pass against the single-goal solve of the config's goal."""
-    cfg, problem, basis, points, starts = config_setup("arm_2dof", args.device)
-    settings = solver_settings(cfg.solver)
-    sys_cfg = system_config(cfg.problem.system, cfg.problem)
-    angles = torch.linspace(0.4, torch.pi - 0.4, 4, dtype=torch.float64)
-    t1, t2 = torch.meshgrid(angles, angles, indexing="ij")
-    ends = torch.stack([t1.cos() + (t1 + t2).cos(), t1.sin() + (t1 + t2).sin()], -1).reshape(-1, 2)  # l1 = l2 = 1
-    problems = [
-        build_problem(cfg.problem.system, dataclasses.replace(sys_cfg, goal=e.tolist()), device=args.device)
-        for e in ends
-    ]
-    solve(problem, basis, points, settings)  # warm-up
-    single = solve(problem, basis, points, settings)
-    many = solve_goals(problem, [p.terminal_reward for p in problems], basis, points, settings)
-    row = {
-        "goals": ends.tolist(),
-        "single_solve_seconds": single.solve_seconds,
-        "single_setup_seconds": single.setup_seconds,
-        "goals_solve_seconds": many[0].solve_seconds,
-        "goals_setup_seconds": many[0].setup_seconds,
-        "ratio": many[0].solve_seconds / single.solve_seconds,
-        "avg_reward_per_goal": [evaluate(p, s.policy, starts).avg_reward for p, s in zip(problems, many)],
-    }
-    print(json.dumps(row), flush=True)
-    return row
-
-
 def markdown(results: dict) -> str:
     out = [
         "# Backward-pass speed (benchmarks/speed.py)",
@@ -287,20 +256,6 @@ def markdown(results: dict) -> str:
             f"(first solve in the process {a['first_solve']:.3f} s).",
             "",
         ]
-    if "goals" in results:
-        g = results["goals"]
-        out += [
-            "## 16 goals in one pass (scenario B, configs/arm_2dof.yaml)",
-            "",
-            f"One goal: {g['single_solve_seconds']:.2f} s (setup {g['single_setup_seconds']:.2f} s); 16 goals in one "
-            f"pass: {g['goals_solve_seconds']:.2f} s (setup {g['goals_setup_seconds']:.2f} s), {g['ratio']:.2f} times "
-            "the single-goal solve.",
-            "",
-            "| goal (end effector) | avg reward |",
-            "|---|---|",
-        ]
-        out += [f"| ({e[0]:.3f}, {e[1]:.3f}) | {r:.4f} |" for e, r in zip(g["goals"], g["avg_reward_per_goal"])]
-        out.append("")
     if "grid_dp" in results:
         out += [
             "## Gradient collocation against the grid DP",
@@ -319,7 +274,7 @@ def markdown(results: dict) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--sections", default="scaling,truncation,scenario_a,grid_dp,goals")
+    parser.add_argument("--sections", default="scaling,truncation,scenario_a,grid_dp")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--quick", action="store_true", help="scaling up to K = 5043 only")
     parser.add_argument("--dense-max-gb", type=float, default=4.0)
@@ -339,13 +294,7 @@ def main() -> None:
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}",
         "device": args.device if args.device == "cpu" else torch.cuda.get_device_name(torch.device(args.device)),
     }
-    sections = {
-        "scaling": scaling,
-        "truncation": truncation,
-        "scenario_a": scenario_a,
-        "grid_dp": versus_grid_dp,
-        "goals": goals,
-    }
+    sections = {"scaling": scaling, "truncation": truncation, "scenario_a": scenario_a, "grid_dp": versus_grid_dp}
     args.out.mkdir(parents=True, exist_ok=True)
     stem = "speed" if args.device == "cpu" else "speed_cuda"
     path = args.out / f"{stem}.json"

@@ -7,7 +7,7 @@ from torchgc.baselines.riccati import linear_riccati_policy
 from torchgc.basis import MixtureBasis, grid
 from torchgc.export import export_policy, load_exported
 from torchgc.policy import load_policy
-from torchgc.solver import SolverSettings, solve, solve_goals
+from torchgc.solver import SolverSettings, solve
 from torchgc.sparse import features_jet
 from torchgc.systems import build_problem
 from torchgc.systems.linear import Config as LinearConfig
@@ -23,7 +23,7 @@ def scenario_a_basis(truncation=0.0):
     return MixtureBasis(centres, 0.4 * torch.eye(2, **F64), truncation=truncation)
 
 
-def scenario_a_problem(horizon, device="cpu", goal=(8.0, 3.0)):
+def scenario_a_problem(horizon, device="cpu"):
     cov = [[0.5, 0.0], [0.0, 0.5]]
     lines = [
         ObstacleLine(start=[5.5, -0.5], end=[5.5, 6.5], alpha=150.0, covariance=cov),
@@ -31,7 +31,7 @@ def scenario_a_problem(horizon, device="cpu", goal=(8.0, 3.0)):
         ObstacleLine(start=[0.5, 6.5], end=[5.25, 6.5], alpha=150.0, covariance=cov),
     ]
     config = PointMassConfig(
-        goal=list(goal), goal_weight=[[10.0, 0.0], [0.0, 10.0]], control_cost=[[1.0, 0.0], [0.0, 1.0]],
+        goal=[8.0, 3.0], goal_weight=[[10.0, 0.0], [0.0, 10.0]], control_cost=[[1.0, 0.0], [0.0, 1.0]],
         obstacles=lines, horizon=horizon,
     )  # fmt: skip
     return build_problem("point_mass", config, device=device)
@@ -58,11 +58,11 @@ def test_truncated_responsibilities_err_by_at_most_the_dropped_weight(tol):
 def test_truncated_derivatives_stay_within_the_tolerance(tol):
     """Values and x-derivatives up to order 3 of the basis, the sparse triplets against the dense jet."""
     dense, cut = scenario_a_basis(), scenario_a_basis(tol)
-    x = random_points(20, 2, -3.0, 9.0, seed=1)
+    x = random_points(40, 2, -3.0, 9.0, seed=1)
     reference = dense.features_jet(x, 3)
     for n, (i, e, col, value) in enumerate(features_jet(cut, x, 3)):
-        full = torch.zeros(20 * 2**n, dense.n_features, **F64).index_put_((i * 2**n + e, col), value)
-        err = (full - reference[n].reshape(20 * 2**n, -1)).abs().max()
+        full = torch.zeros(40 * 2**n, dense.n_features, **F64).index_put_((i * 2**n + e, col), value)
+        err = (full - reference[n].reshape(40 * 2**n, -1)).abs().max()
         # the n-th derivative of a dropped kernel scales with |2 S (x - mu)|^n <= (2 sqrt(0.4 ln 1/tol))^n
         assert err < 3 * tol * (1 + 2 * (0.4 * -torch.log(torch.tensor(tol))).sqrt()) ** n
 
@@ -145,20 +145,3 @@ def test_sparse_solve_on_cuda_equals_cpu():
     cpu = solve(problem, basis, settings=settings)
     gpu = solve(scenario_a_problem(horizon=0.1, device="cuda"), basis.to("cuda"), settings=settings)
     assert torch.allclose(gpu.policy.weights.cpu(), cpu.policy.weights, rtol=1e-8, atol=1e-10)
-
-
-@pytest.mark.parametrize("linear_solver", ["dense", "sparse"])
-def test_each_goal_of_a_shared_pass_equals_its_own_solve(linear_solver):
-    """Scenario A's obstacles with three goals: one backward pass, one policy per goal."""
-    goals = [[8.0, 3.0], [-2.0, 3.0], [3.0, 8.0]]
-    problems = [scenario_a_problem(horizon=0.1, goal=g) for g in goals]
-    basis, settings = scenario_a_basis(1e-6), SolverSettings(linear_solver=linear_solver)
-    shared = solve_goals(problems[0], [p.terminal_reward for p in problems], basis, settings=settings)
-    x = random_points(50, 2, -3.0, 9.0, seed=8)
-    for problem, solution in zip(problems, shared):
-        alone = solve(problem, basis, settings=settings)
-        for n in range(problem.n_steps + 1):
-            p_alone = alone.policy.value_gradient_at_step(n, x)
-            assert (solution.policy.value_gradient_at_step(n, x) - p_alone).abs().max() < 1e-8 * p_alone.abs().max()
-    # the goals differ: so do their policies
-    assert (shared[1].policy.weights - shared[0].policy.weights).abs().max() > 1.0

@@ -5,7 +5,7 @@ from .derivatives import jet
 from .policy import FeedbackPolicy, GradientPolicy, load_policy
 from .problem import Problem, ProblemShapeError
 from .rollout import Evaluation, Trajectories, evaluate, rollout
-from .solver import DivergenceError, Solution, SolverSettings, solve, solve_goals
+from .solver import DivergenceError, Solution, SolverSettings, solve
 
 __all__ = [
     "Problem",
@@ -17,7 +17,6 @@ __all__ = [
     "Solution",
     "DivergenceError",
     "solve",
-    "solve_goals",
     "FeedbackPolicy",
     "GradientPolicy",
     "load_policy",

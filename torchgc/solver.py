@@ -45,9 +45,8 @@ polynomials up to degree 2n - 1), so a quadratic reward's gradient and Hessian, 
 
 from __future__ import annotations
 
-import copy
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
@@ -60,7 +59,7 @@ from .linear_solvers import LINEAR_SOLVERS, SparseRidgeSolver, use_sparse
 from .policy import FeedbackPolicy, GradientPolicy
 from .problem import Problem, ProblemShapeError
 
-__all__ = ["SolverSettings", "Solution", "DivergenceError", "gaussian_quadrature", "solve", "solve_goals"]
+__all__ = ["SolverSettings", "Solution", "DivergenceError", "gaussian_quadrature", "solve"]
 
 
 class DivergenceError(RuntimeError):
@@ -307,18 +306,6 @@ class _HJBTerms:
         self.has_drift = bool(self.A0.any() or self.A1.any() or self.A2.any())
         self.varying_b = bool(self.M1.any() or self.M2.any())
 
-    def tiled(self, copies: int) -> _HJBTerms:
-        """These terms at X repeated ``copies`` times (``X.repeat(copies, 1)``), so that one call evaluates the
-        Hamiltonian for several fields p at once (several goals of one problem, ``solve_goals``)."""
-        out = copy.copy(self)
-        names = ["A0", "A1", "A2", "M0", "M1", "M2"] + (["D0", "D1", "D2"] if self.stochastic else [])
-        for name in names:
-            t = getattr(self, name)
-            setattr(out, name, t.repeat(copies, *[1] * (t.ndim - 1)))
-        out.G = [g.repeat(1, copies, *[1] * (g.ndim - 2)) for g in self.G]
-        out.X = self.X.repeat(copies, 1)
-        return out
-
     def reward(self, n: int) -> list[Tensor]:
         """[g_s(X): (m,), its gradient (m, d), its Hessian (m, d, d)] for the fit of step n (s = t_{n+1})."""
         i = n if self.problem.reward_depends_on_time else 0
@@ -535,33 +522,10 @@ def solve(
         ProblemShapeError: a problem callable breaks the shape contract (problem.py).
         DivergenceError: the pass diverged or a fit failed; no policy is returned.
     """
-    return solve_goals(problem, [problem.terminal_reward], basis, collocation_points, settings, callback)[0]
-
-
-def solve_goals(
-    problem: Problem,
-    terminal_rewards: Sequence[Callable[[Tensor], Tensor]],
-    basis: MixtureBasis,
-    collocation_points: Tensor | None = None,
-    settings: SolverSettings | None = None,
-    callback: Callable[[int, dict[str, float]], None] | None = None,
-) -> list[Solution]:
-    """``solve`` for G goals of one problem at once: ``problem`` with each of ``terminal_rewards`` in turn
-    (g_T: (B, d) -> (B,), e.g. the terminal rewards of the problem built for each goal).
-
-    Only the terminal reward differs, so the design and its factor are shared: one backward pass fits targets
-    of shape (R, G d), and the Hamiltonian is evaluated for the G fields in one call. Each goal's policy is the
-    one ``solve`` returns for it, up to rounding. Returns one Solution per goal; they share the diagnostics
-    (residual and weight norm over all goals), the solve and setup seconds (of the whole pass) and the design
-    figures. Eulerian targets only.
-    """
     settings = settings or SolverSettings()
     start = time.perf_counter()
     if basis.degree != 1:
         raise ValueError("solve: gradient collocation needs a degree-1 basis (local linear features)")
-    G = len(terminal_rewards)
-    if G < 1 or (G > 1 and settings.targets != "eulerian"):
-        raise ValueError(f"solve_goals: needs at least one terminal reward and, for several, eulerian targets; got {G}")
     X = _check_inputs(problem, basis, collocation_points, "solve")
 
     m, d = X.shape
@@ -588,9 +552,8 @@ def solve_goals(
         Phi_stack = torch.cat(stack, 1).reshape(m * n_rows, -1)
     n_target_rows = m * (1 + d)
     design = _Design(blocks, settings, n_target_rows)
-    zeros_curv = X.new_zeros(design.A.shape[0] - n_target_rows, G * d)
+    zeros_curv = X.new_zeros(design.A.shape[0] - n_target_rows, d)
     terms = _HJBTerms(problem, X, settings)
-    terms = terms.tiled(G) if G > 1 else terms
 
     def fit(n: int, F: Tensor, JF: Tensor) -> tuple[Tensor, dict[str, float]]:
         t_n = n * dt
@@ -599,18 +562,15 @@ def solve_goals(
                 n, t_n, "non-finite targets: the dynamics, rewards or the previous fit gave NaN/inf", method
             )
         Js, info = _clamped_hessian(JF, settings)
-        # Goal g's targets are columns g d .. g d + d - 1: F (G m, d) -> (m, G d); Jacobian row (i, j), column (g, a)
-        F = F.reshape(G, m, d).transpose(0, 1).reshape(m, G * d)
-        Js = Js.reshape(G, m, d, d).permute(1, 3, 0, 2).reshape(m * d, G * d)
-        Y = torch.cat([F, settings.jacobian_weight * Js, zeros_curv])
+        Y = torch.cat([F, settings.jacobian_weight * Js.permute(0, 2, 1).reshape(m * d, d), zeros_curv])
         W, fit_info = design.fit(Y, n_target_rows, n, t_n, method)
         return W, info | fit_info
 
     def step_fit(n: int, W: Tensor) -> tuple[Tensor, dict[str, float]]:
-        P = (Phi_stack @ W).reshape(m, n_rows, G, d).permute(2, 0, 3, 1).reshape(G * m, d, n_rows)  # (G m, a, deriv.)
+        P = (Phi_stack @ W).reshape(m, n_rows, d).transpose(1, 2)  # (m, a, derivative index)
         P0, P1 = P[:, :, 0], P[:, :, 1 : 1 + d]
-        P2 = P[:, :, 1 + d : 1 + d + d * d].reshape(-1, d, d, d)
-        P3 = P[:, :, 1 + d + d * d :].reshape(-1, d, d, d, d) if stochastic else None
+        P2 = P[:, :, 1 + d : 1 + d + d * d].reshape(m, d, d, d)
+        P3 = P[:, :, 1 + d + d * d :].reshape(m, d, d, d, d) if stochastic else None
         grad_h, H = terms.gradient(P0, P1, P2, P3, n)
         if settings.targets == "eulerian":
             return fit(n, decay * P0 + dt * grad_h, decay * P1 + dt * H)
@@ -626,17 +586,11 @@ def solve_goals(
         return fit(n, F, Py1 + dt * Py1 @ Jf - (1.0 - decay) * P1 + dt * JN)
 
     def terminal_fit() -> tuple[Tensor, dict[str, float]]:
-        g_T = [jet(reward, X, 2) for reward in terminal_rewards]
-        return fit(problem.n_steps, torch.cat([g[1] for g in g_T]), torch.cat([g[2] for g in g_T]))
+        g_T = jet(problem.terminal_reward, X, 2)
+        return fit(problem.n_steps, g_T[1], g_T[2])
 
     setup_seconds = time.perf_counter() - start
     weights, diag, removed = _backward_pass(
-        problem, (basis.n_features, G * d), terminal_fit, step_fit, settings, callback, X, method
+        problem, (basis.n_features, d), terminal_fit, step_fit, settings, callback, X, method
     )
-    return [
-        _solution(
-            GradientPolicy, problem, basis, X, weights[..., g * d : (g + 1) * d].contiguous(), diag,
-            removed[g * m : (g + 1) * m], design, settings, start, setup_seconds,
-        )  # fmt: skip
-        for g in range(G)
-    ]
+    return _solution(GradientPolicy, problem, basis, X, weights, diag, removed, design, settings, start, setup_seconds)
