@@ -221,6 +221,9 @@ def markdown(results: dict) -> str:
         out += [
             "## Dense against sparse (kinematic point mass, n^d centres = collocation points, 20 steps)",
             "",
+            "Peak GB: the resident set (CPU) above the process's level after imports and a warm-up solve (0 where it "
+            "stayed below it), or the CUDA allocator's peak.",
+            "",
             "| d | n | K | solver | tol | S h^2 | window | setup s | ms/step | peak GB | max residual |",
             "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
