@@ -9,7 +9,9 @@ Notation: problem.py. A scheme (gradient_collocation.py, value_collocation.py) s
 
 and ``backward_pass`` runs W_N = fit(terminal()), W_n = fit(step(n, W_{n+1})) for n = N-1 .. 0, checking
 each fit and watching the weights for divergence. The design is the same at every step, so it is factored
-once (Sec. V) and each fit is one matrix product.
+once (Sec. V) and each fit is one matrix product. A design given as one sparse matrix (a compact-support basis,
+sparse.py) is solved by linear_solvers.SparseRidgeSolver instead: its normal matrix factored once by a sparse
+Cholesky, or warm-started conjugate gradients (SolverSettings.linear_solver).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import torch
 from torch import Tensor
 
 from .derivatives import jet
+from .linear_solvers import LINEAR_SOLVERS, SparseRidgeSolver
 from .problem import Problem, ProblemShapeError
 
 __all__ = [
@@ -80,6 +83,11 @@ class SolverSettings:
             spacing is the collocation spacing / refinement).
         cfl: the largest CFL number dt sum_j alpha_j / delta_j of one "lax_friedrichs" sub-step (1: the
             monotonicity bound).
+        linear_solver: how the cached design is solved: "dense" (the eigendecomposition of the normal
+            matrix), "sparse" (the design as a sparse matrix, its normal matrix factored once by a sparse
+            Cholesky), "cg" (sparse, warm-started conjugate gradients, no factor), or "auto": sparse for a
+            truncated basis above the size where it is faster (linear_solvers.use_sparse). The sparse paths
+            need factorization "cached" and the "clamped_jacobian" scheme.
     """
 
     ridge: float = 1e-12
@@ -94,6 +102,7 @@ class SolverSettings:
     scheme: str = "clamped_jacobian"
     refinement: int = 2
     cfl: float = 1.0
+    linear_solver: str = "auto"
 
     def __post_init__(self) -> None:
         # One message per field, naming it first (the experiment layer maps it to the config key solver.<field>).
@@ -124,6 +133,15 @@ class SolverSettings:
             )
         if self.cfl > 1:
             raise ValueError(f"SolverSettings: cfl must be in (0, 1] (1: the monotonicity bound), got {self.cfl}")
+        if self.linear_solver not in LINEAR_SOLVERS:
+            raise ValueError(
+                f"SolverSettings: linear_solver must be one of {', '.join(LINEAR_SOLVERS)}, got {self.linear_solver!r}"
+            )
+        if self.linear_solver in ("sparse", "cg") and self.factorization != "cached":
+            raise ValueError(
+                f"SolverSettings: linear_solver {self.linear_solver!r} needs factorization 'cached', "
+                f"got {self.factorization!r}"
+            )
         if isinstance(self.refinement, bool) or not isinstance(self.refinement, int) or self.refinement < 1:
             raise ValueError(f"SolverSettings: refinement must be an integer >= 1, got {self.refinement!r}")
 
@@ -132,13 +150,22 @@ class Design:
     """The stacked design matrix A (R, K) at fixed collocation points and its ridge-regularised solve.
 
     The first ``n_target_rows`` rows carry the fit's targets; the rest (curvature, agreement) are
-    regularising rows with target 0.
+    regularising rows with target 0, so the cached solve keeps only the target rows' columns of its (K, R)
+    solve matrix: less to form and to multiply each step. ``blocks`` may be one sparse (R, K) matrix
+    (sparse.py): it is then solved by a SparseRidgeSolver, which reports no spectrum (condition_number nan,
+    effective_rank None).
     """
 
     def __init__(self, blocks: list[Tensor], n_target_rows: int, settings: SolverSettings):
-        self.A = torch.cat(blocks, dim=0)
+        self.A = blocks[0] if len(blocks) == 1 else torch.cat(blocks, dim=0)
         self.n_target_rows = n_target_rows
         self.factorization = settings.factorization
+        self.sparse_solver = None
+        if self.A.is_sparse:
+            method = "cg" if settings.linear_solver == "cg" else "sparse"
+            self.sparse_solver = SparseRidgeSolver(self.A, settings.ridge, method, n_target_rows)
+            self.condition_number, self.effective_rank = float("nan"), None
+            return
         normal = self.A.mT @ self.A
         evals, evecs = torch.linalg.eigh(normal)
         top = evals[-1]
@@ -148,7 +175,8 @@ class Design:
         self.condition_number = float(torch.sqrt((top + rho) / (evals[0].clamp_min(0.0) + rho)))
         self.effective_rank = int((evals > max(float(rho), float(top) * torch.finfo(top.dtype).eps)).sum())
         if self.factorization == "cached":
-            self.solve_matrix = (evecs / (evals + rho)) @ (evecs.mT @ self.A.mT)  # (K, R)
+            A_target = self.A[:n_target_rows]
+            self.solve_matrix = (evecs / (evals + rho)) @ (evecs.mT @ A_target.mT)  # (K, n_target_rows)
         else:
             eye = torch.eye(self.A.shape[1], dtype=self.A.dtype, device=self.A.device)
             self.A_ridge = torch.cat([self.A, torch.sqrt(rho) * eye])
@@ -164,15 +192,18 @@ class Design:
 
     def solve(self, Y: Tensor) -> Tensor:
         """W (K, n_out) minimising |A W - Y|^2 + ridge |W|^2."""
+        if self.sparse_solver is not None:
+            return self.sparse_solver.solve(Y)
         if self.factorization == "cached":
-            return self.solve_matrix @ Y
+            return self.solve_matrix @ Y[: self.n_target_rows]
         Y_ridge = torch.cat([Y, Y.new_zeros(self.A.shape[1], Y.shape[1])])
         return torch.linalg.lstsq(self.A_ridge, Y_ridge, driver="gelsd" if Y.device.type == "cpu" else None).solution
 
     def residual(self, W: Tensor, Y: Tensor) -> float:
         """The relative residual of the target rows."""
         r = self.n_target_rows
-        return float((self.A[:r] @ W - Y[:r]).norm() / Y[:r].norm().clamp_min(1e-300))
+        fitted = self.sparse_solver.product(W, r) if self.sparse_solver is not None else self.A[:r] @ W
+        return float((fitted - Y[:r]).norm() / Y[:r].norm().clamp_min(1e-300))
 
 
 class ClampedHessian(NamedTuple):
@@ -311,6 +342,7 @@ class Scheme(Protocol):
     """What a collocation scheme gives the backward loop (module docstring)."""
 
     method: str
+    X: Tensor
     design: Design
     weight_shape: tuple[int, ...]
 
@@ -367,7 +399,7 @@ def backward_pass(
     have no clamp step).
     """
     N, dt = problem.n_steps, problem.dt
-    like = scheme.design.A
+    like = scheme.X  # dense, unlike a sparse design
     weights = like.new_empty(N + 1, *scheme.weight_shape)
     diag: dict[str, Tensor] = {}
     clamp_removed = None

@@ -29,9 +29,11 @@ import math
 import torch
 from torch import Tensor
 
+from . import sparse
 from ._collocation import Design, DivergenceError, HJBTerms, SolverSettings, clamp_hessian
 from .basis import MixtureBasis
 from .derivatives import jet
+from .linear_solvers import use_sparse
 from .numerical_hamiltonian import StencilHamiltonian, refined_grid
 from .policy import GradientPolicy
 from .problem import Problem
@@ -59,22 +61,25 @@ class GradientCollocation:
         self.weight_shape = (basis.n_features, G * d)
         self.decay = 1.0 if problem.discount is None else 1.0 - problem.dt / problem.discount
         stochastic = problem.stochastic
+        order = 3 if stochastic else 2
+        self.n_derivatives = 1 + d + d * d + (d**3 if stochastic else 0)
         # The basis and its x-derivatives at the fixed points, stacked so that one product gives p and its
-        # derivatives up to d2 p (d3 p with noise) at X.
-        Phi = basis.features_jet(X, 3 if stochastic else 2)
-        rows, cols = torch.triu_indices(d, d, device=X.device)
-        blocks = [Phi[0], settings.jacobian_weight * Phi[1].reshape(P * d, -1)]
-        if settings.curvature_weight > 0:
-            blocks.append(settings.curvature_weight * Phi[2][:, rows, cols].reshape(P * len(rows), -1))
-        if settings.agreement_weight > 0:
-            blocks.append(settings.agreement_weight * basis.neighbour_agreement())
+        # derivatives up to d2 p (d3 p with noise) at X; sparse matrices for a compact-support basis.
+        if use_sparse(basis, settings.linear_solver):
+            A, self.Phi_stack = sparse.gradient_design(basis, X, order, settings)
+            blocks = [A]
+        else:
+            Phi = basis.features_jet(X, order)
+            rows, cols = torch.triu_indices(d, d, device=X.device)
+            blocks = [Phi[0], settings.jacobian_weight * Phi[1].reshape(P * d, -1)]
+            if settings.curvature_weight > 0:
+                blocks.append(settings.curvature_weight * Phi[2][:, rows, cols].reshape(P * len(rows), -1))
+            if settings.agreement_weight > 0:
+                blocks.append(settings.agreement_weight * basis.neighbour_agreement())
+            stack = [Phi[0][:, None], Phi[1]] + [T.reshape(P, d**k, -1) for k, T in enumerate(Phi) if k >= 2]
+            self.Phi_stack = torch.cat(stack, 1).reshape(P * self.n_derivatives, -1)
         self.design = Design(blocks, P * (1 + d), settings)
         self.terms = HJBTerms(problem, X, copies=G)
-        self.n_derivatives = 1 + d + d * d + (d**3 if stochastic else 0)
-        self.Phi_stack = torch.cat(
-            [Phi[0][:, None], Phi[1]] + [T.reshape(P, d**k, -1) for k, T in enumerate(Phi) if k >= 2], 1
-        )
-        self.Phi_stack = self.Phi_stack.reshape(P * self.n_derivatives, -1)
 
     def _targets(self, F: Tensor, JF: Tensor) -> tuple[Tensor, dict]:
         """The right-hand side for value targets F (G P, d) and Jacobian targets JF[G P, i, j] = d_j F_i, the
@@ -130,6 +135,11 @@ class RusanovCollocation:
             raise ValueError("solve: gradient collocation needs a degree-1 basis (local linear features)")
         if problem.n_goals > 1:
             raise ValueError("solve: the lax_friedrichs scheme solves one goal at a time; pass problem.for_goal(g)")
+        if settings.linear_solver in ("sparse", "cg"):
+            raise ValueError(
+                f"solve: the lax_friedrichs scheme has a dense design only, got solver.linear_solver="
+                f"{settings.linear_solver!r}; set solver.linear_solver: dense (or auto)"
+            )
         self.problem, self.basis, self.settings = problem, basis, settings
         self.X, spacing = refined_grid(X, settings.refinement)
         P, d = self.X.shape

@@ -158,6 +158,7 @@ class MixturePolicy(FeedbackPolicy):
                 "centres": self.basis.centres,
                 "precision": self.basis.precision,
                 "degree": self.basis.degree,
+                "truncation": self.basis.truncation,
                 "weights": self.weights,
                 "control_cost": self.control_cost,
                 "dt": self.dt,
@@ -181,9 +182,13 @@ class GradientPolicy(MixturePolicy):
             )
 
     def value_gradient(self, t: Tensor, x: Tensor) -> Tensor:
-        """p(t, x): (B, d)."""
-        w = self.weights[self.step_index(t)]  # (B, K, d)
-        return torch.einsum("bk,bkd->bd", self.basis.features(self._in_domain(x)), w)
+        """p(t, x): (B, d); with a truncated basis, from each point's window of neighbours only."""
+        x, n = self._in_domain(x), self.step_index(t)
+        if self.basis.truncated:
+            idx, keep = self.basis.neighbourhood(x)
+            w = self.weights.reshape(self.n_steps + 1, self.basis.n_centres, -1, self.basis.dim)[n[:, None], idx]
+            return torch.einsum("bnl,bnld->bd", self.basis.local_features(x, idx, keep), w)
+        return torch.einsum("bk,bkd->bd", self.basis.features(x), self.weights[n])
 
     def value_gradient_at_step(self, n: int, x: Tensor) -> Tensor:
         # One shared weight matrix instead of a (B, K, d) gather: the rollout's hot path.
@@ -258,7 +263,7 @@ def load_policy(
         raise ValueError(f"load_policy: cannot read {path} (missing, truncated or not a torch file: {e})") from None
     if not isinstance(state, dict) or state.get("format") != _FORMAT:
         raise ValueError(f"load_policy: {path} is not a torchgc policy file (expected format {_FORMAT!r})")
-    basis = MixtureBasis(state["centres"], state["precision"], state["degree"])
+    basis = MixtureBasis(state["centres"], state["precision"], state["degree"], state.get("truncation", 0.0))
     cls = ValuePolicy if state["degree"] == 2 else GradientPolicy
     return cls(
         basis, state["weights"], control_matrix, state["control_cost"], state["dt"], state["system"], state["domain"]

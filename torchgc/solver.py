@@ -52,7 +52,8 @@ class Solution:
     (relative residual of the target rows), ``weight_norm``, ``max_hessian_eigenvalue`` (before the clamp)
     and ``clamped_fraction`` (share of collocation points whose target Hessian was clamped).
     ``condition_number`` is that of the ridge-regularised fit (the square root of the normal matrix's, with
-    the ridge added), ``effective_rank`` the number of design directions the ridge does not suppress.
+    the ridge added), ``effective_rank`` the number of design directions the ridge does not suppress; both
+    need the normal matrix's spectrum, so a sparse design (SolverSettings.linear_solver) reports nan and None.
     ``clamp_removed`` (P,) sums over the pass and the goals what the Hessian clamp took off the target
     Hessian's eigenvalues at each of the ``collocation_points`` (P, d): where the stabiliser changed the
     problem (None when the fits have no clamp step).
@@ -63,7 +64,7 @@ class Solution:
     collocation_points: Tensor
     clamp_removed: Tensor | None
     condition_number: float
-    effective_rank: int
+    effective_rank: int | None
     n_parameters: int
     solve_seconds: float
     setup_seconds: float = 0.0

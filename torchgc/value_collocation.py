@@ -71,8 +71,13 @@ class ValueCollocation:
             )
         if problem.n_goals > 1:
             raise ValueError("value collocation solves one goal at a time; pass problem.for_goal(g)")
+        if settings.linear_solver in ("sparse", "cg"):
+            raise ValueError(
+                f"value collocation has a dense design only, got solver.linear_solver={settings.linear_solver!r}; "
+                "set solver.linear_solver: dense (or auto)"
+            )
         if basis.degree == 1:
-            basis = MixtureBasis(basis.centres, basis.precision, degree=2)
+            basis = MixtureBasis(basis.centres, basis.precision, degree=2, truncation=basis.truncation)
         self.problem, self.basis, self.X, self.settings = problem, basis, X, settings
         self.method = f"value collocation ({residual})"
         self.weight_shape = (basis.n_features,)

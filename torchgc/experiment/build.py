@@ -44,7 +44,10 @@ def basis_and_points(cfg: DictConfig, dtype, dev, n: int | None = None) -> tuple
         points = centres
     else:
         points = config_grid(s.collocation_points, dtype, dev, key="solver.collocation_points")
-    return MixtureBasis(centres, precision), points
+    try:
+        return MixtureBasis(centres, precision, truncation=s.truncation), points
+    except ValueError as e:  # the precision and grids are checked above: what is left is the truncation
+        raise ConfigError(f"config key 'solver.truncation': {str(e).removeprefix('MixtureBasis: ')}") from None
 
 
 def solver_problem(cfg: DictConfig, problem: Problem) -> Problem:
