@@ -66,7 +66,8 @@ class GradientCollocation:
         # The basis and its x-derivatives at the fixed points, stacked so that one product gives p and its
         # derivatives up to d2 p (d3 p with noise) at X; sparse matrices for a compact-support basis.
         if use_sparse(basis, settings.linear_solver):
-            A, self.Phi_stack = sparse.gradient_design(basis, X, order, settings)
+            weights = settings.jacobian_weight, settings.curvature_weight, settings.agreement_weight
+            A, self.Phi_stack = sparse.gradient_design(basis, X, order, *weights)
             blocks = [A]
         else:
             Phi = basis.features_jet(X, order)

@@ -16,16 +16,12 @@ from __future__ import annotations
 
 import warnings
 from contextlib import contextmanager
-from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
 
 from .basis import MixtureBasis
 from .derivatives import jet
-
-if TYPE_CHECKING:  # _collocation imports this module (through linear_solvers)
-    from ._collocation import SolverSettings
 
 __all__ = ["Triplets", "features_jet", "gradient_design", "to_sparse", "chunk_size", "quiet_csr"]
 
@@ -65,10 +61,13 @@ def features_jet(basis: MixtureBasis, X: Tensor, order: int) -> list[Triplets]:
     return [tuple(torch.cat(parts) for parts in zip(*chunks)) for chunks in out]
 
 
-def gradient_design(basis: MixtureBasis, X: Tensor, order: int, settings: SolverSettings) -> tuple[Tensor, Tensor]:
-    """Gradient collocation's design [Phi; w_j dPhi; w_c d2Phi; w_a D] at X as one sparse (R, K) COO matrix, and
-    the stacked basis derivatives Phi_stack (m n_derivatives, K) up to ``order``, sparse CSR: the row layouts of
-    the dense GradientCollocation (gradient_collocation.py)."""
+def gradient_design(
+    basis: MixtureBasis, X: Tensor, order: int, jacobian_weight: float, curvature_weight: float, agreement_weight: float
+) -> tuple[Tensor, Tensor]:
+    """Gradient collocation's design [Phi; w_j dPhi; w_c d2Phi; w_a D] at X as one sparse (R, K) COO matrix (a
+    weight of 0 leaves its rows out, as SolverSettings' do), and the stacked basis derivatives Phi_stack
+    (m n_derivatives, K) up to ``order``, sparse CSR: the row layouts of the dense GradientCollocation
+    (gradient_collocation.py)."""
     m, d = X.shape
     K = basis.n_features
     jets = features_jet(basis, X, order)  # order n: (point i, entry e, column, value)
@@ -77,9 +76,9 @@ def gradient_design(basis: MixtureBasis, X: Tensor, order: int, settings: Solver
     stack = [(i * n_rows + offsets[n] + e, col, v) for n, (i, e, col, v) in enumerate(jets)]
     Phi_stack = to_sparse(*(torch.cat(parts) for parts in zip(*stack)), (m * n_rows, K), csr=True)
     (i0, _, c0, v0), (i1, e1, c1, v1) = jets[0], jets[1]
-    rows, cols, values = [i0, m + i1 * d + e1], [c0, c1], [v0, settings.jacobian_weight * v1]
+    rows, cols, values = [i0, m + i1 * d + e1], [c0, c1], [v0, jacobian_weight * v1]
     n_design = m * (1 + d)
-    if settings.curvature_weight > 0:
+    if curvature_weight > 0:
         upper_r, upper_c = torch.triu_indices(d, d, device=X.device)
         pair = torch.full((d * d,), -1, dtype=torch.long, device=X.device)
         pair[upper_r * d + upper_c] = torch.arange(len(upper_r), device=X.device)
@@ -87,13 +86,13 @@ def gradient_design(basis: MixtureBasis, X: Tensor, order: int, settings: Solver
         upper = pair[e2] >= 0
         rows.append(n_design + i2[upper] * len(upper_r) + pair[e2[upper]])
         cols.append(c2[upper])
-        values.append(settings.curvature_weight * v2[upper])
+        values.append(curvature_weight * v2[upper])
         n_design += m * len(upper_r)
-    if settings.agreement_weight > 0:
+    if agreement_weight > 0:
         D = basis.neighbour_agreement(sparse=True)
         rows.append(n_design + D.indices()[0])
         cols.append(D.indices()[1])
-        values.append(settings.agreement_weight * D.values())
+        values.append(agreement_weight * D.values())
         n_design += D.shape[0]
     return to_sparse(torch.cat(rows), torch.cat(cols), torch.cat(values), (n_design, K)), Phi_stack
 
