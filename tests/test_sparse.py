@@ -114,14 +114,12 @@ def test_goals_share_the_sparse_factor():
         assert (a.weights - b.weights).abs().max() < 1e-8 * b.weights.abs().max()
 
 
-@pytest.mark.parametrize("method", ["value_collocation", "value_collocation_derivatives", "lax_friedrichs"])
-def test_dense_only_schemes_refuse_the_sparse_solvers(method):
+@pytest.mark.parametrize("method", ["value_collocation", "value_collocation_derivatives"])
+def test_value_collocation_refuses_the_sparse_solvers(method):
     problem, basis = scenario_a_problem(horizon=0.05), scenario_a_basis(1e-6)
-    scheme = "lax_friedrichs" if method == "lax_friedrichs" else "clamped_jacobian"
-    method = "gradient_collocation" if method == "lax_friedrichs" else method
     for linear_solver in ("sparse", "cg"):
         with pytest.raises(ValueError, match=f"dense design only, got solver.linear_solver='{linear_solver}'"):
-            solve(problem, basis, settings=SolverSettings(linear_solver=linear_solver, scheme=scheme), method=method)
+            solve(problem, basis, settings=SolverSettings(linear_solver=linear_solver), method=method)
 
 
 def test_linear_solver_and_truncation_are_checked():
@@ -129,6 +127,8 @@ def test_linear_solver_and_truncation_are_checked():
         SolverSettings(linear_solver="qr")
     with pytest.raises(ValueError, match="linear_solver 'cg' needs factorization 'cached'"):
         SolverSettings(linear_solver="cg", factorization="lstsq")
+    with pytest.raises(ValueError, match="linear_solver 'sparse' needs scheme 'clamped_jacobian'"):
+        SolverSettings(linear_solver="sparse", scheme="lax_friedrichs")
     block = dict(centres=dict(low=[0.0, 0.0], high=[1.0, 1.0], grid=[3, 3]), precision=[[1.0, 0.0], [0.0, 1.0]])
     cfg = OmegaConf.create({"solver": dict(block, collocation_points=None, sweep_scale_precision=True)})
     for tol, ok in ((1e-6, True), (1.5, False)):

@@ -142,6 +142,11 @@ class SolverSettings:
                 f"SolverSettings: linear_solver {self.linear_solver!r} needs factorization 'cached', "
                 f"got {self.factorization!r}"
             )
+        if self.linear_solver in ("sparse", "cg") and self.scheme != "clamped_jacobian":
+            raise ValueError(
+                f"SolverSettings: linear_solver {self.linear_solver!r} needs scheme 'clamped_jacobian' (the "
+                f"{self.scheme} scheme has a dense design only), got scheme {self.scheme!r}; use dense or auto"
+            )
         if isinstance(self.refinement, bool) or not isinstance(self.refinement, int) or self.refinement < 1:
             raise ValueError(f"SolverSettings: refinement must be an integer >= 1, got {self.refinement!r}")
 

@@ -136,11 +136,6 @@ class RusanovCollocation:
             raise ValueError("solve: gradient collocation needs a degree-1 basis (local linear features)")
         if problem.n_goals > 1:
             raise ValueError("solve: the lax_friedrichs scheme solves one goal at a time; pass problem.for_goal(g)")
-        if settings.linear_solver in ("sparse", "cg"):
-            raise ValueError(
-                f"solve: the lax_friedrichs scheme has a dense design only, got solver.linear_solver="
-                f"{settings.linear_solver!r}; set solver.linear_solver: dense (or auto)"
-            )
         self.problem, self.basis, self.settings = problem, basis, settings
         self.X, spacing = refined_grid(X, settings.refinement)
         P, d = self.X.shape
