@@ -11,7 +11,10 @@ from torchgc.solver import solve
 
 from .helpers import ROOT, config_problem
 
-CONFIGS = sorted(p.stem for p in (ROOT / "configs").glob("*.yaml") if "sweep" not in p.stem)
+# Every config's policy, except the variants that pose their base config's problem with another grid or other
+# methods only (cut to a coarse grid below, they would export their base's policy again).
+VARIANTS = ("sweep", "_fine", "_reference", "_search")
+CONFIGS = sorted(p.stem for p in (ROOT / "configs").glob("*.yaml") if not any(v in p.stem for v in VARIANTS))
 
 
 def tiny_solution(name):

@@ -76,15 +76,23 @@ class GradientCollocation:
         )
         self.Phi_stack = self.Phi_stack.reshape(P * self.n_derivatives, -1)
 
-    def _targets(self, F: Tensor, JF: Tensor) -> tuple[Tensor, dict]:
-        """The right-hand side for value targets F (G P, d) and Jacobian targets JF[G P, i, j] = d_j F_i, the
-        goals' rows goal-major; the rows of the fit hold every goal's targets side by side, (P, G d)."""
-        clamped = clamp_hessian(JF, self.settings.hessian_clamp)
+    needs_jacobian = True  # field_targets takes the field's Jacobian too
+
+    def field_targets(self, F: Tensor, J: Tensor) -> Tensor:
+        """The right-hand side for a field with values F (G P, d) and Jacobians J[G P, i, j] = d_j F_i at the
+        points ``self.X``, the goals' rows goal-major; the rows of the fit hold every goal's targets side by
+        side, (P, G d). The step's targets are those of the clamped target field; any other field (the
+        optimum's, for the representation's ceiling) is fitted with the same rows through it."""
         G, (P, d) = self.goals, self.X.shape
         values = F.reshape(G, P, d).permute(1, 0, 2).reshape(P, G * d)
-        jacobian = clamped.hessian.reshape(G, P, d, d).permute(1, 3, 0, 2).reshape(P * d, G * d)
-        info = clamped.info() | {"clamp_removed": clamped.removed.reshape(G, P).sum(0)}
-        return self.design.targets(values, self.settings.jacobian_weight * jacobian), info
+        jacobian = J.reshape(G, P, d, d).permute(1, 3, 0, 2).reshape(P * d, G * d)
+        return self.design.targets(values, self.settings.jacobian_weight * jacobian)
+
+    def _targets(self, F: Tensor, JF: Tensor) -> tuple[Tensor, dict]:
+        """``field_targets`` of the targets F and JF with JF's symmetric part clamped (clamp_hessian)."""
+        clamped = clamp_hessian(JF, self.settings.hessian_clamp)
+        info = clamped.info() | {"clamp_removed": clamped.removed.reshape(self.goals, -1).sum(0)}
+        return self.field_targets(F, clamped.hessian), info
 
     def terminal(self) -> tuple[Tensor, dict]:
         _, g1, g2 = jet(self.problem.terminal_reward, self.X, 2)
@@ -141,8 +149,14 @@ class RusanovCollocation:
         self.terms = HJBTerms(problem, self.X)
         self.stencils = StencilHamiltonian(problem, basis, self.X, spacing)
 
+    needs_jacobian = False  # value rows only
+
+    def field_targets(self, F: Tensor, J: Tensor | None = None) -> Tensor:
+        """The right-hand side for a field with values F (P, d) at the refined points ``self.X``."""
+        return self.design.targets(F)
+
     def terminal(self) -> tuple[Tensor, dict]:
-        return self.design.targets(jet(self.problem.terminal_reward, self.X, 1)[1]), {}
+        return self.field_targets(jet(self.problem.terminal_reward, self.X, 1)[1]), {}
 
     def step(self, n: int, W: Tensor) -> tuple[Tensor, dict]:
         dt, tau = self.problem.dt, self.problem.discount
@@ -162,9 +176,9 @@ class RusanovCollocation:
         k = dt / substeps
         decay = 1.0 if tau is None else 1.0 - k / tau
         for _ in range(substeps - 1):  # the intermediate sub-steps; backward_pass fits the last
-            W = self.design.solve(self.design.targets(decay * p + k * (g1 + grad_h)))
+            W = self.design.solve(self.field_targets(decay * p + k * (g1 + grad_h)))
             p, grad_h, _ = self.stencils.evaluate(W)
-        return self.design.targets(decay * p + k * (g1 + grad_h)), {"cfl": cfl, "substeps": float(substeps)}
+        return self.field_targets(decay * p + k * (g1 + grad_h)), {"cfl": cfl, "substeps": float(substeps)}
 
 
 def gradient_scheme(problem: Problem, basis: MixtureBasis, X: Tensor, settings: SolverSettings):

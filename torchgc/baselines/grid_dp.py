@@ -41,9 +41,13 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from .._collocation import DivergenceError, SolverSettings
+from ..basis import MixtureBasis
+from ..gradient_collocation import gradient_scheme
+from ..policy import GradientPolicy
 from ..problem import Problem
 
-__all__ = ["CubicSpline2D", "GridDP", "GreedyPolicy", "solve_grid_dp"]
+__all__ = ["CubicSpline2D", "GridDP", "GreedyPolicy", "Projection", "project_onto_basis", "solve_grid_dp"]
 
 
 def _spline_matrix(n: int, dtype, device) -> Tensor:
@@ -61,16 +65,17 @@ def _spline_matrix(n: int, dtype, device) -> Tensor:
     return torch.linalg.inv(system)[:, 1 : n + 1].to(dtype=dtype, device=device)
 
 
-def _bspline_weights(f: Tensor, derivative: bool) -> tuple[Tensor, Tensor | None]:
-    """Uniform cubic B-spline weights of the 4 coefficients of a cell at fraction f (P,), and (when asked)
-    their f-derivatives: both (P, 4)."""
+def _bspline_weights(f: Tensor, order: int) -> list[Tensor]:
+    """Uniform cubic B-spline weights of the 4 coefficients of a cell at fraction f (P,) and their f-derivatives
+    up to ``order`` (at most 2): entry k (P, 4) is the k-th derivative."""
     g = 1 - f
     f2, f3 = f * f, f * f * f
-    w = torch.stack([g * g * g, 3 * f3 - 6 * f2 + 4, -3 * f3 + 3 * f2 + 3 * f + 1, f3], dim=-1) / 6.0
-    if not derivative:
-        return w, None
-    dw = torch.stack([-3 * g * g, 9 * f2 - 12 * f, -9 * f2 + 6 * f + 3, 3 * f2], dim=-1) / 6.0
-    return w, dw
+    out = [torch.stack([g * g * g, 3 * f3 - 6 * f2 + 4, -3 * f3 + 3 * f2 + 3 * f + 1, f3], dim=-1) / 6.0]
+    if order >= 1:
+        out.append(torch.stack([-3 * g * g, 9 * f2 - 12 * f, -9 * f2 + 6 * f + 3, 3 * f2], dim=-1) / 6.0)
+    if order >= 2:
+        out.append(torch.stack([g, 3 * f - 2, 1 - 3 * f, f], dim=-1))
+    return out
 
 
 class CubicSpline2D:
@@ -112,22 +117,33 @@ class CubicSpline2D:
     def __call__(self, patches: Tensor, x: Tensor, gradient: bool = True) -> tuple[Tensor, Tensor | None]:
         """The spline with cell ``patches`` (from ``patches``) and, when ``gradient``, its gradient at x (P, 2):
         (P,), (P, 2) or None."""
+        out = self.jet(patches, x, 1 if gradient else 0)
+        return out[0], out[1] if gradient else None
+
+    def jet(self, patches: Tensor, x: Tensor, order: int) -> list[Tensor]:
+        """The spline at x (P, 2) and its x-derivatives up to ``order`` (at most 2): (P,), (P, 2), (P, 2, 2)."""
         # Queries outside the grid are clamped onto it (V held at its boundary value along the outward normal):
         # extrapolating the boundary cells' cubics made the backup unstable where the flow enters the grid
         # (the pendulum's V reached 1e16 within 100 steps), and far-flung candidate controls would overflow.
         u = ((x - self.low) / self.h).clamp(min=0.0).minimum(self._last_cell.to(x.dtype) + 1.0)
         cell = torch.minimum(torch.floor(u).long().clamp_min(0), self._last_cell)
         f = u - cell.to(x.dtype)
-        w1, dw1 = _bspline_weights(f[:, 0], gradient)
-        w2, dw2 = _bspline_weights(f[:, 1], gradient)
+        w1, w2 = _bspline_weights(f[:, 0], order), _bspline_weights(f[:, 1], order)
         c = patches[cell[:, 0] * (self.n[1] - 1) + cell[:, 1]].reshape(-1, 4, 4)  # (P, 4, 4)
-        cw2 = (c * w2[:, None, :]).sum(-1)  # (P, 4): contracted along axis 2
-        value = (w1 * cw2).sum(-1)
-        if not gradient:
-            return value, None
-        g1 = (dw1 * cw2).sum(-1) / self.h[0]
-        g2 = ((w1[:, :, None] * c).sum(1) * dw2).sum(-1) / self.h[1]
-        return value, torch.stack([g1, g2], dim=-1)
+
+        cw2 = [(c * w[:, None, :]).sum(-1) for w in w2]  # (P, 4) each: contracted along axis 2
+
+        def term(i: int, j: int) -> Tensor:  # the f-derivative of order i along axis 1 and j along axis 2
+            return (w1[i] * cw2[j]).sum(-1)
+
+        out = [term(0, 0)]
+        h1, h2 = self.h[0], self.h[1]
+        if order >= 1:
+            out.append(torch.stack([term(1, 0) / h1, term(0, 1) / h2], dim=-1))
+        if order >= 2:
+            cross = term(1, 1) / (h1 * h2)
+            out.append(torch.stack([term(2, 0) / h1**2, cross, cross, term(0, 2) / h2**2], dim=-1).reshape(-1, 2, 2))
+        return out
 
 
 class _Backup:
@@ -290,3 +306,61 @@ def solve_grid_dp(
             raise FloatingPointError(f"grid_dp: non-finite values at step {step}; check the problem's rewards")
         coefficients[step] = spline.coefficients(V)
     return GridDP(problem, spline, coefficients, backup, time.perf_counter() - start)
+
+
+@dataclass
+class Projection:
+    """The result of ``project_onto_basis``: the projected policy, the relative residual of its value and
+    Jacobian rows at each step (N + 1,), and the seconds the projection took."""
+
+    policy: GradientPolicy
+    residual: Tensor
+    seconds: float
+
+
+def project_onto_basis(
+    dp: GridDP, basis: MixtureBasis, collocation_points: Tensor | None = None, settings: SolverSettings | None = None
+) -> Projection:
+    """The representation's ceiling: the DP's gradient field fitted at every step with gradient collocation's
+    model and rows (the scheme ``settings.scheme`` names, its ``field_targets``), as a GradientPolicy.
+
+    At each t_n the value rows take p_n = grad I[V_n] at the scheme's points and the Jacobian rows (where the
+    scheme has them) its Hessian (the spline's), with the regularising rows and weights of ``settings`` and no
+    Hessian clamp (the targets are the optimum's, not the recursion's). Rolled out, its average reward is what
+    a fit of this model with these rows reaches when every target is the optimum's: GC's gap to the DP splits
+    into the share the representation loses (the ceiling's gap) and the share the recursion loses (the rest).
+    Linear-quadratic values are reproduced exactly (their p is linear).
+
+    Args:
+        dp: a solved grid DP; basis: a degree-1 MixtureBasis on the same 2-D state space;
+        collocation_points: (P, 2), default the centres; settings: the solver's settings (row weights, ridge,
+            scheme; max_residual is not applied), default SolverSettings().
+
+    Raises:
+        DivergenceError: a step's fit is non-finite.
+    """
+    start = time.perf_counter()
+    settings = settings or SolverSettings()
+    X = basis.centres if collocation_points is None else collocation_points
+    if basis.degree != 1 or X.ndim != 2 or X.shape[1] != 2 or basis.dim != 2:
+        raise ValueError(
+            f"project_onto_basis: needs a degree-1 2-D basis and points (P, 2), got degree {basis.degree}, "
+            f"dimension {basis.dim} and points {tuple(X.shape)}"
+        )
+    problem = dp.problem
+    scheme = gradient_scheme(problem, basis, X, settings)
+    design, order = scheme.design, 2 if scheme.needs_jacobian else 1
+    N = dp.coefficients.shape[0] - 1
+    weights = X.new_empty(N + 1, basis.n_features, 2)
+    # The residual is reported, not bounded: where p_DP jumps, its pointwise Hessian is a spike of the DP
+    # grid's width that no smooth model fits, and how much of it the fit misses is part of the answer.
+    residual = torch.zeros(N + 1, dtype=torch.float64)
+    for n in range(N + 1):
+        field = dp.spline.jet(dp.spline.patches(dp.coefficients[n]), scheme.X, order)
+        Y = scheme.field_targets(field[1], field[2] if scheme.needs_jacobian else None)
+        W = design.solve(Y)
+        if not torch.isfinite(W).all():
+            raise DivergenceError(n, n * problem.dt, "non-finite weights", "the projection of the grid DP")
+        weights[n], residual[n] = W, design.residual(W, Y)
+    policy = GradientPolicy(basis, weights, problem.control_matrix, problem.control_cost, problem.dt)
+    return Projection(policy, residual, time.perf_counter() - start)
