@@ -22,9 +22,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from torchgc import evaluate, grid  # noqa: E402
-from torchgc.experiment.build import basis_and_points, config_grid, solve_config, solver_problem  # noqa: E402
+from torchgc.experiment.build import basis_and_points, config_grid, solve_config  # noqa: E402
 from torchgc.experiment.config import load_config  # noqa: E402
-from torchgc.solver import solve  # noqa: E402
 from torchgc.systems import build_problem, planar_arm, system_config  # noqa: E402
 
 
@@ -47,7 +46,7 @@ def main() -> None:
 
     single = solve_config(cfg, problem, basis, points)
     several_problem = planar_arm.with_goals(problem, config, goals)
-    several = solve(solver_problem(cfg, several_problem), basis, points, single.settings, method=cfg.solver.method)
+    several = solve_config(cfg, several_problem, basis, points)
     rewards = [evaluate(several_problem.for_goal(g), p, starts).avg_reward for g, p in enumerate(several.policies)]
     row = {
         "config": "arm_2dof",

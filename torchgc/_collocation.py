@@ -33,6 +33,7 @@ __all__ = [
     "DivergenceError",
     "Design",
     "HJBTerms",
+    "RewardJets",
     "Scheme",
     "ClampedHessian",
     "clamp_hessian",
@@ -191,24 +192,27 @@ class Design:
         return self.A.shape[0]
 
     def targets(self, *target_rows: Tensor) -> Tensor:
-        """The right-hand side (R, n_out): the target rows stacked, zeros for the regularising rows."""
+        """The right-hand side's target rows stacked, (n_target_rows, n_out); the regularising rows' targets
+        are zero and never formed."""
         Y = torch.cat(target_rows)
-        return torch.cat([Y, Y.new_zeros(self.n_rows - Y.shape[0], *Y.shape[1:])])
+        if Y.shape[0] != self.n_target_rows:
+            raise ValueError(f"Design.targets: {Y.shape[0]} target rows for a design with {self.n_target_rows}")
+        return Y
 
     def solve(self, Y: Tensor) -> Tensor:
-        """W (K, n_out) minimising |A W - Y|^2 + ridge |W|^2."""
+        """W (K, n_out) minimising |A W - [Y; 0]|^2 + ridge |W|^2 for the target rows Y (``targets``)."""
         if self.sparse_solver is not None:
             return self.sparse_solver.solve(Y)
         if self.factorization == "cached":
-            return self.solve_matrix @ Y[: self.n_target_rows]
-        Y_ridge = torch.cat([Y, Y.new_zeros(self.A.shape[1], Y.shape[1])])
+            return self.solve_matrix @ Y
+        Y_ridge = torch.cat([Y, Y.new_zeros(self.n_rows - Y.shape[0] + self.A.shape[1], Y.shape[1])])
         return torch.linalg.lstsq(self.A_ridge, Y_ridge, driver="gelsd" if Y.device.type == "cpu" else None).solution
 
     def residual(self, W: Tensor, Y: Tensor) -> float:
         """The relative residual of the target rows."""
         r = self.n_target_rows
         fitted = self.sparse_solver.product(W, r) if self.sparse_solver is not None else self.A[:r] @ W
-        return float((fitted - Y[:r]).norm() / Y[:r].norm().clamp_min(1e-300))
+        return float((fitted - Y).norm() / Y.norm().clamp_min(1e-300))
 
 
 class ClampedHessian(NamedTuple):
@@ -244,6 +248,40 @@ def clamp_hessian(J: Tensor, upper: float | None) -> ClampedHessian:
     return ClampedHessian((evecs * evals.clamp_max(upper)[:, None, :]) @ evecs.mT, removed, evals[:, -1])
 
 
+class RewardJets:
+    """The state reward g_s and its x-derivatives up to ``order`` at fixed points X (P, d), for the fit of
+    every step n (s = t_{n+1}): evaluated once, per step only when the reward moves with time.
+
+    With ``copies`` G > 1 the rows are laid out G times over (goal-major, (G P, ...)).
+    """
+
+    def __init__(self, problem: Problem, X: Tensor, order: int = 2, copies: int = 1):
+        self.moving = problem.reward_depends_on_time
+        P, d = X.shape
+
+        def jets(times: Tensor) -> list[Tensor]:
+            """g and its derivatives at (s, X) for each s in times: (T, P), (T, P, d), (T, P, d, d)."""
+            ts = times.repeat_interleave(P)
+            out = jet(lambda x: problem.state_reward(ts, x), X.repeat(times.shape[0], 1), order)
+            return [g.reshape(-1, P, *[d] * k) for k, g in enumerate(out)]
+
+        if self.moving:
+            # Row n holds g at s = t_{n+1}; times are batched in chunks of about 20000 rows so that a
+            # time-varying reward costs a few calls, not one per step.
+            s_times = (torch.arange(problem.n_steps, dtype=X.dtype, device=X.device) + 1) * problem.dt
+            chunks = [jets(c) for c in s_times.split(max(1, 20000 // P))]
+            self.G = [torch.cat(parts) for parts in zip(*chunks)]
+        else:
+            self.G = jets(X.new_zeros(1))
+        if copies > 1:
+            self.G = [t.repeat(1, copies, *[1] * (t.ndim - 2)) for t in self.G]
+
+    def __call__(self, n: int) -> list[Tensor]:
+        """[g_s(X): (P,), its gradient (P, d), ...] for the fit of step n."""
+        i = n if self.moving else 0
+        return [G[i] for G in self.G]
+
+
 class HJBTerms:
     """The problem's terms at fixed collocation points X (P, d), and the Hamiltonian (docs/method.md §2)
 
@@ -259,8 +297,6 @@ class HJBTerms:
     def __init__(self, problem: Problem, X: Tensor, copies: int = 1):
         self.problem, self.X = problem, X
         self.stochastic = problem.stochastic
-        P, d = X.shape
-        N, dt = problem.n_steps, problem.dt
         q_inv = torch.linalg.inv(problem.control_cost)
         self.a0, self.a1, self.a2 = jet(problem.drift, X, 2)
         self.M0, self.M1, self.M2 = jet(
@@ -268,21 +304,7 @@ class HJBTerms:
         )
         if self.stochastic:
             self.D0, self.D1, self.D2 = jet(lambda x: problem.diffusion(x) @ problem.diffusion(x).mT, X, 2)
-
-        def reward_jets(times: Tensor) -> list[Tensor]:
-            """g, its gradient and Hessian at (s, X) for each s in times: (T, P), (T, P, d), (T, P, d, d)."""
-            ts = times.repeat_interleave(P)
-            g0, g1, g2 = jet(lambda x: problem.state_reward(ts, x), X.repeat(times.shape[0], 1), 2)
-            return [g0.reshape(-1, P), g1.reshape(-1, P, d), g2.reshape(-1, P, d, d)]
-
-        if problem.reward_depends_on_time:
-            # Row n holds g at s = t_{n+1}, the time the fit of step n reads; times are batched in chunks of
-            # about 20000 rows so that a time-varying reward costs a few calls, not one per step.
-            s_times = (torch.arange(N, dtype=X.dtype, device=X.device) + 1) * dt
-            chunks = [reward_jets(c) for c in s_times.split(max(1, 20000 // P))]
-            self.G = [torch.cat(parts) for parts in zip(*chunks)]
-        else:
-            self.G = reward_jets(X.new_zeros(1))
+        self.reward = RewardJets(problem, X, 2, copies)
         # Terms whose coefficients vanish at every point (zero drift, constant b) are skipped.
         self.has_drift = bool(self.a0.any() or self.a1.any() or self.a2.any())
         self.varying_b = bool(self.M1.any() or self.M2.any())
@@ -291,12 +313,6 @@ class HJBTerms:
             for name in names:
                 t = getattr(self, name)
                 setattr(self, name, t.repeat(copies, *[1] * (t.ndim - 1)))
-            self.G = [t.repeat(1, copies, *[1] * (t.ndim - 2)) for t in self.G]
-
-    def reward(self, n: int) -> list[Tensor]:
-        """[g_s(X): (P,), its gradient (P, d), its Hessian (P, d, d)] for the fit of step n (s = t_{n+1})."""
-        i = n if self.problem.reward_depends_on_time else 0
-        return [G[i] for G in self.G]
 
     def value(self, p0: Tensor, p1: Tensor | None, n: int) -> Tensor:
         """h(X) for the fit of step n: (P,); p1 is needed only with noise."""

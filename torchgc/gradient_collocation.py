@@ -30,7 +30,7 @@ import torch
 from torch import Tensor
 
 from . import sparse
-from ._collocation import Design, DivergenceError, HJBTerms, SolverSettings, clamp_hessian
+from ._collocation import Design, DivergenceError, HJBTerms, RewardJets, SolverSettings, clamp_hessian
 from .basis import MixtureBasis
 from .derivatives import jet
 from .linear_solvers import use_sparse
@@ -152,7 +152,7 @@ class RusanovCollocation:
         if settings.agreement_weight > 0:
             blocks.append(settings.agreement_weight * basis.neighbour_agreement())
         self.design = Design(blocks, P, settings)
-        self.terms = HJBTerms(problem, self.X)
+        self.rewards = RewardJets(problem, self.X, order=1)  # the stencils hold the rest of the Hamiltonian
         self.stencils = StencilHamiltonian(problem, basis, self.X, spacing)
 
     needs_jacobian = False  # value rows only
@@ -166,7 +166,7 @@ class RusanovCollocation:
 
     def step(self, n: int, W: Tensor) -> tuple[Tensor, dict]:
         dt, tau = self.problem.dt, self.problem.discount
-        g1 = self.terms.reward(n)[1]
+        g1 = self.rewards(n)[1]
         p, grad_h, rate = self.stencils.evaluate(W)
         cfl = float(dt * rate)
         substeps = max(1, math.ceil(cfl / self.settings.cfl - 1e-9))

@@ -76,5 +76,6 @@ def solve_config(
         raise ConfigError(f"config key 'solver.method': unknown {s.method!r}; known: {', '.join(sorted(SOLVERS))}")
     solution = solve(solver_problem(cfg, problem), basis, points, solver_settings(s), callback, method=s.method)
     if s.clamp_to_domain:
-        solution.policy.clamp_to(points.amin(0), points.amax(0))
+        for policy in solution.policies:  # one per goal; solution.policy is the first
+            policy.clamp_to(points.amin(0), points.amax(0))
     return solution
