@@ -43,7 +43,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ray-address", metavar="ADDRESS", help="join this Ray cluster instead of a local instance")
     parser.add_argument("overrides", nargs="*", help="dotted config overrides, e.g. solver.ridge=1e-10")
     args = parser.parse_args(argv)
-    if args.sweep:
+    if args.ray_address is not None:
+        from torchgc.experiment.sweep import ray_available
+
+        if not ray_available():
+            print(
+                f'error: --ray-address {args.ray_address}: Ray is not installed; pip install -e ".[ray]"',
+                file=sys.stderr,
+            )
+            return 2
+    if args.sweep and args.evaluate is None:
         return run_sweep(args)
 
     from torchgc.experiment.config import ConfigError, load_config
@@ -51,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     from torchgc.solver import DivergenceError
 
     if args.evaluate is not None:
-        given = [f"--{k.replace('_', '-')}" for k in ("config", "run_dir") if getattr(args, k) is not None]
+        given = [f"--{k.replace('_', '-')}" for k in ("config", "run_dir", "sweep") if getattr(args, k) is not None]
         given += ["overrides"] if args.overrides else []
         if given:
             print(
@@ -106,20 +115,15 @@ def run_sweep(args: argparse.Namespace) -> int:
     from torchgc.experiment.sweep import SweepError, ray_available, sweep
 
     if not ray_available():
-        if args.ray_address is not None:
-            print(
-                f'error: --ray-address {args.ray_address}: Ray is not installed; pip install -e ".[ray]"',
-                file=sys.stderr,
-            )
-            return 2
         print('Ray is not installed (pip install -e ".[ray]"): the runs go one after another in this process')
     try:
-        summary = sweep(args.config, args.overrides, args.sweep, args.run_dir, address=args.ray_address)
+        summary = sweep(
+            args.config or DEFAULT_CONFIG, args.overrides, args.sweep, args.run_dir, address=args.ray_address
+        )
     except (ConfigError, SweepError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    rows = summary["rows"]
-    sweep_dir = Path(rows[0]["run_dir"]).parent
+    rows, sweep_dir = summary["rows"], Path(summary["sweep_dir"])
     print((sweep_dir / "sweep.md").read_text())
     print(f"sweep directory: {sweep_dir} (sweep.md, sweep.json; tensorboard --logdir {sweep_dir})")
     return 0 if all(r["status"] == "ok" for r in rows) else 1

@@ -200,6 +200,8 @@ CONFIG_CASES = [
     ("lq.yaml", ["methods.ilqr.max_iterations=0"], "methods.ilqr.max_iterations"),
     ("lq.yaml", ["methods.ilqr.refine=true", "solver.method=value_collocation"], "methods.ilqr.refine"),
     ("lq.yaml", ["methods.grid_dp.n=[3,3]"], "methods.grid_dp.n"),
+    ("lq.yaml", ["methods.mppi.samples=0"], "methods.mppi.samples"),
+    ("lq.yaml", ["methods.mppi.temperature=-1.0"], "methods.mppi.temperature"),
     ("lq.yaml", ["methods.potential_field={}"], "methods.potential_field"),  # b(x) is not the identity
     ("lq.yaml", ["methods.frozen_obstacles={}"], "methods.frozen_obstacles"),
     ("lq.yaml", ["methods.exact={method: riccati, foo: 1}"], "methods.exact.foo"),
@@ -252,6 +254,7 @@ CLI_CASES = [
     (["--evaluate", "{ws}/earlier", "--config", "{ws}/lq.yaml"], "--config"),
     (["--evaluate", "{ws}/earlier", "evaluation.samples=3"], "overrides"),
     (["--evaluate", "{ws}/earlier", "--run-dir", "{ws}/x"], "--run-dir"),
+    (["--evaluate", "{ws}/earlier", "--sweep", "solver.ridge=1e-10,1e-9"], "--sweep"),
     (["--evaluate", "{ws}/truncated_pt2"], "policy.pt2"),
     (["--evaluate", "{ws}/truncated_metrics"], "metrics.json"),
     (["--evaluate", "{ws}/no_config"], "config.yaml"),

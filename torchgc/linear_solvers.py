@@ -145,7 +145,9 @@ class SparseRidgeSolver:
         r = rhs - self._normal_product(x) - self.rho * x
         z = self._preconditioner[:, None] * r
         p, rz = z, (r * z).sum(0)
-        target = self.cg_tolerance * rhs.norm(dim=0).clamp_min(torch.finfo(rhs.dtype).tiny)
+        # a relative residual below a few ulps is out of reach (float32): stop there instead of at max_iter
+        tolerance = max(self.cg_tolerance, 10 * torch.finfo(rhs.dtype).eps)
+        target = tolerance * rhs.norm(dim=0).clamp_min(torch.finfo(rhs.dtype).tiny)
         n_iter = 0
         for n_iter in range(1, 10 * rhs.shape[0] + 1):  # noqa: B007 (reported below)
             if bool((r.norm(dim=0) <= target).all()):

@@ -11,7 +11,7 @@ from .._checks import matrix
 from ..basis import MixtureBasis, grid
 from ..problem import Problem
 from ..rewards import smoothed
-from ..solver import SOLVERS, Solution, solve
+from ..solver import Solution, solve
 from .config import ConfigError, solver_settings
 
 __all__ = ["config_grid", "basis_and_points", "solver_problem", "solve_config"]
@@ -72,8 +72,6 @@ def solve_config(
     """``torchgc.solve`` as the solver block says: its method and settings, on the problem with its reward
     filtered (solver.reward_smoothing), the policy clamped to the points' box (solver.clamp_to_domain)."""
     s = cfg.solver
-    if s.method not in SOLVERS:
-        raise ConfigError(f"config key 'solver.method': unknown {s.method!r}; known: {', '.join(sorted(SOLVERS))}")
     solution = solve(solver_problem(cfg, problem), basis, points, solver_settings(s), callback, method=s.method)
     if s.clamp_to_domain:
         for policy in solution.policies:  # one per goal; solution.policy is the first

@@ -35,10 +35,9 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import torch
-from omegaconf import DictConfig
 
 from .config import ConfigError, load_config
-from .runner import new_run_dir, run
+from .runner import check_run_dir, new_run_dir, run
 from .validate import validate
 
 __all__ = [
@@ -192,11 +191,6 @@ def _tag(overrides: Sequence[str], limit: int = 60) -> str:
     return tag[:limit].strip("_") or "base"
 
 
-def _check(cfg: DictConfig) -> None:
-    """Everything that can be checked without solving: the runner's whole-config validation."""
-    validate(cfg)
-
-
 def _run_one(job: dict[str, Any]) -> dict[str, Any]:
     """One sweep run (a task): the runner on the job's config; any exception becomes the row's error."""
     row = {k: job[k] for k in ("index", "overrides", "run_dir")}
@@ -232,8 +226,7 @@ def sweep(
     combos = combinations(specs)
     base = load_config(config, overrides)  # the base config's own errors are the caller's, not a row's
     sweep_dir = Path(sweep_dir) if sweep_dir is not None else new_run_dir(base, kind="sweep")
-    if sweep_dir.exists() and any(sweep_dir.iterdir()):
-        raise ConfigError(f"sweep directory {sweep_dir} exists and is not empty; pass another --run-dir")
+    check_run_dir(sweep_dir)
     width = len(str(len(combos) - 1))
     rows: list[dict[str, Any] | None] = []
     jobs = []
@@ -241,7 +234,7 @@ def sweep(
         run_dir = sweep_dir / f"{i:0{width}d}-{_tag(combo)}"
         try:
             cfg = load_config(config, [*overrides, *combo])
-            _check(cfg)
+            validate(cfg)  # everything checkable without solving, before any run starts
         except ConfigError as e:
             rows.append({"index": i, "overrides": combo, "run_dir": str(run_dir), "status": "invalid", "error": str(e)})
             continue
@@ -256,6 +249,7 @@ def sweep(
         "overrides": list(overrides),
         "sweep": list(specs),
         "engine": engine,
+        "sweep_dir": str(sweep_dir),
         "rows": rows,
     }
     write_summary(sweep_dir, summary)

@@ -295,7 +295,8 @@ def with_goals(problem: Problem, config: Config, goals: list[list[float]]) -> Pr
     """``problem`` (built from ``config``) with one terminal reward per end-effector goal in ``goals`` (G, w)
     (``torchgc.rewards.with_goals``): G problems solved in one backward pass."""
     arm = kinematics(config, problem.dtype, problem.device)
-    return rewards.with_goals(problem, goals, torch.tensor(config.goal_weight), arm.end_effector)
+    weight = torch.tensor(config.goal_weight, dtype=problem.dtype, device=problem.device)
+    return rewards.with_goals(problem, goals, weight, arm.end_effector)
 
 
 def clearance(obs, t: Tensor, points: Tensor) -> Tensor:

@@ -12,7 +12,7 @@ from dataclasses import field
 
 from ...baselines.mppi import MPPIController, MPPISettings
 from ...rollout import evaluate
-from ..config import ConfigError
+from ..config import ConfigError, settings_error
 from ..context import MethodResult, RunContext
 
 # The options are MPPISettings' fields (one source of names and defaults).
@@ -21,11 +21,21 @@ Config = dataclasses.make_dataclass(
 )
 
 
-def run(ctx: RunContext, config) -> MethodResult:
+def _settings(config) -> MPPISettings:
+    options = dataclasses.asdict(config)
     try:
-        settings = MPPISettings(**dataclasses.asdict(config))
+        return MPPISettings(**options)
     except ValueError as e:
-        raise ConfigError(f"config block 'methods.mppi': {e}") from None
+        raise settings_error(e, list(options), "methods.mppi") from None
+
+
+def check(ctx: RunContext, config) -> None:
+    """Before any work (experiment/validate.py): the settings, named by their keys."""
+    _settings(config)
+
+
+def run(ctx: RunContext, config) -> MethodResult:
+    settings = _settings(config)
     try:
         controller = MPPIController(ctx.problem, settings)
     except ImportError as e:
@@ -41,4 +51,4 @@ def run(ctx: RunContext, config) -> MethodResult:
     return MethodResult(metrics, ev, controller)
 
 
-__all__ = ["Config", "run"]
+__all__ = ["Config", "check", "run"]
