@@ -302,7 +302,8 @@ def reevaluate(run_dir: str | Path) -> tuple[float, float]:
     if not (run_dir / "policy.pt2").is_file():
         raise ConfigError(f"{run_dir} is not a finished run: policy.pt2 is missing")
     try:
-        cfg = load_config(None, base=cfg)
+        # re-evaluating exports nothing: a run exported to ONNX re-evaluates without the onnx extra
+        cfg = load_config(None, ["export.onnx=false"], base=cfg)
         checked = validate(cfg)
         policy = load_exported(run_dir / "policy.pt2")
     except ValueError as e:
