@@ -10,7 +10,8 @@ a noisy problem), the system's own metrics (goal reached, obstacles touched: its
 solve seconds; a divergence is a row too, with its step. The difference between the first row and the others
 is each key's measured reason.
 
-Writes DIR/config_keys.{md,json} (DIR: benchmarks/results). Wall-clock seconds with one torch thread.
+Writes DIR/config_keys.{md,json} (DIR: benchmarks/results); a run of some configs replaces those in an existing
+file and keeps the others. Wall-clock seconds with one torch thread.
 """
 
 from __future__ import annotations
@@ -106,9 +107,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    begin = time.perf_counter()
     results = {}
     for name in args.configs.split(","):
+        begin = time.perf_counter()
         keys = set_keys(load_config(ROOT / "configs" / f"{name}.yaml"))
         rows = []
         if keys:
@@ -117,20 +118,23 @@ def main(argv: list[str] | None = None) -> None:
             for reset in variants:
                 rows.append(run(name, reset))
                 print(name, json.dumps(rows[-1]), flush=True)
-        results[name] = {"keys": keys, "defaults": defaults_of(keys), "rows": rows}
-    meta = {
-        "seconds": time.perf_counter() - begin,
-        "machine": platform.platform(),
-        "torch": torch.__version__,
-        "threads": 1,
-    }
+        seconds = time.perf_counter() - begin
+        results[name] = {"keys": keys, "defaults": defaults_of(keys), "rows": rows, "seconds": seconds}
+    meta = {"machine": platform.platform(), "torch": torch.__version__, "threads": 1}
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "config_keys.json").write_text(json.dumps({"meta": meta, "configs": results}, indent=1))
+    path = args.out / "config_keys.json"
+    if path.exists():  # a run of some configs replaces those and keeps the others, in CONFIGS order
+        earlier = json.loads(path.read_text())["configs"] | results
+        results = {
+            name: earlier[name]
+            for name in sorted(earlier, key=lambda n: (n not in CONFIGS, CONFIGS.index(n) if n in CONFIGS else 0))
+        }
+    path.write_text(json.dumps({"meta": meta, "configs": results}, indent=1))
     lines = [
         "# Solver keys the experiment configs set beyond the resolution, and what each buys",
         "",
-        f"`python benchmarks/config_keys.py` ({meta['seconds']:.0f} s, one thread, {meta['machine']}). GC solved as "
-        "configured, with every listed key at the library default, and with each key alone at its default.",
+        f"`python benchmarks/config_keys.py` (one thread, {meta['machine']}; each config's seconds in the JSON). GC "
+        "solved as configured, with every listed key at the library default, and with each key alone at its default.",
         "",
         "| config | keys it sets (value; default) | solved with | status | avg reward | metrics | solve s |",
         "|---|---|---|---|---|---|---|",

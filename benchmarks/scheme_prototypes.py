@@ -335,8 +335,9 @@ def main(argv=None):
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    begin, results = time.perf_counter(), {}
+    results, meta = {}, {}
     for name in args.configs.split(","):
+        begin = time.perf_counter()
         _, problem, _, _, starts = setup(name)
         ref, dp_row = reference(name, problem, starts, args.dp_nodes)
         rows = {"grid DP": dp_row}
@@ -349,15 +350,12 @@ def main(argv=None):
             rows[label] = run_prototype(name, cls, options, ref)
             print(name, label, json.dumps(rows[label]), flush=True)
         results[name] = rows
-    meta = {"seconds": time.perf_counter() - begin, "machine": platform.platform(), "dp_nodes": args.dp_nodes}
+        meta[name] = {"seconds": time.perf_counter() - begin, "machine": platform.platform(), "dp_nodes": args.dp_nodes}
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / "scheme_prototypes.json"
     if path.exists():  # a run of some configs replaces those and keeps the others
         earlier = json.loads(path.read_text())
-        meta = earlier["meta"] | {name: meta for name in results}
-        results = earlier["results"] | results
-    else:
-        meta = {name: meta for name in results}
+        meta, results = earlier["meta"] | meta, earlier["results"] | results
     path.write_text(json.dumps({"meta": meta, "results": results}, indent=1))
     lines = [
         "# Backward steps tried for issue 14 (prototypes, not kept)",

@@ -29,17 +29,11 @@ solver:
   # from 0.5 to 32 (wider kernels blur the obstacles, narrower ones give large controls from the local
   # linear models' steep slopes)
   precision: [[324.2277, 0.0], [0.0, 324.2277]]
-  # The obstacle peaks add dt * (Hessian of g) to the target Hessian each step, far above the default
-  # clamp, which would flatten them; a higher clamp and a lighter Jacobian weight keep them.
-  hessian_clamp: 10.0
-  jacobian_weight: 0.25
-  curvature_weight: 0.2
-  # With kernels this narrow neighbouring local models barely overlap and the agreement rows change little.
-  agreement_weight: 0.0
-  # The joint-limit walls (width 0.15) and the obstacles (about 0.2 rad wide in joint space) are no wider
-  # than the spacing 0.157, so the points alias them; the solver sees g filtered by a Gaussian of std 0.05
-  # (a third of the spacing), the evaluation the true reward.
-  reward_smoothing: [0.05]
+  # The Rusanov backward step (docs/scheme.md) with the library's defaults, in place of the clamped
+  # scheme's five tuned keys: the arm's flow is slow (q = 2 I), so its dissipation alpha delta / 2 stays
+  # small beside the obstacles, and it keeps the kinks the Hessian clamp flattens (README, "Solver keys the
+  # configs still set"; benchmarks/results/config_keys.md and scheme_prototypes.md have the measured rows).
+  scheme: lax_friedrichs
 evaluation:
   starts: {low: [0.0, 0.0], high: [3.141592653589793, 3.141592653589793], grid: [15, 15]}
 methods:

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from torchgc import MixtureBasis, grid, solve
+from torchgc import MixtureBasis, SolverSettings, grid, solve
 from torchgc.rewards import with_goals
 from torchgc.systems import build_problem, planar_arm, system_config
 
@@ -37,6 +37,21 @@ def test_point_mass_goals_equal_their_single_goal_solves():
         # for_goal is goal g's own problem: the same terminal reward as the single-goal build
         x = basis.centres
         torch.testing.assert_close(several.for_goal(g).terminal_reward(x), alone.terminal_reward(x))
+
+
+def test_rusanov_goals_equal_their_single_goal_solves():
+    # Each goal is sub-stepped at its own CFL number: here the goals need different numbers of sub-steps.
+    _, problem, basis, _ = problems.point_mass(grid_n=7, horizon=0.3)
+    settings = SolverSettings(scheme="lax_friedrichs")
+    solution = solve(with_goals(problem, GOALS, 10 * torch.eye(2, **F64)), basis, settings=settings)
+    substeps = set()
+    for g, target in enumerate(GOALS):
+        _, alone, _, _ = problems.point_mass(grid_n=7, horizon=0.3, goal=target)
+        single = solve(alone, basis, settings=settings)
+        substeps.add(float(single.diagnostics["substeps"].max()))
+        assert_same_policy(solution.policies[g], single.policy, alone)
+    assert len(substeps) > 1
+    assert float(solution.diagnostics["substeps"].max()) == max(substeps)
 
 
 def test_arm_goals_equal_their_single_goal_solves():

@@ -134,7 +134,9 @@ class RusanovCollocation:
     """The same model fitted to Rusanov targets (numerical_hamiltonian.py, docs/scheme.md): value rows on the
     collocation grid X refined ``settings.refinement`` times per axis (the points ``self.X``), with the
     agreement rows below them, and no Jacobian rows, curvature rows or clamp. A step whose CFL number
-    exceeds ``settings.cfl`` is split into equal sub-steps, each one fit of the same factored design."""
+    exceeds ``settings.cfl`` is split into equal sub-steps, each one fit of the same factored design. G goals
+    (a problem with n_goals = G) share the design, with weights (K, G d) as in GradientCollocation; each
+    goal is sub-stepped at its own CFL number, so its policy is its single-goal solve's."""
 
     method = "gradient collocation (lax_friedrichs)"
     policy_class = GradientPolicy
@@ -142,12 +144,11 @@ class RusanovCollocation:
     def __init__(self, problem: Problem, basis: MixtureBasis, X: Tensor, settings: SolverSettings):
         if basis.degree != 1:
             raise ValueError("solve: gradient collocation needs a degree-1 basis (local linear features)")
-        if problem.n_goals > 1:
-            raise ValueError("solve: the lax_friedrichs scheme solves one goal at a time; pass problem.for_goal(g)")
         self.problem, self.basis, self.settings = problem, basis, settings
         self.X, spacing = refined_grid(X, settings.refinement)
         P, d = self.X.shape
-        self.weight_shape = (basis.n_features, d)
+        self.goals = problem.n_goals
+        self.weight_shape = (basis.n_features, self.goals * d)
         blocks = [basis.features(self.X)]
         if settings.agreement_weight > 0:
             blocks.append(settings.agreement_weight * basis.neighbour_agreement())
@@ -158,13 +159,24 @@ class RusanovCollocation:
     needs_jacobian = False  # value rows only
 
     def field_targets(self, F: Tensor, J: Tensor | None = None) -> Tensor:
-        """The right-hand side for a field with values F (P, d) at the refined points ``self.X``."""
+        """The right-hand side for a field with values F (P, G d) at the refined points ``self.X`` (column
+        g d + i: goal g's component i)."""
         return self.design.targets(F)
 
     def terminal(self) -> tuple[Tensor, dict]:
-        return self.field_targets(jet(self.problem.terminal_reward, self.X, 1)[1]), {}
+        g1 = jet(self.problem.terminal_reward, self.X, 1)[1]  # (P, d), or (P, G, d) for G goals
+        return self.field_targets(g1.reshape(self.X.shape[0], -1)), {}
 
     def step(self, n: int, W: Tensor) -> tuple[Tensor, dict]:
+        # Goals share the design and the state reward; each goal (its d columns of W) is stepped and
+        # sub-stepped at its own CFL number, so that its policy is that of its own single-goal solve.
+        d = self.X.shape[1]
+        steps = [self._step(n, W[:, g * d : (g + 1) * d]) for g in range(self.goals)]
+        info = {"cfl": max(i["cfl"] for _, i in steps), "substeps": max(i["substeps"] for _, i in steps)}
+        return torch.cat([F for F, _ in steps], 1), info
+
+    def _step(self, n: int, W: Tensor) -> tuple[Tensor, dict]:
+        """The targets (P, d) of one goal's field W (K, d) and its CFL diagnostics."""
         dt, tau = self.problem.dt, self.problem.discount
         g1 = self.rewards(n)[1]
         p, grad_h, rate = self.stencils.evaluate(W)
