@@ -86,6 +86,20 @@ def gap(reference: float, reward: float | None) -> dict:
     return {"gap": reference - reward, "gap_percent": 100.0 * (reference - reward) / abs(reference)}
 
 
+def grid_dp_runs(cfg, problem, sys_cfg, starts, nodes) -> list[tuple[dict, object]]:
+    """The grid DP at each of ``nodes`` per axis as the runner's grid_dp method runs it (the config's
+    methods.grid_dp options, rolled out from ``starts`` with the config's samples and seed): for each, its
+    metrics (avg_reward, solve_seconds, eval_seconds, grid, outside_fraction) and the solved GridDP."""
+    e = cfg.evaluation
+    ctx = RunContext(cfg, problem, sys_cfg, starts, e.samples, e.seed, None, Path(tempfile.mkdtemp()), None)
+    options = OmegaConf.to_container(cfg.methods.get("grid_dp") or OmegaConf.create({}))
+    runs = []
+    for n in nodes:
+        result = run_method("grid_dp", options | {"n": [n, n]}, ctx)
+        runs.append((result.metrics, result.controller.dp))
+    return runs
+
+
 def scenario(label: str, spec: Scenario, overrides: list[str], dp_nodes: list[int], resolutions, max_solve) -> dict:
     path = ROOT / "configs" / f"{spec.config}.yaml"
     cfg = load_config(path, overrides)
@@ -103,14 +117,10 @@ def scenario(label: str, spec: Scenario, overrides: list[str], dp_nodes: list[in
     out: dict = {"scenario": label, "config": spec.config, "overrides": list(overrides), "dp": [], "rows": []}
     print(f"== {label} ({spec.config}): {problem.n_steps} steps", flush=True)
 
-    ctx = RunContext(cfg, problem, sys_cfg, starts, e.samples, e.seed, None, Path(tempfile.mkdtemp()), None)
-    options = OmegaConf.to_container(cfg.methods.get("grid_dp") or OmegaConf.create({}))
     dps = []
-    for n in dp_nodes:
-        result = run_method("grid_dp", options | {"n": [n, n]}, ctx)
-        m = result.metrics
+    for n, (m, dp) in zip(dp_nodes, grid_dp_runs(cfg, problem, sys_cfg, starts, dp_nodes)):
         out["dp"].append({k: m[k] for k in ("avg_reward", "solve_seconds", "eval_seconds", "grid", "outside_fraction")})
-        dps.append(result.controller.dp)
+        dps.append(dp)
         print(
             f"  grid DP {n}^2: {m['avg_reward']:.6g} ({m['solve_seconds']:.1f} s solve), "
             f"{100 * m['outside_fraction']:.2f} % of states outside",

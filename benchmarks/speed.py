@@ -13,8 +13,10 @@ scenario A's solve, and gradient collocation against the grid DP on A, B and C (
    policy's largest relative error against the dense basis's at the starts, the average reward, the solve
    seconds with the dense and the sparse solve.
 3. scenario_a: scenario A's solve (setup + pass) with the config as it is, best of 3.
-4. grid_dp: on A, B and C (configs point_mass_u, arm_2dof, pendulum) the solve seconds and average reward of
-   gradient collocation at the config's resolution against the in-project grid DP at --dp-nodes per axis.
+4. grid_dp: on A, B and C (configs point_mass_u, arm_2dof, pendulum_reference) the solve seconds and average
+   reward of gradient collocation at the config's resolution against the in-project grid DP at each of
+   --dp-nodes per axis (convergence.grid_dp_runs: the runner's grid_dp method, its config options, the same
+   evaluation), and the coarsest DP at least as good as GC: the time it takes the DP to match GC.
 
 Writes benchmarks/results/speed.md and .json (or --out DIR; speed_cuda.* for a CUDA device); a run of some
 sections replaces those sections of an existing file and keeps the others. Wall-clock seconds with one torch
@@ -30,25 +32,27 @@ import platform
 import resource
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from torchgc.baselines.grid_dp import solve_grid_dp  # noqa: E402
+from convergence import grid_dp_runs  # noqa: E402
+
 from torchgc.basis import MixtureBasis, grid  # noqa: E402
 from torchgc.experiment.build import basis_and_points, solve_config  # noqa: E402
 from torchgc.experiment.config import load_config  # noqa: E402
-from torchgc.experiment.methods import grid_dp as grid_dp_method  # noqa: E402
 from torchgc.problem import Problem  # noqa: E402
 from torchgc.rollout import evaluate  # noqa: E402
 from torchgc.solver import SolverSettings, solve  # noqa: E402
 from torchgc.systems import build_problem, system_config  # noqa: E402
 
-SCENARIOS = {"A": "point_mass_u", "B": "arm_2dof", "C": "pendulum"}
+# C's reference config is pendulum.yaml with the DP's grid widened (methods.grid_dp), the same GC solve.
+GRID_DP_SCENARIOS = {"A": "point_mass_u", "B": "arm_2dof", "C": "pendulum_reference"}
+DP_NODES = (11, 16, 21, 31, 41, 61, 81, 121)
 
 
 def point_mass(d: int, horizon: float, dtype, device) -> Problem:
@@ -177,35 +181,50 @@ def scenario_a(args) -> dict:
 
 
 def versus_grid_dp(args) -> list[dict]:
+    """GC at the config's resolution against the grid DP at each of --dp-nodes per axis: the coarsest DP whose
+    average reward is at least GC's (what it costs the DP to match GC) and the finest (the converged one)."""
     rows = []
-    for label, name in SCENARIOS.items():
+    for label, name in GRID_DP_SCENARIOS.items():
         cfg, problem, basis, points, starts = config_setup(name, args.device)
+        e = cfg.evaluation
         solve_config(cfg, problem, basis, points)  # warm-up
         sol = solve_config(cfg, problem, basis, points)
-        gc = evaluate(problem, sol.policy, starts)
-        low, high = starts.min(0).values, starts.max(0).values
-        pad = grid_dp_method.Config.margin * (high - low)
-        options = cfg.methods.get("grid_dp", {}) if "methods" in cfg else {}
-        low = list(options.get("low") or (low - pad).tolist())
-        high = list(options.get("high") or (high + pad).tolist())
-        begin = time.perf_counter()
-        dp = solve_grid_dp(problem, low, high, [args.dp_nodes] * 2)
-        dp_seconds = time.perf_counter() - begin
-        ref = evaluate(problem, dp.policy, starts)
+        gc = evaluate(problem, sol.policy, starts, e.samples, e.seed)
+        sys_cfg = system_config(cfg.problem.system, cfg.problem)
+        dp = []
+        for n, (m, _) in zip(args.dp_nodes, grid_dp_runs(cfg, problem, sys_cfg, starts, args.dp_nodes)):
+            dp.append({"nodes": n, **{k: m[k] for k in ("solve_seconds", "avg_reward", "outside_fraction")}})
+            print(json.dumps({"scenario": label, **dp[-1]}), flush=True)
+        as_good = [r for r in dp if r["avg_reward"] >= gc.avg_reward]
+        match = min(as_good, key=lambda r: r["nodes"]) if as_good else None
+        finest = max(dp, key=lambda r: r["nodes"])
         row = {
             "scenario": label,
             "config": name,
             "gc_grid": list(cfg.solver.centres.grid),
             "gc_solve_seconds": sol.solve_seconds,
             "gc_avg_reward": gc.avg_reward,
-            "dp_nodes": args.dp_nodes,
-            "dp_solve_seconds": dp_seconds,
-            "dp_avg_reward": ref.avg_reward,
-            "speedup": dp_seconds / sol.solve_seconds,
+            "dp": dp,
+            # every DP row at least as good as GC: the coarsest of the ladder is the match, and may be better
+            "every_dp_as_good": len(as_good) == len(dp),
+            "match_nodes": match and match["nodes"],
+            "match_ratio": match and match["solve_seconds"] / sol.solve_seconds,
+            "finest_nodes": finest["nodes"],
+            "finest_ratio": finest["solve_seconds"] / sol.solve_seconds,
         }
         rows.append(row)
-        print(json.dumps(row), flush=True)
+        print(json.dumps({k: v for k, v in row.items() if k != "dp"}), flush=True)
     return rows
+
+
+def provenance(results: dict, name: str) -> list[str]:
+    """The line saying when a section was measured: its commit and the load average at its start."""
+    m = results.get("measured", {}).get(name)
+    if m is None:
+        return []
+    if "note" in m:
+        return [f"Measured {m['note']}.", ""]
+    return [f"Measured at commit {m['commit']}, load average {m['load_average']:.1f} at the start.", ""]
 
 
 def markdown(results: dict) -> str:
@@ -220,6 +239,7 @@ def markdown(results: dict) -> str:
         out += [
             "## Dense against sparse (kinematic point mass, n^d centres = collocation points, 20 steps)",
             "",
+            *provenance(results, "scaling"),
             "Peak GB: the resident set (CPU) above the process's level after imports and a warm-up solve (0 where it "
             "stayed below it), or the CUDA allocator's peak.",
             "",
@@ -240,6 +260,7 @@ def markdown(results: dict) -> str:
         out += [
             "## Truncation tolerance on scenario A (13x13 centres, S = I/2.5, 500 steps)",
             "",
+            *provenance(results, "truncation"),
             "| tol | solver | window | policy error vs dense | avg reward | solve s | setup s |",
             "|---|---|---|---|---|---|---|",
         ]
@@ -254,6 +275,7 @@ def markdown(results: dict) -> str:
         out += [
             "## Scenario A solve (configs/point_mass_u.yaml as it is)",
             "",
+            *provenance(results, "scenario_a"),
             f"Best of 3 after a warm-up solve: {a['solve_seconds']:.3f} s, of which setup {a['setup_seconds']:.3f} s "
             f"(first solve in the process {a['first_solve']:.3f} s).",
             "",
@@ -262,14 +284,39 @@ def markdown(results: dict) -> str:
         out += [
             "## Gradient collocation against the grid DP",
             "",
-            "| scenario | GC grid | GC solve s | GC avg reward | DP nodes | DP solve s | DP avg reward | DP s / GC s |",
-            "|---|---|---|---|---|---|---|---|",
+            *provenance(results, "grid_dp"),
+            "GC at the config's resolution; the grid DP (the runner's grid_dp method with the config's options) at a "
+            "ladder of nodes per axis, rolled out from the config's starts like GC. Match: the coarsest DP whose "
+            "average reward is at least GC's, what it costs the DP to equal GC; finest: the converged DP.",
+            "",
+            "| scenario | GC grid | GC solve s | GC avg reward | match: DP nodes | its solve s | its avg reward "
+            "| DP s / GC s | finest DP nodes | its solve s | its avg reward | DP s / GC s |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for r in results["grid_dp"]:
+            by_nodes = {d["nodes"]: d for d in r["dp"]}
+            f = by_nodes[r["finest_nodes"]]
+            if r["match_nodes"] is None:
+                match = "no DP of the ladder as good | | | "
+            else:
+                m = by_nodes[r["match_nodes"]]
+                note = " (coarsest run; every DP as good)" if r["every_dp_as_good"] else ""
+                match = (
+                    f"{m['nodes']}{note} | {m['solve_seconds']:.2f} | {m['avg_reward']:.4f} | {r['match_ratio']:.3g}"
+                )
             out.append(
                 f"| {r['scenario']} | {r['gc_grid']} | {r['gc_solve_seconds']:.3f} | {r['gc_avg_reward']:.4f} | "
-                f"{r['dp_nodes']} | {r['dp_solve_seconds']:.2f} | {r['dp_avg_reward']:.4f} | {r['speedup']:.1f} |"
+                f"{match} | {f['nodes']} | {f['solve_seconds']:.2f} | {f['avg_reward']:.4f} | {r['finest_ratio']:.3g} |"
             )
+        out += ["", "The DP's ladder (solve seconds, average reward, share of its states outside its grid):", ""]
+        out += ["| scenario | DP nodes | solve s | avg reward | outside | reward >= GC |", "|---|---|---|---|---|---|"]
+        for r in results["grid_dp"]:
+            for d in r["dp"]:
+                good = "yes" if d["avg_reward"] >= r["gc_avg_reward"] else "no"
+                out.append(
+                    f"| {r['scenario']} | {d['nodes']} | {d['solve_seconds']:.2f} | {d['avg_reward']:.4f} | "
+                    f"{100 * d['outside_fraction']:.2f} % | {good} |"
+                )
         out.append("")
     return "\n".join(out)
 
@@ -283,7 +330,7 @@ def main() -> None:
     parser.add_argument("--cg-max-features", type=int, default=2000)
     parser.add_argument("--sh2-4d", type=float, default=3.0, help="S h^2 of the 4-D point")
     parser.add_argument("--tol-4d", type=float, default=1e-2, help="truncation of the 4-D point")
-    parser.add_argument("--dp-nodes", type=int, default=121)
+    parser.add_argument("--dp-nodes", type=int, nargs="+", default=list(DP_NODES), help="the grid DP's ladder")
     parser.add_argument("--point-timeout", type=float, default=1800.0)
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
     parser.add_argument("--one", help=argparse.SUPPRESS)
@@ -302,7 +349,10 @@ def main() -> None:
     path = args.out / f"{stem}.json"
     # sections run separately are merged into the existing file, so that each table keeps its own run
     results = {**(json.loads(path.read_text()) if path.exists() else {}), **results}
+    measured = results.setdefault("measured", {})
     for name in args.sections.split(","):
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True)
+        measured[name] = {"commit": commit.stdout.strip(), "load_average": os.getloadavg()[0]}
         results[name] = sections[name](args)
         path.write_text(json.dumps(results, indent=2) + "\n")
         (args.out / f"{stem}.md").write_text(markdown(results) + "\n")

@@ -190,6 +190,39 @@ def test_clamp_reports_what_it_removes_from_each_point():
     assert not unclamped.removed.any() and torch.allclose(unclamped.hessian, J, atol=1e-12)
 
 
+def test_closed_form_2x2_clamp_equals_the_eigendecomposition():
+    """The 2-D clamp (closed form) against eigh's, on random matrices and on repeated and nearly repeated
+    eigenvalues on either side of the bound, both above it, diagonal and large entries."""
+    g = torch.Generator().manual_seed(1)
+    special = torch.tensor(
+        [
+            [[3.0, 0.0], [0.0, 3.0]],  # repeated, above the bound
+            [[-1.0, 0.0], [0.0, -1.0]],  # repeated, below
+            [[1.0, 0.0], [0.0, 1.0]],  # repeated, at the bound
+            [[2.0, 1e-9], [1e-9, 2.0]],  # nearly repeated, above
+            [[1.0 + 1e-12, 0.0], [0.0, 1.0 - 1e-12]],  # nearly repeated, straddling the bound
+            [[0.0, 5.0], [3.0, 0.0]],  # non-symmetric input
+            [[1e6, 2.0], [2.0, -1e6]],
+        ],
+        dtype=torch.float64,
+    )
+    J = torch.cat([3 * torch.randn(500, 2, 2, dtype=torch.float64, generator=g), special])
+    Js = 0.5 * (J + J.mT)
+    evals, evecs = torch.linalg.eigh(Js)
+    scale = Js.abs().amax((1, 2))[:, None, None].clamp_min(1.0)
+    for upper in (1.0, 0.0, -4.0, None):
+        clamped = clamp_hessian(J, upper)
+        cut = evals if upper is None else evals.clamp_max(upper)
+        expected = (evecs * cut[:, None, :]) @ evecs.mT
+        assert ((clamped.hessian - expected).abs() / scale).max() < 1e-14
+        assert torch.allclose(clamped.top, evals[:, -1], rtol=0, atol=1e-15 * float(scale.max()))
+        removed = torch.zeros(len(J), dtype=torch.float64) if upper is None else (evals - upper).clamp_min(0).sum(-1)
+        assert torch.allclose(clamped.removed, removed, rtol=0, atol=1e-9)
+    # a point with nothing above the bound keeps its symmetrised Hessian exactly
+    below = evals[:, -1] <= 1.0
+    assert torch.equal(clamp_hessian(J, 1.0).hessian[below], Js[below])
+
+
 def test_clamp_acts_on_the_ridge_of_an_obstacle_centred_on_a_collocation_point():
     """A bump's centre is a trough of v (a kink where escapes to either side part): its target Hessian is
     positive there, and that point is where the clamp removes most."""

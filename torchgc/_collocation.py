@@ -5,10 +5,12 @@ Notation: problem.py. A scheme (gradient_collocation.py, value_collocation.py) s
 
     design         the stacked rows of its least-squares fit at the fixed collocation points X: (P, d)
     terminal()     the targets Y (R, n_out) of the fit at t_N, from g_T
-    step(n, W)     the targets at t_n from the weights W of t_{n+1}
+    evaluate(W)    the fitted target rows of A W, for the fit's residual, and what ``step`` needs of W (the
+                   fitted field at the points: one product serves both)
+    step(n, E)     the targets at t_n from the evaluation E of the weights W of t_{n+1}
 
-and ``backward_pass`` runs W_N = fit(terminal()), W_n = fit(step(n, W_{n+1})) for n = N-1 .. 0, checking
-each fit and watching the weights for divergence. The design is the same at every step, so it is factored
+and ``backward_pass`` runs W_N = fit(terminal()), W_n = fit(step(n, evaluate(W_{n+1}))) for n = N-1 .. 0,
+checking each fit and watching the weights for divergence. The design is the same at every step, so it is factored
 once (Sec. V) and each fit is one matrix product. A design given as one sparse matrix (a compact-support basis,
 sparse.py) is solved by linear_solvers.SparseRidgeSolver instead: its normal matrix factored once by a sparse
 Cholesky, or warm-started conjugate gradients (SolverSettings.linear_solver).
@@ -27,10 +29,12 @@ from torch import Tensor
 from .derivatives import jet
 from .linear_solvers import LINEAR_SOLVERS, SparseRidgeSolver
 from .problem import Problem, ProblemShapeError
+from .sparse import quiet_csr
 
 __all__ = [
     "SolverSettings",
     "DivergenceError",
+    "FixedMatrix",
     "Design",
     "HJBTerms",
     "RewardJets",
@@ -152,6 +156,19 @@ class SolverSettings:
             raise ValueError(f"SolverSettings: refinement must be an integer >= 1, got {self.refinement!r}")
 
 
+class FixedMatrix:
+    """A fixed matrix M (R, K), dense or sparse, applied at every step to right-hand sides W (K, n) of a few
+    columns: ``M(W)`` is M @ W. A dense M is held as M' (row-major) and applied as (W' M')', which reads M'
+    row by row; with a few columns the CPU's BLAS does that faster than M @ W (the same sums)."""
+
+    def __init__(self, M: Tensor):
+        self.sparse = M.layout != torch.strided  # COO or CSR
+        self.matrix = M if self.sparse else M.mT.contiguous()
+
+    def __call__(self, W: Tensor) -> Tensor:
+        return self.matrix @ W if self.sparse else (W.mT @ self.matrix).mT
+
+
 class Design:
     """The stacked design matrix A (R, K) at fixed collocation points and its ridge-regularised solve.
 
@@ -159,20 +176,24 @@ class Design:
     regularising rows with target 0, so the cached solve keeps only the target rows' columns of its (K, R)
     solve matrix: less to form and to multiply each step. ``blocks`` may be one sparse (R, K) matrix
     (sparse.py): it is then solved by a SparseRidgeSolver, which reports no spectrum (condition_number nan,
-    effective_rank None).
+    effective_rank None). Otherwise the design is dense, and a sparse block among several (the agreement
+    rows, MixtureBasis.neighbour_agreement(sparse=True)) adds its share of the normal matrix A'A at the cost
+    of its nonzeros.
     """
 
     def __init__(self, blocks: list[Tensor], n_target_rows: int, settings: SolverSettings):
-        self.A = blocks[0] if len(blocks) == 1 else torch.cat(blocks, dim=0)
         self.n_target_rows = n_target_rows
         self.factorization = settings.factorization
         self.sparse_solver = None
-        if self.A.is_sparse:
+        if len(blocks) == 1 and blocks[0].is_sparse:
+            self.A = blocks[0]
             method = "cg" if settings.linear_solver == "cg" else "sparse"
             self.sparse_solver = SparseRidgeSolver(self.A, settings.ridge, method, n_target_rows)
             self.condition_number, self.effective_rank = float("nan"), None
             return
-        normal = self.A.mT @ self.A
+        self.A = torch.cat([B.to_dense() if B.is_sparse else B for B in blocks])
+        with quiet_csr():
+            normal = sum((B.mT @ B).to_dense() if B.is_sparse else B.mT @ B for B in blocks)
         evals, evecs = torch.linalg.eigh(normal)
         top = evals[-1]
         rho = settings.ridge * top
@@ -182,7 +203,7 @@ class Design:
         self.effective_rank = int((evals > max(float(rho), float(top) * torch.finfo(top.dtype).eps)).sum())
         if self.factorization == "cached":
             A_target = self.A[:n_target_rows]
-            self.solve_matrix = (evecs / (evals + rho)) @ (evecs.mT @ A_target.mT)  # (K, n_target_rows)
+            self.solve_matrix = FixedMatrix((evecs / (evals + rho)) @ (evecs.mT @ A_target.mT))  # (K, n_target_rows)
         else:
             eye = torch.eye(self.A.shape[1], dtype=self.A.dtype, device=self.A.device)
             self.A_ridge = torch.cat([self.A, torch.sqrt(rho) * eye])
@@ -204,15 +225,18 @@ class Design:
         if self.sparse_solver is not None:
             return self.sparse_solver.solve(Y)
         if self.factorization == "cached":
-            return self.solve_matrix @ Y
+            return self.solve_matrix(Y)
         Y_ridge = torch.cat([Y, Y.new_zeros(self.n_rows - Y.shape[0] + self.A.shape[1], Y.shape[1])])
         return torch.linalg.lstsq(self.A_ridge, Y_ridge, driver="gelsd" if Y.device.type == "cpu" else None).solution
 
+    def fitted(self, W: Tensor) -> Tensor:
+        """The target rows of A W, (n_target_rows, n_out)."""
+        r = self.n_target_rows
+        return self.sparse_solver.product(W, r) if self.sparse_solver is not None else self.A[:r] @ W
+
     def residual(self, W: Tensor, Y: Tensor) -> float:
         """The relative residual of the target rows."""
-        r = self.n_target_rows
-        fitted = self.sparse_solver.product(W, r) if self.sparse_solver is not None else self.A[:r] @ W
-        return float((fitted - Y).norm() / Y.norm().clamp_min(1e-300))
+        return float((self.fitted(W) - Y).norm() / Y.norm().clamp_min(1e-300))
 
 
 class ClampedHessian(NamedTuple):
@@ -227,7 +251,7 @@ class ClampedHessian(NamedTuple):
         """The fit's diagnostics: largest eigenvalue, share of points changed, per-point removal."""
         return {
             "max_hessian_eigenvalue": float(self.top.max()),
-            "clamped_fraction": float((self.removed > 0).to(self.top.dtype).mean()),
+            "clamped_fraction": int(torch.count_nonzero(self.removed)) / self.removed.shape[0],
             "clamp_removed": self.removed,
         }
 
@@ -238,14 +262,39 @@ def clamp_hessian(J: Tensor, upper: float | None) -> ClampedHessian:
 
     The target value Hessian grows like a Riccati equation where the value has a convex kink; capping its
     eigenvalues keeps the pass finite, at the price of the curvature it removes (reported per point).
-    Negative definite Hessians, e.g. every linear-quadratic one, are returned unchanged.
+    Negative definite Hessians, e.g. every linear-quadratic one, are returned unchanged. In 2-D the
+    eigenvalues and the clamp are closed-form (``_clamp_2x2``), elsewhere from ``torch.linalg.eigh``.
     """
     Js = 0.5 * (J + J.mT)
+    if Js.shape[-1] == 2:
+        return _clamp_2x2(Js, upper)
     evals, evecs = torch.linalg.eigh(Js)
     if upper is None:
         return ClampedHessian(Js, evals.new_zeros(evals.shape[0]), evals[:, -1])
     removed = (evals - upper).clamp_min(0.0).sum(-1)
     return ClampedHessian((evecs * evals.clamp_max(upper)[:, None, :]) @ evecs.mT, removed, evals[:, -1])
+
+
+def _clamp_2x2(Js: Tensor, upper: float | None) -> ClampedHessian:
+    """``clamp_hessian`` of symmetric 2 x 2 matrices Js = [[a, b], [b, c]] in closed form.
+
+    The eigenvalues are m -+ r, m = (a + c) / 2, r = hypot((a - c) / 2, b); with e_k = max(0, lambda_k -
+    upper) the clamped matrix is Js - e_1 v_1 v_1' - e_2 v_2 v_2' = Js - e_1 I - (e_2 - e_1) v_2 v_2', and
+    v_2 v_2' = (Js - lambda_1 I) / (2 r). Where e_2 > e_1 the eigenvalues differ (r > 0); where r = 0, Js =
+    m I and Js - lambda_1 I is exactly 0, so the quotient is 0 whatever it is divided by. The error is a
+    round-off of the entries' size, eigenvectors never formed, and a point with nothing to clamp keeps Js
+    exactly.
+    """
+    m = 0.5 * (Js[:, 0, 0] + Js[:, 1, 1])
+    r = torch.hypot(0.5 * (Js[:, 0, 0] - Js[:, 1, 1]), Js[:, 0, 1])
+    low, top = m - r, m + r
+    if upper is None:
+        return ClampedHessian(Js, m.new_zeros(m.shape[0]), top)
+    e_low, e_top = (low - upper).clamp_min(0.0), (top - upper).clamp_min(0.0)
+    eye = torch.eye(2, dtype=Js.dtype, device=Js.device)
+    coef = (e_top - e_low) / (2 * r).clamp_min(torch.finfo(r.dtype).tiny)
+    hessian = Js - e_low[:, None, None] * eye - coef[:, None, None] * (Js - low[:, None, None] * eye)
+    return ClampedHessian(hessian, e_low + e_top, top)
 
 
 class RewardJets:
@@ -336,10 +385,11 @@ class HJBTerms:
         only with noise."""
         _, g1, g2 = self.reward(n)
         a0, a1, a2, M0, M1, M2 = self.a0, self.a1, self.a2, self.M0, self.M1, self.M2
+        P, d = p0.shape
         Mp1 = M0 @ p1
-        pM0 = (p0[:, None, :] @ M0).squeeze(1)
+        pM0 = p0[:, None, :] @ M0  # (P, 1, d)
         grad_h = g1 + (p0[:, None, :] @ Mp1).squeeze(1)
-        H = g2 + p1.mT @ Mp1 + torch.einsum("Pi,Pijl->Pjl", pM0, p2)
+        H = g2 + p1.mT @ Mp1 + (pM0 @ p2.reshape(P, d, d * d)).reshape(P, d, d)  # sum_i (p'M)_i d_j d_l p_i
         if self.varying_b:
             pM1 = torch.einsum("Pi,Pilj->Plj", p0, M1)
             T = pM1.mT @ p1
@@ -348,7 +398,8 @@ class HJBTerms:
         if self.has_drift:
             grad_h = grad_h + (p0[:, None, :] @ a1).squeeze(1) + (a0[:, None, :] @ p1).squeeze(1)
             ap = a1.mT @ p1
-            H = H + torch.einsum("Pijl,Pi->Pjl", a2, p0) + ap + ap.mT + torch.einsum("Pi,Pijl->Pjl", a0, p2)
+            a2p = (p0[:, None, :] @ a2.reshape(P, d, d * d)).reshape(P, d, d)
+            H = H + a2p + ap + ap.mT + (a0[:, None, :] @ p2.reshape(P, d, d * d)).reshape(P, d, d)
         if self.stochastic:
             D0, D1, D2 = self.D0, self.D1, self.D2
             grad_h = grad_h + 0.5 * (torch.einsum("Pilj,Pil->Pj", D1, p1) + torch.einsum("Pil,Pilj->Pj", D0, p2))
@@ -369,7 +420,9 @@ class Scheme(Protocol):
 
     def terminal(self) -> tuple[Tensor, dict]: ...
 
-    def step(self, n: int, W: Tensor) -> tuple[Tensor, dict]: ...
+    def evaluate(self, W: Tensor) -> tuple[Tensor, object]: ...
+
+    def step(self, n: int, evaluated: object) -> tuple[Tensor, dict]: ...
 
 
 def check_inputs(problem: Problem, basis_dim: int, X: Tensor, like: Tensor, caller: str) -> None:
@@ -384,17 +437,25 @@ def check_inputs(problem: Problem, basis_dim: int, X: Tensor, like: Tensor, call
         raise ProblemShapeError(f"{caller}: basis and collocation points must share dtype and device")
 
 
-def _fit(scheme: Scheme, Y: Tensor, info: dict, n: int, dt: float, max_residual: float) -> tuple[Tensor, dict]:
-    """The checked fit of targets Y at step n: finite targets and weights, residual within max_residual."""
+def _fit(scheme: Scheme, Y: Tensor, info: dict, n: int, dt: float, max_residual: float) -> tuple[Tensor, object, dict]:
+    """The checked fit of targets Y at step n: finite targets and weights, residual within max_residual.
+    Returns the weights, the scheme's evaluation of them (for the next step) and the fit's diagnostics.
+
+    Finiteness is read off the norms the diagnostics need anyway: a norm is finite exactly when every entry is
+    (and the entries are below the square root of the dtype's largest number, beyond which the pass has
+    diverged in any case)."""
     t_n = n * dt
-    if not torch.isfinite(Y).all():
+    target_norm = float(Y.norm())
+    if not math.isfinite(target_norm):
         raise DivergenceError(
             n, t_n, "non-finite targets: the dynamics, rewards or the previous fit gave NaN/inf", scheme.method
         )
     W = scheme.design.solve(Y)
-    if not torch.isfinite(W).all():
+    weight_norm = float(W.norm())
+    if not math.isfinite(weight_norm):
         raise DivergenceError(n, t_n, "the least-squares fit returned non-finite weights", scheme.method)
-    residual = scheme.design.residual(W, Y)
+    fitted, evaluated = scheme.evaluate(W)
+    residual = float((fitted - Y).norm()) / max(target_norm, 1e-300)
     if residual > max_residual:
         raise DivergenceError(
             n,
@@ -403,7 +464,7 @@ def _fit(scheme: Scheme, Y: Tensor, info: dict, n: int, dt: float, max_residual:
             f"{max_residual}); the design is singular or the targets are not representable",
             scheme.method,
         )
-    return W, info | {"residual": residual, "weight_norm": float(W.norm())}
+    return W, evaluated, info | {"residual": residual, "weight_norm": weight_norm}
 
 
 def backward_pass(
@@ -422,13 +483,13 @@ def backward_pass(
     N, dt = problem.n_steps, problem.dt
     like = scheme.X  # dense, unlike a sparse design
     weights = like.new_empty(N + 1, *scheme.weight_shape)
-    diag: dict[str, Tensor] = {}
+    diag: dict[str, list[float]] = {}
     clamp_removed = None
-    W, info = _fit(scheme, *scheme.terminal(), N, dt, settings.max_residual)
+    W, evaluated, info = _fit(scheme, *scheme.terminal(), N, dt, settings.max_residual)
     reference_norm = info["weight_norm"]
     for n in range(N, -1, -1):
         if n < N:
-            W, info = _fit(scheme, *scheme.step(n, weights[n + 1]), n, dt, settings.max_residual)
+            W, evaluated, info = _fit(scheme, *scheme.step(n, evaluated), n, dt, settings.max_residual)
             if n == N - 1:
                 reference_norm = max(reference_norm, info["weight_norm"])
             elif info["weight_norm"] > settings.max_growth * max(reference_norm, torch.finfo(like.dtype).tiny):
@@ -450,8 +511,11 @@ def backward_pass(
         removed = info.pop("clamp_removed", None)
         if removed is not None:
             clamp_removed = removed if clamp_removed is None else clamp_removed + removed
-        for key, value in info.items():
-            diag.setdefault(key, torch.zeros(N + 1, dtype=torch.float64))[n] = value
+        for key, value in info.items():  # a key missing at some step (the terminal fit's cfl) reads 0 there
+            if key not in diag:
+                diag[key] = [0.0] * (N + 1)
+            diag[key][n] = value
         if callback is not None:
             callback(n, info)
-    return weights, diag, clamp_removed
+    diagnostics = {key: torch.tensor(values, dtype=torch.float64) for key, values in diag.items()}
+    return weights, diagnostics, clamp_removed

@@ -16,7 +16,7 @@ import torch
 from torch import Tensor
 from torch.func import jvp
 
-__all__ = ["jet"]
+__all__ = ["jet", "distinct_derivatives"]
 
 
 def _partial(f: Callable[[Tensor], Tensor], j: int) -> Callable[[Tensor], Tensor]:
@@ -50,3 +50,14 @@ def jet(f: Callable[[Tensor], Tensor], x: Tensor, order: int) -> list[Tensor]:
                 dn[(...,) + perm] = v
         out.append(dn)
     return out
+
+
+def distinct_derivatives(d: int, n: int, device=None) -> tuple[Tensor, Tensor]:
+    """The distinct n-th derivatives of a smooth function of d variables (sorted multi-indices i_1 <= .. <=
+    i_n): their flat indices into the d^n derivatives of ``jet`` (row-major), and for each of those d^n the
+    position of its distinct one, so that ``full = distinct[..., expand]``."""
+    combos = list(itertools.combinations_with_replacement(range(d), n))
+    position = {c: k for k, c in enumerate(combos)}
+    flat = [sum(i * d ** (n - 1 - t) for t, i in enumerate(c)) for c in combos]
+    expand = [position[tuple(sorted(m))] for m in itertools.product(range(d), repeat=n)]
+    return torch.tensor(flat, device=device), torch.tensor(expand, device=device)

@@ -30,9 +30,9 @@ import torch
 from torch import Tensor
 
 from . import sparse
-from ._collocation import Design, DivergenceError, HJBTerms, RewardJets, SolverSettings, clamp_hessian
+from ._collocation import Design, DivergenceError, FixedMatrix, HJBTerms, RewardJets, SolverSettings, clamp_hessian
 from .basis import MixtureBasis
-from .derivatives import jet
+from .derivatives import distinct_derivatives, jet
 from .linear_solvers import use_sparse
 from .numerical_hamiltonian import StencilHamiltonian, refined_grid
 from .policy import GradientPolicy
@@ -61,13 +61,16 @@ class GradientCollocation:
         self.weight_shape = (basis.n_features, G * d)
         self.decay = 1.0 if problem.discount is None else 1.0 - problem.dt / problem.discount
         stochastic = problem.stochastic
-        order = 3 if stochastic else 2
-        self.n_derivatives = 1 + d + d * d + (d**3 if stochastic else 0)
+        self.order = order = 3 if stochastic else 2
         # The basis and its x-derivatives at the fixed points, stacked so that one product gives p and its
-        # derivatives up to d2 p (d3 p with noise) at X; sparse matrices for a compact-support basis.
+        # derivatives up to d2 p (d3 p with noise) at X; sparse matrices for a compact-support basis. The
+        # stack's rows are derivative-order blocks, point-major within each: [Phi; dPhi; d2Phi (; d3Phi)],
+        # so that its first P (1 + d) rows are the design's target rows without the Jacobian weight; the
+        # higher blocks hold the distinct derivatives only (derivatives.distinct_derivatives).
+        self.distinct = [distinct_derivatives(d, k, X.device) for k in range(order + 1)]
         if use_sparse(basis, settings.linear_solver):
             weights = settings.jacobian_weight, settings.curvature_weight, settings.agreement_weight
-            A, self.Phi_stack = sparse.gradient_design(basis, X, order, *weights)
+            A, Phi_stack = sparse.gradient_design(basis, X, order, *weights, [f for f, _ in self.distinct])
             blocks = [A]
         else:
             Phi = basis.features_jet(X, order)
@@ -76,10 +79,18 @@ class GradientCollocation:
             if settings.curvature_weight > 0:
                 blocks.append(settings.curvature_weight * Phi[2][:, rows, cols].reshape(P * len(rows), -1))
             if settings.agreement_weight > 0:
-                blocks.append(settings.agreement_weight * basis.neighbour_agreement())
-            stack = [Phi[0][:, None], Phi[1]] + [T.reshape(P, d**k, -1) for k, T in enumerate(Phi) if k >= 2]
-            self.Phi_stack = torch.cat(stack, 1).reshape(P * self.n_derivatives, -1)
+                blocks.append(settings.agreement_weight * basis.neighbour_agreement(sparse=True))
+            Phi_stack = torch.cat(
+                [
+                    T.reshape(P, d**k, -1)[:, f].reshape(-1, T.shape[-1])
+                    for k, (T, (f, _)) in enumerate(zip(Phi, self.distinct))
+                ]
+            )
+        self.Phi_stack = FixedMatrix(Phi_stack)
         self.design = Design(blocks, P * (1 + d), settings)
+        # the target rows' weights: 1 on the value rows, the Jacobian weight on the Jacobian rows
+        self.row_weights = X.new_full((P * (1 + d), 1), settings.jacobian_weight)
+        self.row_weights[:P] = 1.0
         self.terms = HJBTerms(problem, X, copies=G)
 
     needs_jacobian = True  # field_targets takes the field's Jacobian too
@@ -106,18 +117,25 @@ class GradientCollocation:
             g1, g2 = (g.transpose(0, 1).reshape(-1, *g.shape[2:]) for g in (g1, g2))
         return self._targets(g1, g2)
 
-    def step(self, n: int, W: Tensor) -> tuple[Tensor, dict]:
+    def evaluate(self, W: Tensor) -> tuple[Tensor, tuple[Tensor, Tensor]]:
+        """The fitted target rows A W (for the residual) and, for ``step``, W with the field's values and
+        derivatives at X, Phi_stack @ W: one product gives both."""
+        fields = self.Phi_stack(W)
+        return self.row_weights * fields[: self.design.n_target_rows], (W, fields)
+
+    def step(self, n: int, evaluated: tuple[Tensor, Tensor]) -> tuple[Tensor, dict]:
         G, (P, d) = self.goals, self.X.shape
         dt, decay = self.problem.dt, self.decay
-        # p and its derivatives at X for every goal: (G P, i, derivative index)
-        p = (self.Phi_stack @ W).reshape(P, self.n_derivatives, G, d).permute(2, 0, 3, 1).reshape(G * P, d, -1)
-        P = G * P
-        p0, p1 = p[:, :, 0], p[:, :, 1 : 1 + d]
-        p2 = p[:, :, 1 + d : 1 + d + d * d].reshape(P, d, d, d)
-        p3 = p[:, :, 1 + d + d * d :].reshape(P, d, d, d, d) if self.problem.stochastic else None
-        grad_h, H = self.terms.gradient(p0, p1, p2, p3, n)
+        W, fields = evaluated
+        # p and its derivatives at X for every goal, goal-major: p0 (G P, i), p1 (G P, i, j), p2 (G P, i, j, l), ..
+        sizes = [P * len(flat) for flat, _ in self.distinct]
+        p0, p1, p2, *p3 = (
+            F.reshape(P, -1, G, d).permute(2, 0, 3, 1)[..., expand].reshape(G * P, d, *[d] * k)
+            for k, (F, (_, expand)) in enumerate(zip(fields.split(sizes), self.distinct))
+        )
+        grad_h, H = self.terms.gradient(p0, p1, p2, p3[0] if p3 else None, n)
         if self.settings.targets == "eulerian":
-            return self._targets(decay * p0 + dt * grad_h, decay * p1 + dt * H)
+            return self._targets((decay * p0).add_(grad_h, alpha=dt), (decay * p1).add_(H, alpha=dt))
         # Semi-Lagrangian: p_s is read at the foot of the characteristic y = x + dt f(x) instead of advected,
         # and the sources stay at x. The discount stays at x too, so that the step is the Riccati recursion
         # exactly on linear-quadratic problems.
@@ -150,7 +168,7 @@ class RusanovCollocation:
         self.weight_shape = (basis.n_features, d)
         blocks = [basis.features(self.X)]
         if settings.agreement_weight > 0:
-            blocks.append(settings.agreement_weight * basis.neighbour_agreement())
+            blocks.append(settings.agreement_weight * basis.neighbour_agreement(sparse=True))
         self.design = Design(blocks, P, settings)
         self.rewards = RewardJets(problem, self.X, order=1)  # the stencils hold the rest of the Hamiltonian
         self.stencils = StencilHamiltonian(problem, basis, self.X, spacing)
@@ -163,6 +181,10 @@ class RusanovCollocation:
 
     def terminal(self) -> tuple[Tensor, dict]:
         return self.field_targets(jet(self.problem.terminal_reward, self.X, 1)[1]), {}
+
+    def evaluate(self, W: Tensor) -> tuple[Tensor, Tensor]:
+        """The fitted target rows, and W itself for ``step``."""
+        return self.design.fitted(W), W
 
     def step(self, n: int, W: Tensor) -> tuple[Tensor, dict]:
         dt, tau = self.problem.dt, self.problem.discount

@@ -62,19 +62,30 @@ def features_jet(basis: MixtureBasis, X: Tensor, order: int) -> list[Triplets]:
 
 
 def gradient_design(
-    basis: MixtureBasis, X: Tensor, order: int, jacobian_weight: float, curvature_weight: float, agreement_weight: float
+    basis: MixtureBasis,
+    X: Tensor,
+    order: int,
+    jacobian_weight: float,
+    curvature_weight: float,
+    agreement_weight: float,
+    distinct: list[Tensor],
 ) -> tuple[Tensor, Tensor]:
     """Gradient collocation's design [Phi; w_j dPhi; w_c d2Phi; w_a D] at X as one sparse (R, K) COO matrix (a
-    weight of 0 leaves its rows out, as SolverSettings' do), and the stacked basis derivatives Phi_stack
-    (m n_derivatives, K) up to ``order``, sparse CSR: the row layouts of the dense GradientCollocation
+    weight of 0 leaves its rows out, as SolverSettings' do), and the stacked basis derivatives Phi_stack up to
+    ``order``, sparse CSR, the derivatives of order n those of the flat indices ``distinct[n]``
+    (derivatives.distinct_derivatives): the row layouts of the dense GradientCollocation
     (gradient_collocation.py)."""
     m, d = X.shape
     K = basis.n_features
     jets = features_jet(basis, X, order)  # order n: (point i, entry e, column, value)
-    offsets = [0, 1, 1 + d, 1 + d + d * d]
-    n_rows = offsets[order + 1] if order < 3 else offsets[3] + d**3
-    stack = [(i * n_rows + offsets[n] + e, col, v) for n, (i, e, col, v) in enumerate(jets)]
-    Phi_stack = to_sparse(*(torch.cat(parts) for parts in zip(*stack)), (m * n_rows, K), csr=True)
+    stack, offset = [], 0
+    for n, ((i, e, col, v), flat) in enumerate(zip(jets, distinct)):
+        position = torch.full((d**n,), -1, dtype=torch.long, device=X.device)  # entry e -> its distinct row
+        position[flat] = torch.arange(len(flat), device=X.device)
+        keep = position[e] >= 0
+        stack.append((offset + i[keep] * len(flat) + position[e[keep]], col[keep], v[keep]))
+        offset += m * len(flat)
+    Phi_stack = to_sparse(*(torch.cat(parts) for parts in zip(*stack)), (offset, K), csr=True)
     (i0, _, c0, v0), (i1, e1, c1, v1) = jets[0], jets[1]
     rows, cols, values = [i0, m + i1 * d + e1], [c0, c1], [v0, jacobian_weight * v1]
     n_design = m * (1 + d)

@@ -100,7 +100,7 @@ class ValueCollocation:
             i, j, l = _unique_triples(d).to(X.device).unbind(1)
             blocks.append(settings.curvature_weight * self.Phi[3][:, i, j, l].reshape(-1, basis.n_features))
         if settings.agreement_weight > 0:
-            blocks.append(settings.agreement_weight * basis.neighbour_agreement())
+            blocks.append(settings.agreement_weight * basis.neighbour_agreement(sparse=True))
         self.design = Design(blocks, P * (1 + d + d * (d + 1) // 2) if self.derivatives else P, settings)
         self.terms = HJBTerms(problem, X)
 
@@ -115,6 +115,10 @@ class ValueCollocation:
 
     def terminal(self) -> tuple[Tensor, dict]:
         return self._targets(*jet(self.problem.terminal_reward, self.X, 2))
+
+    def evaluate(self, W: Tensor) -> tuple[Tensor, Tensor]:
+        """The fitted target rows of the fit's weights W (K, 1), and for ``step`` the weights w (K,)."""
+        return self.design.fitted(W), W[:, 0]
 
     def step(self, n: int, w: Tensor) -> tuple[Tensor, dict]:
         dt, decay, stochastic = self.problem.dt, self.decay, self.problem.stochastic
