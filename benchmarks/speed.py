@@ -52,7 +52,7 @@ from torchgc.systems import build_problem, system_config  # noqa: E402
 
 # C's reference config is pendulum.yaml with the DP's grid widened (methods.grid_dp), the same GC solve.
 GRID_DP_SCENARIOS = {"A": "point_mass_u", "B": "arm_2dof", "C": "pendulum_reference"}
-DP_NODES = (11, 16, 21, 31, 41, 61, 81, 121)
+DP_NODES = (11, 16, 18, 21, 26, 31, 41, 46, 51, 56, 61, 81, 121)  # finer where GC's rewards fall between rungs
 
 
 def point_mass(d: int, horizon: float, dtype, device) -> Problem:

@@ -24,6 +24,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import torch
 from torch import Tensor
 
 from ._collocation import DivergenceError, SolverSettings, backward_pass, check_inputs, clamp_hessian
@@ -105,7 +106,11 @@ def solve(
     check_inputs(problem, basis.dim, X, basis.centres, "solve")
     scheme = SOLVERS[method](problem, basis, X, settings)
     setup_seconds = time.perf_counter() - start
-    weights, diagnostics, removed = backward_pass(problem, scheme, settings, callback)
+    # No autograd runs through the pass: inference mode spares each of its many small operations the
+    # bookkeeping; the results are copied out of it as ordinary tensors.
+    with torch.inference_mode():
+        weights, diagnostics, removed = backward_pass(problem, scheme, settings, callback)
+    weights, removed = weights.clone(), None if removed is None else removed.clone()
     goal_weights = weights.chunk(problem.n_goals, dim=-1) if problem.n_goals > 1 else [weights]
     policies = [
         scheme.policy_class(scheme.basis, w.contiguous(), problem.control_matrix, problem.control_cost, problem.dt)
