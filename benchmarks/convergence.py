@@ -18,7 +18,8 @@ Per scenario (its experiment config, loaded with ``load_config`` and the overrid
    model and rows (``torchgc.baselines.grid_dp.project_onto_basis``) and rolled out with the same evaluation.
 
 Writes DIR/convergence.{md,json,png} (DIR: benchmarks/results, or a temporary directory with --quick unless
---out is given). --quick runs the two coarsest resolutions per scenario and DPs of 21 and 25 nodes per axis.
+--out is given); a run of some scenarios replaces those in an existing report there and keeps the others, each
+with the commit it was measured at. --quick runs the two coarsest resolutions per scenario and DPs of 21 and 25 nodes per axis.
 Timings are wall-clock with one torch thread; on a shared machine they are noisy.
 """
 
@@ -188,8 +189,13 @@ def markdown(report: dict) -> str:
     lines = [
         "# Convergence of gradient collocation against the resolution (constant S h^2)",
         "",
-        f"Machine: {report['machine']}; torch {report['torch']}, 1 thread; commit {report['commit']}; "
-        f"run took {report['seconds']:.0f} s"
+        f"Machine: {report['machine']}; torch {report['torch']}, 1 thread; "
+        + "; ".join(
+            f"{sc['scenario']}: commit {sc.get('commit', report['commit'])}, {sc['seconds']:.0f} s"
+            if sc.get("seconds") is not None
+            else f"{sc['scenario']}: commit {sc.get('commit', report['commit'])}"
+            for sc in report["scenarios"]
+        )
         + ("" if done == len(report["requested"]) else f" for {done} of the {len(report['requested'])} scenarios")
         + ". Written by `python benchmarks/convergence.py"
         + "".join(f" {a}" for a in report["argv"])
@@ -302,10 +308,22 @@ def main(argv: list[str] | None = None) -> None:
         "md": lambda path: path.write_text(markdown(report) + "\n"),
         "png": lambda path: plot(report, path),
     }
+    kept = []  # a run of some scenarios replaces those in an existing report and keeps the others
+    if (out / "convergence.json").exists() and not args.quick:
+        earlier = json.loads((out / "convergence.json").read_text())
+        for sc in earlier["scenarios"]:
+            if sc["scenario"] not in names:
+                kept.append({"commit": earlier["commit"], "seconds": None} | sc)
+    order = {n: i for i, n in enumerate(SCENARIOS)}
+    fresh = []
     for name in names:  # the files are rewritten after each scenario, so that a cut-short run keeps its results
         spec = SCENARIOS[name]
         resolutions = spec.resolutions[:2] if args.quick else spec.resolutions
-        report["scenarios"].append(scenario(name, spec, args.override, dp_nodes, resolutions, args.max_solve_seconds))
+        started = time.perf_counter()
+        result = scenario(name, spec, args.override, dp_nodes, resolutions, args.max_solve_seconds)
+        fresh.append(result | {"commit": measured, "seconds": time.perf_counter() - started})
+        report["scenarios"] = sorted(kept + fresh, key=lambda sc: order[sc["scenario"]])
+        report["requested"] = sorted({*names, *(sc["scenario"] for sc in kept)}, key=order.get)
         report["seconds"] = time.perf_counter() - begin
         for suffix, write in writers.items():
             write(out / f"convergence.{suffix}")
