@@ -19,7 +19,8 @@ Per scenario (its experiment config, loaded with ``load_config`` and the overrid
 
 Writes DIR/convergence.{md,json,png} (DIR: benchmarks/results, or a temporary directory with --quick unless
 --out is given); a run of some scenarios replaces those in an existing report there and keeps the others, each
-with the commit it was measured at. --quick runs the two coarsest resolutions per scenario and DPs of 21 and 25 nodes per axis.
+with the commit it was measured at. --quick runs the two coarsest resolutions per scenario and DPs of 21 and 25
+nodes per axis.
 Timings are wall-clock with one torch thread; on a shared machine they are noisy.
 """
 

@@ -24,8 +24,6 @@ growth of the Hessian at a kink finite (docs/method.md).
 
 from __future__ import annotations
 
-import math
-
 import torch
 from torch import Tensor
 
@@ -172,7 +170,7 @@ class RusanovCollocation:
             blocks.append(settings.agreement_weight * basis.neighbour_agreement(sparse=True))
         self.design = Design(blocks, P, settings)
         self.rewards = RewardJets(problem, self.X, order=1)  # the stencils hold the rest of the Hamiltonian
-        self.stencils = StencilHamiltonian(problem, basis, self.X, spacing)
+        self.stencils = StencilHamiltonian(problem, basis, self.X, spacing, self.goals)
 
     needs_jacobian = False  # value rows only
 
@@ -190,35 +188,33 @@ class RusanovCollocation:
         return self.design.fitted(W), W
 
     def step(self, n: int, W: Tensor) -> tuple[Tensor, dict]:
-        # Goals share the design and the state reward; each goal (its d columns of W) is stepped and
-        # sub-stepped at its own CFL number, so that its policy is that of its own single-goal solve.
-        d = self.X.shape[1]
-        steps = [self._step(n, W[:, g * d : (g + 1) * d]) for g in range(self.goals)]
-        info = {"cfl": max(i["cfl"] for _, i in steps), "substeps": max(i["substeps"] for _, i in steps)}
-        return torch.cat([F for F, _ in steps], 1), info
-
-    def _step(self, n: int, W: Tensor) -> tuple[Tensor, dict]:
-        """The targets (P, d) of one goal's field W (K, d) and its CFL diagnostics."""
-        dt, tau = self.problem.dt, self.problem.discount
-        g1 = self.rewards(n)[1]
+        # Goals share the design and the state reward. Each goal is sub-stepped at its own CFL number, so that
+        # its policy is that of its own single-goal solve: the sub-steps run for every goal at once, and a
+        # goal's field stops changing after its own count.
+        dt, tau, d = self.problem.dt, self.problem.discount, self.X.shape[1]
+        g1 = self.rewards(n)[1].repeat(1, self.goals)  # (P, G d): the state reward is the goals' own
         p, grad_h, rate = self.stencils.evaluate(W)
-        cfl = float(dt * rate)
-        substeps = max(1, math.ceil(cfl / self.settings.cfl - 1e-9))
-        if substeps > MAX_SUBSTEPS:
+        cfl = dt * rate  # (G,)
+        substeps = torch.ceil(cfl / self.settings.cfl - 1e-9).clamp_min(1)
+        worst = float(cfl.max())
+        if float(substeps.max()) > MAX_SUBSTEPS:
             raise DivergenceError(
                 n,
                 n * dt,
-                f"CFL number {cfl:.3g} = dt * max sum_j |f_j| / delta_j would need {substeps} sub-steps (more than "
-                f"{MAX_SUBSTEPS}) to stay below solver.cfl = {self.settings.cfl}: the fitted flow speed exploded, "
-                "or dt is far too large for the grid spacing",
+                f"CFL number {worst:.3g} = dt * max sum_j |f_j| / delta_j would need {int(substeps.max())} sub-steps "
+                f"(more than {MAX_SUBSTEPS}) to stay below solver.cfl = {self.settings.cfl}: the fitted flow speed "
+                "exploded, or dt is far too large for the grid spacing",
                 self.method,
             )
-        k = dt / substeps
+        per_column = substeps.repeat_interleave(d)  # (G d,)
+        k = dt / per_column
         decay = 1.0 if tau is None else 1.0 - k / tau
-        for _ in range(substeps - 1):  # the intermediate sub-steps; backward_pass fits the last
+        for j in range(1, int(substeps.max())):  # the intermediate sub-steps; backward_pass fits the last
             W = self.design.solve(self.field_targets(decay * p + k * (g1 + grad_h)))
-            p, grad_h, _ = self.stencils.evaluate(W)
-        return self.field_targets(decay * p + k * (g1 + grad_h)), {"cfl": cfl, "substeps": float(substeps)}
+            p_next, grad_h_next, _ = self.stencils.evaluate(W)
+            going = per_column > j
+            p, grad_h = torch.where(going, p_next, p), torch.where(going, grad_h_next, grad_h)
+        return self.field_targets(decay * p + k * (g1 + grad_h)), {"cfl": worst, "substeps": float(substeps.max())}
 
 
 def gradient_scheme(problem: Problem, basis: MixtureBasis, X: Tensor, settings: SolverSettings):

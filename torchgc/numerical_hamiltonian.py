@@ -98,22 +98,30 @@ class StencilHamiltonian:
     F = (1 - k / tau) p_s(X) + k (grad g + the Rusanov grad h), monotone while k * rate <= 1.
     """
 
-    def __init__(self, problem: Problem, basis: MixtureBasis, X: Tensor, spacing: Tensor):
+    def __init__(self, problem: Problem, basis: MixtureBasis, X: Tensor, spacing: Tensor, goals: int = 1):
         m, d = X.shape
-        self.m, self.d, self.spacing = m, d, spacing
+        self.m, self.d, self.spacing, self.goals = m, d, spacing, goals
         Y = (X[None] + stencil_offsets(spacing)[:, None]).reshape(-1, d)  # ((2d+1) m, d)
+        S = 2 * d + 1
+
+        def per_goal(t: Tensor) -> Tensor:
+            """A term at the stencil points, (S m, ...), laid out for G goals' fields: (S G m, ...) goal-major."""
+            t = t.reshape(S, 1, m, *t.shape[1:])
+            return t.expand(S, goals, *t.shape[2:]).reshape(S * goals * m, *t.shape[3:])
+
         # Stencil points outside X's bounding box are ghosts (see evaluate): no row fits the model there.
         low, high = X.amin(0), X.amax(0)
         # stencil points lie on multiples of the spacing: half of it separates inside from outside in any dtype
-        self.outside = ((Y < low - spacing / 2) | (Y > high + spacing / 2)).any(-1).reshape(2 * d + 1, m)
+        outside = ((Y < low - spacing / 2) | (Y > high + spacing / 2)).any(-1)
+        self.outside = per_goal(outside).reshape(S, goals * m)
         self.stochastic = problem.stochastic
         q_inv = torch.linalg.inv(problem.control_cost)
-        self.M = problem.control_matrix(Y) @ q_inv @ problem.control_matrix(Y).mT  # (S m, d, d)
-        self.a = problem.drift(Y)
+        self.M = per_goal(problem.control_matrix(Y) @ q_inv @ problem.control_matrix(Y).mT)  # (S G m, d, d)
+        self.a = per_goal(problem.drift(Y))
         if self.stochastic:
             Phi = basis.features_jet(Y, 1)
             self.Phi = torch.cat([Phi[0][:, None], Phi[1]], 1).reshape(-1, basis.n_features)  # (S m (1+d), K)
-            self.D = problem.diffusion(Y) @ problem.diffusion(Y).mT
+            self.D = per_goal(problem.diffusion(Y) @ problem.diffusion(Y).mT)
         else:
             self.Phi = basis.features(Y)
 
@@ -124,8 +132,8 @@ class StencilHamiltonian:
         linear field; where it leaves, p(x) itself, since no information comes from outside: the one-sided
         upwind scheme of transport, stable under the CFL bound, where linear extrapolation would be
         downwind and grow."""
-        m, d = self.m, self.d
-        f0 = self.a[:m] + (self.M[:m] @ P[0, :, :d, None]).squeeze(-1)  # (m, d) flow at X (P[0, :, :d] is p)
+        m, d = self.goals * self.m, self.d
+        f0 = self.a[:m] + (self.M[:m] @ P[0, :, :d, None]).squeeze(-1)  # (G m, d) flow at X (P[0, :, :d] is p)
         opposite = torch.cat([torch.arange(d + 1, 2 * d + 1), torch.arange(1, d + 1)]).to(P.device)
         sign = torch.cat([f0.new_ones(d), -f0.new_ones(d)])  # the side of stencils 1..2d
         leaves = (sign[:, None] * f0.mT.repeat(2, 1)) > 0  # (2d, m): the flow at x points at that ghost
@@ -133,10 +141,13 @@ class StencilHamiltonian:
         return torch.cat([P[:1], ghost])
 
     def evaluate(self, W: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """For the field p = Phi @ W: p at X (m, d), the Rusanov grad h there (m, d) and the largest CFL
-        rate over X, max sum_j alpha_j / delta_j (a scalar tensor)."""
-        S, m, d = 2 * self.d + 1, self.m, self.d
-        P = (self.Phi @ W).reshape(S, m, -1)
+        """For the fields p = Phi @ W of G goals (W: (K, G d), column g d + i goal g's component i): p at X
+        (m, G d), the Rusanov grad h there (m, G d) and each goal's largest CFL rate over X,
+        max sum_j alpha_j / delta_j (G,). The goals are folded into the points, goal-major."""
+        S, m, d, G = 2 * self.d + 1, self.m, self.d, self.goals
+        rows = 1 + d if self.stochastic else 1  # p, and J_p with noise, per stencil point
+        P = (self.Phi @ W).reshape(S, m, rows, G, d).permute(0, 3, 1, 2, 4).reshape(S, G * m, rows * d)
+        m = G * m
         P = torch.where(self.outside[:, :, None], self._ghosts(P), P).reshape(S * m, -1)
         if self.stochastic:
             P = P.reshape(S * m, 1 + d, d)
@@ -150,4 +161,8 @@ class StencilHamiltonian:
         f = self.a + Mp
         p, h, f = p.reshape(S, m, d), h.reshape(S, m), f.reshape(S, m, d)
         grad_h, rate = rusanov_gradient(p, h, f, self.spacing)
-        return p[0], grad_h, rate.amax()
+
+        def columns(t: Tensor) -> Tensor:  # (G m, d) -> (m, G d)
+            return t.reshape(G, self.m, d).permute(1, 0, 2).reshape(self.m, G * d)
+
+        return columns(p[0]), columns(grad_h), rate.reshape(G, self.m).amax(1)
