@@ -126,7 +126,7 @@ class StencilHamiltonian:
             self.Phi = basis.features(Y)
 
     def _ghosts(self, P: Tensor) -> Tensor:
-        """Boundary values for the stencil points outside the box, from the rows P (S, m, n) at the stencils
+        """Boundary values for the stencil points outside the box, from the rows P (S, G m, n) at the stencils
         (p, and J_p with noise; P[0] at X): where the flow f_j(x) enters the box at x (the upwind side is
         inside), the field extrapolated linearly, p(x -+ delta e_j) = 2 p(x) - p(x +- delta e_j), exact on a
         linear field; where it leaves, p(x) itself, since no information comes from outside: the one-sided
