@@ -32,16 +32,22 @@ solver:
   # 9^4 centres = collocation points on a box that contains the baselines' trajectories from every start:
   # x in [-2, 2], theta in [-2 pi, 2 pi] (a start at theta = pi may swing up to 0 or to 2 pi), xdot in
   # [-3, 3], thetadot in [-10, 10]. Spacings h = (0.5, pi/2, 0.75, 2.5).
-  # NOTE: 9^4 = 6561 centres (K = 32,805 weights) needs the sparse basis and solve of issue 16 part B; the
-  # dense path cannot store its normal matrix. Until then run it with a small override, e.g.
-  #   solver.centres.grid=[5,5,5,5] solver.precision=[[1,0,0,0],[0,0.1013211836,0,0],[0,0,0.4444444444,0],[0,0,0,0.04]]
+  # 9^4 = 6561 centres, K = 32,805 weights: the sparse path (a truncated basis, its normal matrix factored
+  # once by a sparse Cholesky; linear_solver auto). Its cost is set by the truncation radius in spacings,
+  # sqrt(-ln tol / c) for S = c diag(1 / h^2): at c = 1 and tol 1e-2 a point keeps 89 of its neighbours and a
+  # column of the normal matrix couples 471 centres (a nearly dense factor); at c = 3 and tol
+  # 1e-2, 9 and 33, which factors. So the kernels are narrower than the spacing:
+  # S = 3 diag(1 / h^2), a neighbour's weight at one spacing exp(-3) = 0.05, kernels dropped beyond 1.24 spacings.
   centres: {low: [-2.0, -6.283185307179586, -3.0, -10.0], high: [2.0, 6.283185307179586, 3.0, 10.0], grid: [9, 9, 9, 9]}
-  # S = c diag(1 / h^2) with c = 1: the kernel width equals the centre spacing on every axis.
   precision:
-    - [4.0, 0.0, 0.0, 0.0]
-    - [0.0, 0.4052847345693511, 0.0, 0.0]
-    - [0.0, 0.0, 1.7777777777777777, 0.0]
-    - [0.0, 0.0, 0.0, 0.16]
+    - [12.0, 0.0, 0.0, 0.0]
+    - [0.0, 1.2158542037080533, 0.0, 0.0]
+    - [0.0, 0.0, 5.333333333333333, 0.0]
+    - [0.0, 0.0, 0.0, 0.48]
+  truncation: 0.01
+  # Stabilisers: the library defaults. With q = 0.1 the closed loop is stiff (M = b q^-1 b' up to 50): at t = T
+  # the stiffness number dt max rho(J_f) is 1.0, the explicit step's stability bound, so the pass sub-steps
+  # (solver.cfl).
 evaluation:
   # 9 x 4 starts at rest: theta in [-pi, pi] (9 values, pi/4 apart) and x in {-1, -1/3, 1/3, 1}. The x grid has
   # an even count on purpose: at (x, theta) = (0, +-pi) the problem is mirror-symmetric, the optimal force is

@@ -1,13 +1,14 @@
 """Gradient collocation against closed-form truth: linear-quadratic problems and the Riccati recursion."""
 
 import dataclasses
+import math
 
 import pytest
 import torch
 
 from torchgc import clamp_hessian, smoothed
 from torchgc._collocation import HJBTerms
-from torchgc.baselines.riccati import linear_riccati_policy
+from torchgc.baselines.riccati import RiccatiPolicy, linear_riccati_policy
 from torchgc.rewards import gaussian_quadrature
 from torchgc.rollout import evaluate
 from torchgc.solver import DivergenceError, SolverSettings, solve
@@ -79,6 +80,31 @@ def test_state_dependent_noise_enters_through_the_trace_term():
     assert not torch.allclose(exact.P[0], noise_free.P[0], rtol=1e-2)  # the noise matters
     solution = solve(problem, basis)
     assert max_relative_gradient_error(solution.policy, exact, problem, starts) < 1e-5
+
+
+def test_stiff_lq_is_sub_stepped_to_the_riccati_recursion_of_its_sub_steps():
+    # Cheap control (R = 0.005) makes the closed loop at t = T stiff: dt rho(A - M Qf) > cfl = 1, beyond which the
+    # explicit step's amplification 1 + dt (lambda_i + lambda_j) of the Hessian passes -1. The pass then takes
+    # equal sub-steps, their count from the field at the start of each step; LQ stays exact against that recursion.
+    sys_cfg, problem, basis, starts = problems.lqr(R=[[0.005]], horizon=0.5)
+    solution = solve(problem, basis)
+    A, B, Q, R = (torch.tensor(m, dtype=torch.float64) for m in (sys_cfg.A, sys_cfg.B, sys_cfg.Q, sys_cfg.R))
+    M = B @ torch.linalg.solve(R, B.mT)
+    P = torch.tensor(sys_cfg.Qf, dtype=torch.float64)
+    Ps, counts = [P], []
+    for _ in range(problem.n_steps):
+        count = math.ceil(problem.dt * float(torch.linalg.eigvals(A - M @ P).abs().max()) - 1e-9)
+        k = problem.dt / count
+        for _ in range(count):
+            P = P + k * (A.mT @ P + P @ A - P @ M @ P + Q)
+        Ps.append(P)
+        counts.append(count)
+    exact = RiccatiPolicy(problem, torch.stack(Ps[::-1]))
+    assert counts[0] == 4 and counts[-1] == 1  # sub-steps near t = T only
+    assert solution.diagnostics["substeps"][problem.n_steps - 1] == 4
+    assert max_relative_gradient_error(solution.policy, exact, problem, starts) < 1e-5  # more fits: more rounding
+    plain = linear_riccati_policy(problem, sys_cfg)  # one Euler step per dt: off by far more
+    assert max_relative_gradient_error(solution.policy, plain, problem, starts) > 1e-2
 
 
 def test_lstsq_path_matches_cached_factorisation():

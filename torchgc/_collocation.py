@@ -82,8 +82,12 @@ class SolverSettings:
             number exceeds ``cfl`` (docs/scheme.md).
         refinement: value rows per centre spacing and axis of the "lax_friedrichs" scheme (its stencil
             spacing is the collocation spacing / refinement).
-        cfl: the largest CFL number dt sum_j alpha_j / delta_j of one "lax_friedrichs" sub-step (1: the
-            monotonicity bound).
+        cfl: the largest step number of one sub-step (1: the bound named below); a step above it is split
+            into equal sub-steps, each one fit. "lax_friedrichs": the CFL number dt sum_j alpha_j / delta_j
+            (at 1 the monotonicity bound);
+            "clamped_jacobian": the stiffness number dt max_x rho(J_f), J_f the Jacobian of the optimal flow
+            f = a + M p, at which the explicit step's amplification 1 + dt (lambda_i + lambda_j) of the value
+            Hessian reaches -1, the stability bound (cheap control makes it large: M = b q^-1 b').
         linear_solver: how the cached design is solved: "dense" (the eigendecomposition of the normal
             matrix), "sparse" (the design as a sparse matrix, its normal matrix factored once by a sparse
             Cholesky), "cg" (sparse, warm-started conjugate gradients, no factor), or "auto": sparse for a

@@ -19,7 +19,8 @@ g's component i, and their targets computed together by folding the goals into t
 linear-quadratic problems p is linear (every local model the same affine map) and the value Hessian negative
 definite, so neither the curvature and agreement rows nor the clamp change the exact answer; elsewhere the
 rows remove combinations of overlapping kernels that cancel at the points, and the clamp keeps the Riccati
-growth of the Hessian at a kink finite (docs/method.md).
+growth of the Hessian at a kink finite (docs/method.md). The step is explicit in time: where the closed loop
+is stiff, dt max rho(J_f) > solver.cfl, it is taken in equal sub-steps (docs/scheme.md).
 """
 
 from __future__ import annotations
@@ -59,7 +60,6 @@ class GradientCollocation:
         if G > 1 and settings.targets != "eulerian":
             raise ValueError("solve: several goals are solved with solver.targets: eulerian only")
         self.weight_shape = (basis.n_features, G * d)
-        self.decay = 1.0 if problem.discount is None else 1.0 - problem.dt / problem.discount
         stochastic = problem.stochastic
         order = 3 if stochastic else 2
         self.n_derivatives = 1 + d + d * d + (d**3 if stochastic else 0)
@@ -107,27 +107,82 @@ class GradientCollocation:
         return self._targets(g1, g2)
 
     def step(self, n: int, W: Tensor) -> tuple[Tensor, dict]:
+        """The targets of step n from the weights W of step n + 1, in equal sub-steps where the step number
+        ``stiffness`` exceeds ``settings.cfl`` (each sub-step one fit of the same factored design)."""
+        dt = self.problem.dt
+        p = self._field(W)
+        number = dt * self.stiffness(p)
+        substeps = max(1, math.ceil(number / self.settings.cfl - 1e-9)) if math.isfinite(number) else math.inf
+        if substeps > MAX_SUBSTEPS:
+            raise DivergenceError(
+                n,
+                n * dt,
+                f"stiffness number {number:.3g} = dt * max rho(J_f) would need {substeps} sub-steps (more than "
+                f"{MAX_SUBSTEPS}) to stay below solver.cfl = {self.settings.cfl}: the fitted field's closed-loop flow "
+                "exploded, or dt is far too large for the problem's control authority",
+                self.method,
+            )
+        k = dt / substeps
+        removed = None
+        for _ in range(substeps - 1):  # the intermediate sub-steps; backward_pass fits the last
+            Y, info = self._sub_step(n, W, p, k)
+            removed = info["clamp_removed"] if removed is None else removed + info["clamp_removed"]
+            W = self.design.solve(Y)
+            if not torch.isfinite(W).all():
+                raise DivergenceError(
+                    n,
+                    n * dt,
+                    f"the weights grew without bound within one step of {substeps} sub-steps (the field's closed-loop "
+                    "flow stiffened faster than the sub-steps); enable or lower solver.hessian_clamp",
+                    self.method,
+                )
+            p = self._field(W)
+        Y, info = self._sub_step(n, W, p, k)
+        if removed is not None:
+            info["clamp_removed"] = info["clamp_removed"] + removed
+        return Y, info | {"cfl": number, "substeps": float(substeps)}
+
+    def _field(self, W: Tensor) -> Tensor:
+        """p and its derivatives at X for every goal: (G P, i, derivative index)."""
         G, (P, d) = self.goals, self.X.shape
-        dt, decay = self.problem.dt, self.decay
-        # p and its derivatives at X for every goal: (G P, i, derivative index)
-        p = (self.Phi_stack @ W).reshape(P, self.n_derivatives, G, d).permute(2, 0, 3, 1).reshape(G * P, d, -1)
-        P = G * P
+        return (self.Phi_stack @ W).reshape(P, self.n_derivatives, G, d).permute(2, 0, 3, 1).reshape(G * P, d, -1)
+
+    def stiffness(self, p: Tensor) -> float:
+        """max_x rho(J_f(x)), J_f the Jacobian of the optimal flow f = a + M p at the points: the explicit
+        step's amplification of the value Hessian, 1 + k (lambda_i + lambda_j) for real eigenvalues lambda of a
+        stable closed loop's J_f, stays in [-1, 1] when k times this rate is at most 1 (the stability bound)."""
+        d = self.X.shape[1]
+        _, Jf = self.terms.flow(p[:, :, 0], p[:, :, 1 : 1 + d])
+        return float(torch.linalg.eigvals(Jf).abs().max())
+
+    def _sub_step(self, n: int, W: Tensor, p: Tensor, k: float) -> tuple[Tensor, dict]:
+        """The targets of one sub-step of length k from the field p (``_field``) of the weights W."""
+        P, d = p.shape[0], self.X.shape[1]
+        decay = 1.0 if self.problem.discount is None else 1.0 - k / self.problem.discount
         p0, p1 = p[:, :, 0], p[:, :, 1 : 1 + d]
         p2 = p[:, :, 1 + d : 1 + d + d * d].reshape(P, d, d, d)
         p3 = p[:, :, 1 + d + d * d :].reshape(P, d, d, d, d) if self.problem.stochastic else None
         grad_h, H = self.terms.gradient(p0, p1, p2, p3, n)
         if self.settings.targets == "eulerian":
-            return self._targets(decay * p0 + dt * grad_h, decay * p1 + dt * H)
-        # Semi-Lagrangian: p_s is read at the foot of the characteristic y = x + dt f(x) instead of advected,
-        # and the sources stay at x. The discount stays at x too, so that the step is the Riccati recursion
-        # exactly on linear-quadratic problems.
-        f, Jf = self.terms.flow(p0, p1)
-        src = grad_h - (p1.mT @ f[:, :, None]).squeeze(-1)
-        Jsrc = H - torch.einsum("Pijl,Pi->Pjl", p2, f) - p1.mT @ Jf
-        Py = self.basis.features_jet(self.X + dt * f, 1)
-        py0, py1 = Py[0] @ W, torch.einsum("PjK,Ki->Pij", Py[1], W)
-        F = py0 - (1.0 - decay) * p0 + dt * src
-        return self._targets(F, py1 + dt * py1 @ Jf - (1.0 - decay) * p1 + dt * Jsrc)
+            F, JF = decay * p0 + k * grad_h, decay * p1 + k * H
+        else:
+            # Semi-Lagrangian: p_s is read at the foot of the characteristic y = x + k f(x) instead of advected,
+            # and the sources stay at x. The discount stays at x too, so that the step is the Riccati recursion
+            # exactly on linear-quadratic problems.
+            f, Jf = self.terms.flow(p0, p1)
+            src = grad_h - (p1.mT @ f[:, :, None]).squeeze(-1)
+            Jsrc = H - torch.einsum("Pijl,Pi->Pjl", p2, f) - p1.mT @ Jf
+            Py = self.basis.features_jet(self.X + k * f, 1)
+            py0, py1 = Py[0] @ W, torch.einsum("PjK,Ki->Pij", Py[1], W)
+            F = py0 - (1.0 - decay) * p0 + k * src
+            JF = py1 + k * py1 @ Jf - (1.0 - decay) * p1 + k * Jsrc
+        try:  # the clamp's eigendecomposition fails on non-finite or overflowing Hessians
+            return self._targets(F, JF)
+        except torch.linalg.LinAlgError:
+            cause = "non-finite targets: the dynamics, rewards or the previous fit gave NaN/inf"
+            if torch.isfinite(JF).all():
+                cause = f"the target Hessians overflow (largest entry {float(JF.abs().max()):.3g}): the field diverged"
+            raise DivergenceError(n, n * self.problem.dt, cause, self.method) from None
 
 
 class RusanovCollocation:

@@ -7,6 +7,7 @@ Figures are drawn with the non-interactive Agg backend; the runner logs and save
 from __future__ import annotations
 
 import importlib
+import math
 
 import matplotlib
 
@@ -28,25 +29,27 @@ SYSTEM_FIGURES: dict[str, str] = {
 
 def fit_diagnostics(ctx: RunContext) -> Figure:
     """Per-step fit diagnostics against t: residual, weight norm and the scheme's own (the largest target
-    Hessian eigenvalue and the clamped share, or the Rusanov step's CFL number and sub-steps)."""
+    Hessian eigenvalue and the clamped share, the step number and sub-steps)."""
     diag = ctx.solution.diagnostics
     t = torch.arange(diag["residual"].shape[0]) * ctx.problem.dt
-    fig, axes = plt.subplots(2, 2, figsize=(9, 6), sharex=True)
     panels = [
         ("residual", "relative fit residual", True),
         ("weight_norm", "weight norm", True),
         ("max_hessian_eigenvalue", "largest target Hessian eigenvalue (before clamp)", False),
         ("clamped_fraction", "share of points clamped", False),
-        ("cfl", "CFL number dt sum_j alpha_j / delta_j", False),
+        ("cfl", "step number (solver.cfl: CFL or stiffness number)", False),
         ("substeps", "sub-steps", False),
     ]
-    for ax, (key, title, log) in zip(axes.flat, [p for p in panels if p[0] in diag]):
+    panels = [p for p in panels if p[0] in diag]
+    rows = math.ceil(len(panels) / 2)
+    fig, axes = plt.subplots(rows, 2, figsize=(9, 3 * rows), sharex=True, squeeze=False)
+    for ax, (key, title, log) in zip(axes.flat, panels):
         ax.plot(t, diag[key])
         ax.set_title(title, fontsize=9)
         if log:
             ax.set_yscale("log")
         ax.grid(alpha=0.3)
-    for ax in axes[1]:
+    for ax in axes[-1]:
         ax.set_xlabel("t [s]")
     fig.suptitle(f"{ctx.cfg.solver.method}: backward-pass diagnostics ({ctx.cfg.name})")
     fig.tight_layout()
