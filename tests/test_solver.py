@@ -1,13 +1,14 @@
 """Gradient collocation against closed-form truth: linear-quadratic problems and the Riccati recursion."""
 
 import dataclasses
+import math
 
 import pytest
 import torch
 
 from torchgc import clamp_hessian, smoothed
 from torchgc._collocation import HJBTerms
-from torchgc.baselines.riccati import linear_riccati_policy
+from torchgc.baselines.riccati import RiccatiPolicy, linear_riccati_policy
 from torchgc.rewards import gaussian_quadrature
 from torchgc.rollout import evaluate
 from torchgc.solver import DivergenceError, SolverSettings, solve
@@ -79,6 +80,31 @@ def test_state_dependent_noise_enters_through_the_trace_term():
     assert not torch.allclose(exact.P[0], noise_free.P[0], rtol=1e-2)  # the noise matters
     solution = solve(problem, basis)
     assert max_relative_gradient_error(solution.policy, exact, problem, starts) < 1e-5
+
+
+def test_stiff_lq_is_sub_stepped_to_the_riccati_recursion_of_its_sub_steps():
+    # Cheap control (R = 0.005) makes the closed loop at t = T stiff: dt rho(A - M Qf) > cfl = 1, beyond which the
+    # explicit step's amplification 1 + dt (lambda_i + lambda_j) of the Hessian passes -1. The pass then takes
+    # equal sub-steps, their count from the field at the start of each step; LQ stays exact against that recursion.
+    sys_cfg, problem, basis, starts = problems.lqr(R=[[0.005]], horizon=0.5)
+    solution = solve(problem, basis)
+    A, B, Q, R = (torch.tensor(m, dtype=torch.float64) for m in (sys_cfg.A, sys_cfg.B, sys_cfg.Q, sys_cfg.R))
+    M = B @ torch.linalg.solve(R, B.mT)
+    P = torch.tensor(sys_cfg.Qf, dtype=torch.float64)
+    Ps, counts = [P], []
+    for _ in range(problem.n_steps):
+        count = math.ceil(problem.dt * float(torch.linalg.eigvals(A - M @ P).abs().max()) - 1e-9)
+        k = problem.dt / count
+        for _ in range(count):
+            P = P + k * (A.mT @ P + P @ A - P @ M @ P + Q)
+        Ps.append(P)
+        counts.append(count)
+    exact = RiccatiPolicy(problem, torch.stack(Ps[::-1]))
+    assert counts[0] == 4 and counts[-1] == 1  # sub-steps near t = T only
+    assert solution.diagnostics["substeps"][problem.n_steps - 1] == 4
+    assert max_relative_gradient_error(solution.policy, exact, problem, starts) < 1e-5  # more fits: more rounding
+    plain = linear_riccati_policy(problem, sys_cfg)  # one Euler step per dt: off by far more
+    assert max_relative_gradient_error(solution.policy, plain, problem, starts) > 1e-2
 
 
 def test_lstsq_path_matches_cached_factorisation():
@@ -234,3 +260,16 @@ def test_clamp_acts_on_the_ridge_of_an_obstacle_centred_on_a_collocation_point()
     far = (basis.centres - torch.tensor([3.0, 3.0], dtype=torch.float64)).norm(dim=1) > 4
     assert removed[far].max() < 1e-3 * removed.max()
     assert (solution.diagnostics["clamped_fraction"] > 0).any()
+
+
+def test_closed_form_spectral_radius_equals_eigvals():
+    from torchgc.gradient_collocation import spectral_radius
+
+    g = torch.Generator().manual_seed(0)
+    J = torch.randn(200, 2, 2, generator=g, dtype=torch.float64) * 3
+    J[:5] = torch.tensor([[0.0, -2.0], [2.0, 0.0]])  # a complex pair of modulus 2
+    J[5:10] = torch.tensor([[1.0, 1.0], [0.0, 1.0]])  # a repeated eigenvalue
+    expected = torch.linalg.eigvals(J).abs().amax(-1)
+    torch.testing.assert_close(spectral_radius(J), expected, rtol=1e-12, atol=1e-12)
+    J3 = torch.randn(7, 3, 3, generator=g, dtype=torch.float64)
+    torch.testing.assert_close(spectral_radius(J3), torch.linalg.eigvals(J3).abs().amax(-1))

@@ -19,10 +19,13 @@ g's component i, and their targets computed together by folding the goals into t
 linear-quadratic problems p is linear (every local model the same affine map) and the value Hessian negative
 definite, so neither the curvature and agreement rows nor the clamp change the exact answer; elsewhere the
 rows remove combinations of overlapping kernels that cancel at the points, and the clamp keeps the Riccati
-growth of the Hessian at a kink finite (docs/method.md).
+growth of the Hessian at a kink finite (docs/method.md). The step is explicit in time: where the closed loop
+is stiff, dt max rho(J_f) > solver.cfl, it is taken in equal sub-steps (docs/scheme.md).
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import Tensor
@@ -36,7 +39,7 @@ from .numerical_hamiltonian import StencilHamiltonian, refined_grid
 from .policy import GradientPolicy
 from .problem import Problem
 
-__all__ = ["GradientCollocation", "RusanovCollocation", "gradient_scheme"]
+__all__ = ["GradientCollocation", "RusanovCollocation", "gradient_scheme", "spectral_radius"]
 
 # Beyond this many sub-steps of one step the fitted field's flow speed, not the scheme, is the problem.
 MAX_SUBSTEPS = 1000
@@ -57,7 +60,6 @@ class GradientCollocation:
         if G > 1 and settings.targets != "eulerian":
             raise ValueError("solve: several goals are solved with solver.targets: eulerian only")
         self.weight_shape = (basis.n_features, G * d)
-        self.decay = 1.0 if problem.discount is None else 1.0 - problem.dt / problem.discount
         stochastic = problem.stochastic
         self.order = order = 3 if stochastic else 2
         # The basis and its x-derivatives at the fixed points, stacked so that one product gives p and its
@@ -122,28 +124,97 @@ class GradientCollocation:
         return self.row_weights * fields[: self.design.n_target_rows], (W, fields)
 
     def step(self, n: int, evaluated: tuple[Tensor, Tensor]) -> tuple[Tensor, dict]:
-        G, (P, d) = self.goals, self.X.shape
-        dt, decay = self.problem.dt, self.decay
+        """The targets of step n from the weights W of step n + 1 (``evaluate``), in equal sub-steps where the
+        step number dt ``stiffness`` exceeds ``settings.cfl`` (each sub-step one fit of the same factored design)."""
+        dt = self.problem.dt
         W, fields = evaluated
-        # p and its derivatives at X for every goal, goal-major: p0 (G P, i), p1 (G P, i, j), p2 (G P, i, j, l), ..
+        p = self._field(fields)
+        number = dt * self.stiffness(p)
+        substeps = max(1, math.ceil(number / self.settings.cfl - 1e-9)) if math.isfinite(number) else math.inf
+        if substeps > MAX_SUBSTEPS:
+            raise DivergenceError(
+                n,
+                n * dt,
+                f"stiffness number {number:.3g} = dt * max rho(J_f) would need {substeps} sub-steps (more than "
+                f"{MAX_SUBSTEPS}) to stay below solver.cfl = {self.settings.cfl}: the fitted field's closed-loop flow "
+                "exploded, or dt is far too large for the problem's control authority",
+                self.method,
+            )
+        k = dt / substeps
+        removed = None
+        for _ in range(substeps - 1):  # the intermediate sub-steps; backward_pass fits the last
+            Y, info = self._sub_step(n, W, p, k)
+            removed = info["clamp_removed"] if removed is None else removed + info["clamp_removed"]
+            W = self.design.solve(Y)
+            if not torch.isfinite(W).all():
+                raise DivergenceError(
+                    n,
+                    n * dt,
+                    f"the weights grew without bound within one step of {substeps} sub-steps (the field's closed-loop "
+                    "flow stiffened faster than the sub-steps); enable or lower solver.hessian_clamp",
+                    self.method,
+                )
+            p = self._field(self.Phi_stack(W))
+        Y, info = self._sub_step(n, W, p, k)
+        if removed is not None:
+            info["clamp_removed"] = info["clamp_removed"] + removed
+        return Y, info | {"cfl": number, "substeps": float(substeps)}
+
+    def _field(self, fields: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+        """p and its derivatives at X for every goal, goal-major, from Phi_stack @ W: p0 (G P, i), p1 (G P, i, j),
+        p2 (G P, i, j, l), and p3 with noise (else None)."""
+        G, (P, d) = self.goals, self.X.shape
         sizes = [P * len(flat) for flat, _ in self.distinct]
         p0, p1, p2, *p3 = (
             F.reshape(P, -1, G, d).permute(2, 0, 3, 1)[..., expand].reshape(G * P, d, *[d] * k)
             for k, (F, (_, expand)) in enumerate(zip(fields.split(sizes), self.distinct))
         )
-        grad_h, H = self.terms.gradient(p0, p1, p2, p3[0] if p3 else None, n)
+        return p0, p1, p2, p3[0] if p3 else None
+
+    def stiffness(self, p: tuple[Tensor, ...]) -> float:
+        """max_x rho(J_f(x)), J_f the Jacobian of the optimal flow f = a + M p at the points: the explicit
+        step's amplification of the value Hessian, 1 + k (lambda_i + lambda_j) for real eigenvalues lambda of a
+        stable closed loop's J_f, stays in [-1, 1] when k times this rate is at most 1 (the stability bound)."""
+        _, Jf = self.terms.flow(p[0], p[1])
+        return float(spectral_radius(Jf).max())
+
+    def _sub_step(self, n: int, W: Tensor, p: tuple[Tensor, ...], k: float) -> tuple[Tensor, dict]:
+        """The targets of one sub-step of length k from the field p (``_field``) of the weights W."""
+        p0, p1, p2, p3 = p
+        decay = 1.0 if self.problem.discount is None else 1.0 - k / self.problem.discount
+        grad_h, H = self.terms.gradient(p0, p1, p2, p3, n)
         if self.settings.targets == "eulerian":
-            return self._targets((decay * p0).add_(grad_h, alpha=dt), (decay * p1).add_(H, alpha=dt))
-        # Semi-Lagrangian: p_s is read at the foot of the characteristic y = x + dt f(x) instead of advected,
-        # and the sources stay at x. The discount stays at x too, so that the step is the Riccati recursion
-        # exactly on linear-quadratic problems.
-        f, Jf = self.terms.flow(p0, p1)
-        src = grad_h - (p1.mT @ f[:, :, None]).squeeze(-1)
-        Jsrc = H - torch.einsum("Pijl,Pi->Pjl", p2, f) - p1.mT @ Jf
-        Py = self.basis.features_jet(self.X + dt * f, 1)
-        py0, py1 = Py[0] @ W, torch.einsum("PjK,Ki->Pij", Py[1], W)
-        F = py0 - (1.0 - decay) * p0 + dt * src
-        return self._targets(F, py1 + dt * py1 @ Jf - (1.0 - decay) * p1 + dt * Jsrc)
+            F, JF = (decay * p0).add_(grad_h, alpha=k), (decay * p1).add_(H, alpha=k)
+        else:
+            # Semi-Lagrangian: p_s is read at the foot of the characteristic y = x + k f(x) instead of advected,
+            # and the sources stay at x. The discount stays at x too, so that the step is the Riccati recursion
+            # exactly on linear-quadratic problems.
+            f, Jf = self.terms.flow(p0, p1)
+            src = grad_h - (p1.mT @ f[:, :, None]).squeeze(-1)
+            Jsrc = H - torch.einsum("Pijl,Pi->Pjl", p2, f) - p1.mT @ Jf
+            Py = self.basis.features_jet(self.X + k * f, 1)
+            py0, py1 = Py[0] @ W, torch.einsum("PjK,Ki->Pij", Py[1], W)
+            F = py0 - (1.0 - decay) * p0 + k * src
+            JF = py1 + k * py1 @ Jf - (1.0 - decay) * p1 + k * Jsrc
+        try:  # the clamp's eigendecomposition fails on non-finite or overflowing Hessians
+            return self._targets(F, JF)
+        except torch.linalg.LinAlgError:
+            cause = "non-finite targets: the dynamics, rewards or the previous fit gave NaN/inf"
+            if torch.isfinite(JF).all():
+                cause = f"the target Hessians overflow (largest entry {float(JF.abs().max()):.3g}): the field diverged"
+            raise DivergenceError(n, n * self.problem.dt, cause, self.method) from None
+
+
+def spectral_radius(J: Tensor) -> Tensor:
+    """max_i |lambda_i| of each real square matrix J (..., d, d): in closed form for d = 2 (the modulus of a
+    complex pair is sqrt(det); real roots tr/2 +- sqrt(disc) have the larger modulus |tr|/2 + sqrt(disc)),
+    from torch.linalg.eigvals otherwise."""
+    if J.shape[-1] != 2:
+        return torch.linalg.eigvals(J).abs().amax(-1)
+    half_trace = 0.5 * (J[..., 0, 0] + J[..., 1, 1])
+    det = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
+    disc = half_trace.square() - det
+    return torch.where(disc >= 0, half_trace.abs() + disc.clamp_min(0).sqrt(), det.clamp_min(0).sqrt())
 
 
 class RusanovCollocation:
