@@ -43,8 +43,9 @@ CONFIGS = [
     "arm_2dof",
     "point_mass_moving",
     "point_mass_moving_staggered",
-    "cartpole",
 ]
+# Not in the default list: cartpole, whose 9^4 solve takes minutes and diverges, and whose dense variant (its
+# truncation at the default 0) cannot be stored.
 RESOLUTION_KEYS = {"centres", "collocation_points", "precision", "sweep", "sweep_scale_precision"}
 
 

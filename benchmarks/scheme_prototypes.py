@@ -102,6 +102,9 @@ class SLValues:
     def terminal(self):
         return self.design.targets(jet(self.problem.terminal_reward, self.X, 1)[1]), {}
 
+    def evaluate(self, W):
+        return self.design.fitted(W), W
+
     def step(self, n, W):
         return self.design.targets(self.targets(n, W)[0]), {}
 
@@ -127,7 +130,8 @@ class Differences:
             m = S.shape[0]
             self.nd = 1 + d + d * d
             stack = torch.cat([stack[0][:, None], stack[1], stack[2].reshape(m, d * d, -1)], 1).reshape(m * self.nd, -1)
-            terms, decay = HJBTerms(problem, S), self.gc.decay
+            terms = HJBTerms(problem, S)
+            decay = 1.0 if problem.discount is None else 1.0 - problem.dt / problem.discount
 
             def eulerian(n, W):
                 p = (stack @ W).reshape(m, self.nd, d).permute(0, 2, 1)
@@ -140,6 +144,9 @@ class Differences:
 
     def terminal(self):
         return self.gc.terminal()[0], {}
+
+    def evaluate(self, W):
+        return self.design.fitted(W), W
 
     def step(self, n, W):
         d = self.X.shape[1]
@@ -158,14 +165,12 @@ class _PerComponent:
     def solve(self, Y):
         return torch.cat([D.solve(Y[: D.n_target_rows, i : i + 1]) for i, D in enumerate(self.designs)], 1)
 
-    def residual(self, W, Y):
-        parts = [
-            (D.A[: D.n_target_rows] @ W[:, i : i + 1], Y[: D.n_target_rows, i : i + 1])
-            for i, D in enumerate(self.designs)
-        ]
-        return float(
-            sum((f - y).square().sum() for f, y in parts) ** 0.5 / sum(y.square().sum() for _, y in parts) ** 0.5
-        )
+    def fitted(self, W):
+        """Component i's target rows of A W in column i, padded with zeros to the longest design's rows."""
+        out = W.new_zeros(self.rows, len(self.designs))
+        for i, D in enumerate(self.designs):
+            out[: D.n_target_rows, i] = D.fitted(W[:, i : i + 1])[:, 0]
+        return out
 
 
 class ValueDifferences:
@@ -199,6 +204,9 @@ class ValueDifferences:
     def terminal(self):
         self.V, F = jet(self.problem.terminal_reward, self.X, 1)[:2]
         return self._pack(F, self.V), {}
+
+    def evaluate(self, W):
+        return self.design.fitted(W), W
 
     def step(self, n, W):
         c = self.targets

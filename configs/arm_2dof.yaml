@@ -26,8 +26,8 @@ solver:
   # the paper's best: 21x21 centres = collocation points on [0, pi]^2 (spacing h = pi/20)
   centres: {low: [0.0, 0.0], high: [3.141592653589793, 3.141592653589793], grid: [21, 21]}
   # S = 8 / h^2 I (h = pi/20): the paper does not give S; chosen by measured average reward over S h^2
-  # from 0.5 to 32 (wider kernels blur the obstacles, narrower ones give large controls from the local
-  # linear models' steep slopes)
+  # from 0.5 to 32 with the clamped scheme, before this config moved to the Rusanov scheme (wider kernels blur
+  # the obstacles, narrower ones give large controls from the local linear models' steep slopes)
   precision: [[324.2277, 0.0], [0.0, 324.2277]]
   # The Rusanov backward step (docs/scheme.md) with the library's defaults, in place of the clamped
   # scheme's five tuned keys: the arm's flow is slow (q = 2 I), so its dissipation alpha delta / 2 stays

@@ -39,6 +39,21 @@ def test_point_mass_goals_equal_their_single_goal_solves():
         torch.testing.assert_close(several.for_goal(g).terminal_reward(x), alone.terminal_reward(x))
 
 
+def test_stiff_goals_equal_their_single_goal_solves():
+    # Cheap control makes the closed loop stiff: the clamped step sub-steps, each goal at its own count.
+    cheap = {"control_cost": [[0.2, 0.0], [0.0, 0.2]]}
+    _, problem, basis, _ = problems.point_mass(grid_n=7, horizon=0.3, **cheap)
+    solution = solve(with_goals(problem, GOALS, 10 * torch.eye(2, **F64)), basis)
+    counts = []
+    for g, target in enumerate(GOALS):
+        _, alone, _, _ = problems.point_mass(grid_n=7, horizon=0.3, goal=target, **cheap)
+        single = solve(alone, basis)
+        counts.append(single.diagnostics["substeps"])
+        assert_same_policy(solution.policies[g], single.policy, alone)
+    assert float(torch.stack(counts).max()) > 1 and not all(torch.equal(counts[0], c) for c in counts[1:])
+    torch.testing.assert_close(solution.diagnostics["substeps"], torch.stack(counts).amax(0))
+
+
 def test_rusanov_goals_equal_their_single_goal_solves():
     # Each goal is sub-stepped at its own CFL number: here the goals need different numbers of sub-steps.
     _, problem, basis, _ = problems.point_mass(grid_n=7, horizon=0.3)
@@ -77,3 +92,16 @@ def test_goals_are_checked():
         from torchgc import evaluate
 
         evaluate(several, solve(several, basis).policy, basis.centres)
+
+
+def test_noisy_discounted_rusanov_goals_equal_their_single_goal_solves():
+    # The stencils carry J_p with noise: its rows are laid out per goal too.
+    from .test_numerical_hamiltonian import inward_lq
+
+    _, problem, basis = inward_lq(C=[[0.3, 0.0], [0.1, 0.2]], discount=1.5)
+    several = with_goals(problem, [[0.5, 0.0], [-0.5, 0.3], [0.0, -0.6]], torch.eye(2, **F64))
+    settings = SolverSettings(scheme="lax_friedrichs")
+    solution = solve(several, basis, settings=settings)
+    for g in range(several.n_goals):
+        alone = several.for_goal(g)
+        assert_same_policy(solution.policies[g], solve(alone, basis, settings=settings).policy, alone)

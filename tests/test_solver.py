@@ -273,3 +273,12 @@ def test_closed_form_spectral_radius_equals_eigvals():
     torch.testing.assert_close(spectral_radius(J), expected, rtol=1e-12, atol=1e-12)
     J3 = torch.randn(7, 3, 3, generator=g, dtype=torch.float64)
     torch.testing.assert_close(spectral_radius(J3), torch.linalg.eigvals(J3).abs().amax(-1))
+
+
+def test_solution_tensors_are_ordinary_tensors():
+    # The pass runs in inference mode; what it returns must be usable outside it (in place, with autograd).
+    _, problem, basis, _ = problems.point_mass(grid_n=5, horizon=0.05)
+    solution = solve(problem, basis)
+    tensors = [solution.policy.weights, solution.clamp_removed, *solution.diagnostics.values()]
+    assert not any(t.is_inference() for t in tensors)
+    solution.diagnostics["residual"].mul_(2)

@@ -141,7 +141,10 @@ class SolverSettings:
                 f"SolverSettings: scheme must be 'clamped_jacobian' or 'lax_friedrichs', got {self.scheme!r}"
             )
         if self.cfl > 1:
-            raise ValueError(f"SolverSettings: cfl must be in (0, 1] (1: the monotonicity bound), got {self.cfl}")
+            raise ValueError(
+                f"SolverSettings: cfl must be in (0, 1] (1: lax_friedrichs' monotonicity bound, the clamped step's "
+                f"stability bound), got {self.cfl}"
+            )
         if self.linear_solver not in LINEAR_SOLVERS:
             raise ValueError(
                 f"SolverSettings: linear_solver must be one of {', '.join(LINEAR_SOLVERS)}, got {self.linear_solver!r}"
@@ -480,9 +483,9 @@ def backward_pass(
     """Run the fits from n = N down to 0 and watch the weights for divergence.
 
     Returns the weights (N+1, *scheme.weight_shape), the (N+1,) diagnostics (residual, weight_norm and the
-    scheme's own: max_hessian_eigenvalue and clamped_fraction for the clamp, cfl and substeps for the Rusanov
-    step) and the per-point sum over the fits of what the Hessian clamp removed (None when the scheme's fits
-    have no clamp step).
+    scheme's own: max_hessian_eigenvalue and clamped_fraction for the clamp, the step number cfl and its
+    substeps for both schemes) and the per-point sum over the fits of what the Hessian clamp removed (None when
+    the scheme's fits have no clamp step).
     """
     N, dt = problem.n_steps, problem.dt
     like = scheme.X  # dense, unlike a sparse design

@@ -106,16 +106,18 @@ class GradientCollocation:
         return self.design.targets(values, self.settings.jacobian_weight * jacobian)
 
     def _targets(self, F: Tensor, JF: Tensor) -> tuple[Tensor, dict]:
-        """``field_targets`` of the targets F and JF with JF's symmetric part clamped (clamp_hessian)."""
+        """``field_targets`` of the targets F and JF with JF's symmetric part clamped (clamp_hessian); the
+        info's clamp_removed is per goal, (G, P)."""
         clamped = clamp_hessian(JF, self.settings.hessian_clamp)
-        info = clamped.info() | {"clamp_removed": clamped.removed.reshape(self.goals, -1).sum(0)}
+        info = clamped.info() | {"clamp_removed": clamped.removed.reshape(self.goals, -1)}
         return self.field_targets(F, clamped.hessian), info
 
     def terminal(self) -> tuple[Tensor, dict]:
         _, g1, g2 = jet(self.problem.terminal_reward, self.X, 2)
         if self.goals > 1:  # (P, G, ...) -> goal-major rows
             g1, g2 = (g.transpose(0, 1).reshape(-1, *g.shape[2:]) for g in (g1, g2))
-        return self._targets(g1, g2)
+        Y, info = self._targets(g1, g2)
+        return Y, info | {"clamp_removed": info["clamp_removed"].sum(0)}
 
     def evaluate(self, W: Tensor) -> tuple[Tensor, tuple[Tensor, Tensor]]:
         """The fitted target rows A W (for the residual) and, for ``step``, W with the field's values and
@@ -125,40 +127,49 @@ class GradientCollocation:
 
     def step(self, n: int, evaluated: tuple[Tensor, Tensor]) -> tuple[Tensor, dict]:
         """The targets of step n from the weights W of step n + 1 (``evaluate``), in equal sub-steps where the
-        step number dt ``stiffness`` exceeds ``settings.cfl`` (each sub-step one fit of the same factored design)."""
-        dt = self.problem.dt
+        step number dt ``stiffness`` exceeds ``settings.cfl`` (each sub-step one fit of the same factored design).
+        Each goal is sub-stepped at its own count, so that it equals its single-goal solve: the sub-steps run for
+        every goal at once, and a goal's field stops changing after its own count. The clamp's
+        max_hessian_eigenvalue and clamped_fraction describe the last sub-step, clamp_removed sums them all."""
+        dt, P = self.problem.dt, self.X.shape[0]
         W, fields = evaluated
         p = self._field(fields)
-        number = dt * self.stiffness(p)
-        substeps = max(1, math.ceil(number / self.settings.cfl - 1e-9)) if math.isfinite(number) else math.inf
-        if substeps > MAX_SUBSTEPS:
+        numbers = dt * self.stiffness(p)  # (G,)
+        worst = float(numbers.max())
+        counts = torch.ceil(numbers / self.settings.cfl - 1e-9).clamp_min(1)
+        if not math.isfinite(worst) or float(counts.max()) > MAX_SUBSTEPS:
             raise DivergenceError(
                 n,
                 n * dt,
-                f"stiffness number {number:.3g} = dt * max rho(J_f) would need {substeps} sub-steps (more than "
-                f"{MAX_SUBSTEPS}) to stay below solver.cfl = {self.settings.cfl}: the fitted field's closed-loop flow "
-                "exploded, or dt is far too large for the problem's control authority",
+                f"stiffness number {worst:.3g} = dt * max rho(J_f) would need more than {MAX_SUBSTEPS} sub-steps to "
+                f"stay below solver.cfl = {self.settings.cfl}: the fitted field's closed-loop flow exploded, or dt is "
+                "far too large for the problem's control authority",
                 self.method,
             )
-        k = dt / substeps
-        removed = None
-        for _ in range(substeps - 1):  # the intermediate sub-steps; backward_pass fits the last
+        k = dt / counts
+        removed = 0.0
+        for j in range(1, int(counts.max())):  # the intermediate sub-steps; backward_pass fits the last
             Y, info = self._sub_step(n, W, p, k)
-            removed = info["clamp_removed"] if removed is None else removed + info["clamp_removed"]
-            W = self.design.solve(Y)
-            if not torch.isfinite(W).all():
+            going = counts > j  # (G,): the goals still sub-stepping
+            removed = removed + info["clamp_removed"] * going[:, None]
+            W_next = self.design.solve(Y)
+            if not torch.isfinite(W_next).all():
                 raise DivergenceError(
                     n,
                     n * dt,
-                    f"the weights grew without bound within one step of {substeps} sub-steps (the field's closed-loop "
-                    "flow stiffened faster than the sub-steps); enable or lower solver.hessian_clamp",
+                    f"the weights grew without bound within one step of {int(counts.max())} sub-steps (the field's "
+                    "closed-loop flow stiffened faster than the sub-steps); enable or lower solver.hessian_clamp",
                     self.method,
                 )
-            p = self._field(self.Phi_stack(W))
+            rows = going.repeat_interleave(P)  # goal-major rows of the field
+            p = tuple(
+                None if old is None else torch.where(rows.reshape(-1, *[1] * (old.ndim - 1)), new, old)
+                for new, old in zip(self._field(self.Phi_stack(W_next)), p)
+            )
+            W = torch.where(going.repeat_interleave(self.X.shape[1]), W_next, W)
         Y, info = self._sub_step(n, W, p, k)
-        if removed is not None:
-            info["clamp_removed"] = info["clamp_removed"] + removed
-        return Y, info | {"cfl": number, "substeps": float(substeps)}
+        info["clamp_removed"] = (info["clamp_removed"] + removed).sum(0)
+        return Y, info | {"cfl": worst, "substeps": float(counts.max())}
 
     def _field(self, fields: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
         """p and its derivatives at X for every goal, goal-major, from Phi_stack @ W: p0 (G P, i), p1 (G P, i, j),
@@ -171,18 +182,27 @@ class GradientCollocation:
         )
         return p0, p1, p2, p3[0] if p3 else None
 
-    def stiffness(self, p: tuple[Tensor, ...]) -> float:
-        """max_x rho(J_f(x)), J_f the Jacobian of the optimal flow f = a + M p at the points: the explicit
-        step's amplification of the value Hessian, 1 + k (lambda_i + lambda_j) for real eigenvalues lambda of a
-        stable closed loop's J_f, stays in [-1, 1] when k times this rate is at most 1 (the stability bound)."""
+    def stiffness(self, p: tuple[Tensor, ...]) -> Tensor:
+        """Each goal's max_x rho(J_f(x)), (G,), J_f the Jacobian of the optimal flow f = a + M p at the points:
+        the explicit step's amplification of the value Hessian, 1 + k (lambda_i + lambda_j) for real eigenvalues
+        lambda of a stable closed loop's J_f, stays in [-1, 1] when k times this rate is at most 1 (the
+        stability bound)."""
         _, Jf = self.terms.flow(p[0], p[1])
-        return float(spectral_radius(Jf).max())
+        return spectral_radius(Jf).reshape(self.goals, -1).amax(1)
 
-    def _sub_step(self, n: int, W: Tensor, p: tuple[Tensor, ...], k: float) -> tuple[Tensor, dict]:
-        """The targets of one sub-step of length k from the field p (``_field``) of the weights W."""
+    def _sub_step(self, n: int, W: Tensor, p: tuple[Tensor, ...], lengths: Tensor) -> tuple[Tensor, dict]:
+        """The targets of one sub-step from the field p (``_field``) of the weights W, each goal's of its own
+        length (``lengths``, (G,))."""
         p0, p1, p2, p3 = p
-        decay = 1.0 if self.problem.discount is None else 1.0 - k / self.problem.discount
+        tau = self.problem.discount
         grad_h, H = self.terms.gradient(p0, p1, p2, p3, n)
+        if self.goals > 1:  # a length per goal-major row; several goals have Eulerian targets (__init__)
+            k = lengths.repeat_interleave(self.X.shape[0])[:, None]
+            decay = torch.ones_like(k) if tau is None else 1.0 - k / tau
+            F, JF = decay * p0 + k * grad_h, decay[..., None] * p1 + k[..., None] * H
+            return self._clamped_targets(n, F, JF)
+        k = float(lengths[0])
+        decay = 1.0 if tau is None else 1.0 - k / tau
         if self.settings.targets == "eulerian":
             F, JF = (decay * p0).add_(grad_h, alpha=k), (decay * p1).add_(H, alpha=k)
         else:
@@ -196,6 +216,10 @@ class GradientCollocation:
             py0, py1 = Py[0] @ W, torch.einsum("PjK,Ki->Pij", Py[1], W)
             F = py0 - (1.0 - decay) * p0 + k * src
             JF = py1 + k * py1 @ Jf - (1.0 - decay) * p1 + k * Jsrc
+        return self._clamped_targets(n, F, JF)
+
+    def _clamped_targets(self, n: int, F: Tensor, JF: Tensor) -> tuple[Tensor, dict]:
+        """``_targets``, with a failed eigendecomposition of the clamp (d > 2) reported as a divergence."""
         try:  # the clamp's eigendecomposition fails on non-finite or overflowing Hessians
             return self._targets(F, JF)
         except torch.linalg.LinAlgError:

@@ -51,7 +51,9 @@ class Solution:
     ``policies`` holds one policy per goal of the problem (``Problem.n_goals``), ``policy`` the first (the
     only one of a single-goal problem). ``diagnostics`` holds (N+1,) tensors indexed by step n: ``residual``
     (relative residual of the target rows), ``weight_norm``, ``max_hessian_eigenvalue`` (before the clamp)
-    and ``clamped_fraction`` (share of collocation points whose target Hessian was clamped).
+    and ``clamped_fraction`` (share of collocation points whose target Hessian was clamped), and the step number
+    ``cfl`` with the ``substeps`` it took (the stiffness dt max rho(J_f) for the clamped scheme, the CFL number
+    for the Rusanov scheme; its largest over the goals).
     ``condition_number`` is that of the ridge-regularised fit (the square root of the normal matrix's, with
     the ridge added), ``effective_rank`` the number of design directions the ridge does not suppress; both
     need the normal matrix's spectrum, so a sparse design (SolverSettings.linear_solver) reports nan and None.
@@ -111,6 +113,7 @@ def solve(
     with torch.inference_mode():
         weights, diagnostics, removed = backward_pass(problem, scheme, settings, callback)
     weights, removed = weights.clone(), None if removed is None else removed.clone()
+    diagnostics = {key: value.clone() for key, value in diagnostics.items()}
     goal_weights = weights.chunk(problem.n_goals, dim=-1) if problem.n_goals > 1 else [weights]
     policies = [
         scheme.policy_class(scheme.basis, w.contiguous(), problem.control_matrix, problem.control_cost, problem.dt)
