@@ -48,7 +48,7 @@ from torchgc.baselines.grid_dp import project_onto_basis  # noqa: E402
 from torchgc.basis import grid  # noqa: E402
 from torchgc.experiment.build import basis_and_points, solve_config  # noqa: E402
 from torchgc.experiment.config import ConfigError, device, load_config, solver_settings, torch_dtype  # noqa: E402
-from torchgc.experiment.context import RunContext  # noqa: E402
+from torchgc.experiment.context import MethodResult, RunContext  # noqa: E402
 from torchgc.experiment.methods import run_method  # noqa: E402
 from torchgc.rollout import evaluate  # noqa: E402
 from torchgc.solver import DivergenceError  # noqa: E402
@@ -88,18 +88,15 @@ def gap(reference: float, reward: float | None) -> dict:
     return {"gap": reference - reward, "gap_percent": 100.0 * (reference - reward) / abs(reference)}
 
 
-def grid_dp_runs(cfg, problem, sys_cfg, starts, nodes) -> list[tuple[dict, object]]:
+def grid_dp_runs(cfg, problem, sys_cfg, starts, nodes) -> list[MethodResult]:
     """The grid DP at each of ``nodes`` per axis as the runner's grid_dp method runs it (the config's
-    methods.grid_dp options, rolled out from ``starts`` with the config's samples and seed): for each, its
-    metrics (avg_reward, solve_seconds, eval_seconds, grid, outside_fraction) and the solved GridDP."""
+    methods.grid_dp options, rolled out from ``starts`` with the config's samples and seed): for each, the
+    method's result, with its metrics (avg_reward, solve_seconds, eval_seconds, grid, outside_fraction), its
+    evaluation and the solved GridDP (``controller.dp``)."""
     e = cfg.evaluation
     ctx = RunContext(cfg, problem, sys_cfg, starts, e.samples, e.seed, None, Path(tempfile.mkdtemp()), None)
     options = OmegaConf.to_container(cfg.methods.get("grid_dp") or OmegaConf.create({}))
-    runs = []
-    for n in nodes:
-        result = run_method("grid_dp", options | {"n": [n, n]}, ctx)
-        runs.append((result.metrics, result.controller.dp))
-    return runs
+    return [run_method("grid_dp", options | {"n": [n, n]}, ctx) for n in nodes]
 
 
 def scenario(label: str, spec: Scenario, overrides: list[str], dp_nodes: list[int], resolutions, max_solve) -> dict:
@@ -120,9 +117,10 @@ def scenario(label: str, spec: Scenario, overrides: list[str], dp_nodes: list[in
     print(f"== {label} ({spec.config}): {problem.n_steps} steps", flush=True)
 
     dps = []
-    for n, (m, dp) in zip(dp_nodes, grid_dp_runs(cfg, problem, sys_cfg, starts, dp_nodes)):
+    for n, result in zip(dp_nodes, grid_dp_runs(cfg, problem, sys_cfg, starts, dp_nodes)):
+        m = result.metrics
         out["dp"].append({k: m[k] for k in ("avg_reward", "solve_seconds", "eval_seconds", "grid", "outside_fraction")})
-        dps.append(dp)
+        dps.append(result.controller.dp)
         print(
             f"  grid DP {n}^2: {m['avg_reward']:.6g} ({m['solve_seconds']:.1f} s solve), "
             f"{100 * m['outside_fraction']:.2f} % of states outside",

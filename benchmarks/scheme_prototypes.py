@@ -6,8 +6,9 @@ Each prototype is a small ``_collocation.Scheme`` run by the library's own ``bac
 as a GradientPolicy with the config's starts, so its average reward compares directly with the library's
 schemes (also run here: as configured, with ``solver.targets: semi_lagrangian`` at several clamp levels, and
 with ``solver.scheme: lax_friedrichs``).
-The reference is the in-project grid DP on the config's ``methods.grid_dp`` box (or the start box padded by
-10 %) at ``--dp-nodes`` per axis; each row reports the average reward, the median of the per-start gaps
+The reference is the in-project grid DP as the runner's grid_dp method runs it (``convergence.grid_dp_runs``,
+with the options of the config or of its reference config, e.g. the pendulum's widened grid) at ``--dp-nodes``
+per axis; each row reports the average reward, the median of the per-start gaps
 DP - method and the share of the total gap carried by the worst tenth of the starts (where the losses
 concentrate: the decision boundaries and the box edges). Prototypes:
 
@@ -43,18 +44,21 @@ from torch.func import vjp
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from convergence import grid_dp_runs  # noqa: E402
+from speed import config_setup  # noqa: E402
 
 from torchgc._collocation import Design, RewardJets, backward_pass  # noqa: E402
-from torchgc.baselines.grid_dp import solve_grid_dp  # noqa: E402
 from torchgc.derivatives import jet  # noqa: E402
-from torchgc.experiment.build import basis_and_points, config_grid, solve_config, solver_problem  # noqa: E402
+from torchgc.experiment.build import solve_config, solver_problem  # noqa: E402
 from torchgc.experiment.config import load_config, solver_settings  # noqa: E402
 from torchgc.gradient_collocation import GradientCollocation  # noqa: E402
 from torchgc.numerical_hamiltonian import refined_grid  # noqa: E402
 from torchgc.policy import GradientPolicy  # noqa: E402
 from torchgc.rollout import evaluate  # noqa: E402
 from torchgc.solver import DivergenceError  # noqa: E402
-from torchgc.systems import build_problem, system_config, system_module  # noqa: E402
+from torchgc.systems import system_config, system_module  # noqa: E402
 
 
 class _Characteristics:
@@ -238,93 +242,76 @@ LIBRARY = {
 }
 
 
-def setup(name, overrides=()):
-    cfg = load_config(ROOT / "configs" / f"{name}.yaml", list(overrides))
-    problem = build_problem(cfg.problem.system, system_config(cfg.problem.system, cfg.problem), dtype=torch.float64)
-    basis, points = basis_and_points(cfg, torch.float64, torch.device("cpu"))
-    starts = config_grid(cfg.evaluation.starts, torch.float64, torch.device("cpu"), key="evaluation.starts")
-    return cfg, problem, basis, points, starts
-
-
 # Configs whose grid-DP box lives in a reference config (the pendulum's states leave its start box).
 REFERENCE_CONFIGS = {"pendulum": "pendulum_reference", "point_mass_moving": "point_mass_moving_reference"}
+METRICS = ("reached_fraction", "touch_fraction", "touching_trajectories", "min_clearance")
 
 
-def reference(name, problem, starts, nodes):
-    """The grid DP's per-start returns, its solve seconds and its row (with the system's metrics)."""
-    cfg = load_config(ROOT / "configs" / f"{REFERENCE_CONFIGS.get(name, name)}.yaml")
-    options = cfg.methods.get("grid_dp") or {}
-    lo, hi = starts.min(0).values, starts.max(0).values
-    low = options.get("low") or (lo - 0.1 * (hi - lo)).tolist()
-    high = options.get("high") or (hi + 0.1 * (hi - lo)).tolist()
-    dp = solve_grid_dp(problem, list(low), list(high), [nodes, nodes])
-    evaluation = evaluate(problem, dp.policy, starts)
-    dp_row = {"status": "ok", "avg_reward": evaluation.avg_reward, "solve_seconds": dp.solve_seconds}
-    return evaluation.returns[0], dp_row | metrics(name, evaluation)
+class Measure:
+    """One config's rows: its problem, starts and the system's metrics, and the grid DP's per-start returns
+    (the runner's grid_dp method with the reference config's options, convergence.grid_dp_runs)."""
 
+    def __init__(self, name: str, nodes: int):
+        self.name = name
+        self.cfg, self.problem, self.basis, self.points, self.starts = config_setup(name, "cpu")
+        self.sys_cfg = system_config(self.cfg.problem.system, self.cfg.problem)
+        self.summarize = getattr(system_module(self.cfg.problem.system), "summarize", None)
+        reference = load_config(ROOT / "configs" / f"{REFERENCE_CONFIGS.get(name, name)}.yaml")
+        (dp,) = grid_dp_runs(reference, self.problem, self.sys_cfg, self.starts, [nodes])
+        self.reference = dp.evaluation.returns[0]
+        self.dp_row = {"status": "ok", "avg_reward": dp.metrics["avg_reward"]}
+        self.dp_row |= {"solve_seconds": dp.metrics["solve_seconds"]} | self.metrics(dp.evaluation)
 
-def row(name, evaluation, reference_returns, seconds, status="ok"):
-    if evaluation is None:
-        return {"status": status, "solve_seconds": seconds}
-    returns = evaluation.returns[0]
-    gap = reference_returns - returns
-    worst = gap.sort().values[-max(1, gap.numel() // 10) :]
-    return {
-        "status": status if bool(torch.isfinite(returns).all()) else "non-finite returns",
-        "avg_reward": float(returns.mean()),
-        "median_gap": float(gap.median()),
-        "worst_tenth_share": float(worst.sum() / gap.sum()) if float(gap.sum()) > 0 else float("nan"),
-        "solve_seconds": seconds,
-    } | metrics(name, evaluation)
+    def metrics(self, evaluation) -> dict:
+        """The system's obstacle and goal figures (its ``summarize`` hook) that say whether a policy touches."""
+        if self.summarize is None:
+            return {}
+        return {k: v for k, v in self.summarize(self.sys_cfg, self.problem, evaluation).items() if k in METRICS}
 
+    def row(self, evaluation, seconds, status="ok") -> dict:
+        if evaluation is None:
+            return {"status": status, "solve_seconds": seconds}
+        returns = evaluation.returns[0]
+        gap = self.reference - returns
+        worst = gap.sort().values[-max(1, gap.numel() // 10) :]
+        return {
+            "status": status if bool(torch.isfinite(returns).all()) else "non-finite returns",
+            "avg_reward": float(returns.mean()),
+            "median_gap": float(gap.median()),
+            "worst_tenth_share": float(worst.sum() / gap.sum()) if float(gap.sum()) > 0 else float("nan"),
+            "solve_seconds": seconds,
+        } | self.metrics(evaluation)
 
-def metrics(name, evaluation):
-    """The system's obstacle and goal figures (its ``summarize`` hook) that say whether a policy touches."""
-    cfg = load_config(ROOT / "configs" / f"{name}.yaml")
-    summarize = getattr(system_module(cfg.problem.system), "summarize", None)
-    if summarize is None:
-        return {}
-    sys_cfg = system_config(cfg.problem.system, cfg.problem)
-    problem = build_problem(cfg.problem.system, sys_cfg, dtype=torch.float64)
-    wanted = ("reached_fraction", "touch_fraction", "touching_trajectories", "min_clearance")
-    return {k: v for k, v in summarize(sys_cfg, problem, evaluation).items() if k in wanted}
+    def library(self, overrides) -> dict | None:
+        """The library's solve with the config's settings and ``overrides`` ("clamp*c": the config's clamp times
+        c; None when the config has no clamp)."""
+        clamp = self.cfg.solver.hessian_clamp
+        if clamp is None and any(o.startswith("clamp*") for o in overrides):
+            return None
+        resolved = [f"solver.hessian_clamp={clamp * float(o[6:])}" if o.startswith("clamp*") else o for o in overrides]
+        cfg, problem, basis, points, starts = config_setup(self.name, "cpu", resolved)
+        start = time.perf_counter()
+        try:
+            solution = solve_config(cfg, problem, basis, points)
+        except DivergenceError as e:
+            return self.row(None, time.perf_counter() - start, f"diverged (step {e.step})")
+        return self.row(evaluate(problem, solution.policy, starts), solution.solve_seconds) | {"overrides": resolved}
 
-
-def run_library(name, overrides, ref):
-    cfg, *_ = setup(name)
-    clamp = cfg.solver.hessian_clamp
-    resolved = []
-    for o in overrides:
-        if o.startswith("clamp*"):
-            if clamp is None:
-                return None
-            o = f"solver.hessian_clamp={clamp * float(o[6:])}"
-        resolved.append(o)
-    cfg, problem, basis, points, starts = setup(name, resolved)
-    start = time.perf_counter()
-    try:
-        solution = solve_config(cfg, problem, basis, points)
-    except DivergenceError as e:
-        return row(name, None, ref, time.perf_counter() - start, f"diverged (step {e.step})")
-    evaluation = evaluate(problem, solution.policy, starts)
-    return row(name, evaluation, ref, solution.solve_seconds) | {"overrides": resolved}
-
-
-def run_prototype(name, cls, options, ref):
-    cfg, problem, basis, points, starts = setup(name)
-    solver = solver_problem(cfg, problem)
-    settings = dataclasses.replace(solver_settings(cfg.solver), hessian_clamp=None)
-    start = time.perf_counter()
-    try:
-        scheme = cls(solver, basis, points, settings, **options)
-        weights, _, _ = backward_pass(solver, scheme, settings)
-    except DivergenceError as e:
-        return row(name, None, ref, time.perf_counter() - start, f"diverged (step {e.step})")
-    seconds = time.perf_counter() - start
-    policy = GradientPolicy(basis, weights, problem.control_matrix, problem.control_cost, problem.dt)
-    if cfg.solver.clamp_to_domain:
-        policy.clamp_to(points.amin(0), points.amax(0))
-    return row(name, evaluate(problem, policy, starts), ref, seconds)
+    def prototype(self, cls, options) -> dict:
+        """A prototype scheme with the config's settings but no clamp, through the library's backward_pass."""
+        cfg, problem, basis, points = self.cfg, self.problem, self.basis, self.points
+        solver = solver_problem(cfg, problem)
+        settings = dataclasses.replace(solver_settings(cfg.solver), hessian_clamp=None)
+        start = time.perf_counter()
+        try:
+            weights, _, _ = backward_pass(solver, cls(solver, basis, points, settings, **options), settings)
+        except DivergenceError as e:
+            return self.row(None, time.perf_counter() - start, f"diverged (step {e.step})")
+        seconds = time.perf_counter() - start
+        policy = GradientPolicy(basis, weights, problem.control_matrix, problem.control_cost, problem.dt)
+        if cfg.solver.clamp_to_domain:
+            policy.clamp_to(points.amin(0), points.amax(0))
+        return self.row(evaluate(problem, policy, self.starts), seconds)
 
 
 def number(r, key, fmt):
@@ -332,8 +319,7 @@ def number(r, key, fmt):
 
 
 def metric_text(r):
-    keys = ("reached_fraction", "touch_fraction", "touching_trajectories", "min_clearance")
-    return ", ".join(f"{k} {r[k]:.3g}" for k in keys if k in r)
+    return ", ".join(f"{k} {r[k]:.3g}" for k in METRICS if k in r)
 
 
 def main(argv=None):
@@ -346,16 +332,15 @@ def main(argv=None):
     results, meta = {}, {}
     for name in args.configs.split(","):
         begin = time.perf_counter()
-        _, problem, _, _, starts = setup(name)
-        ref, dp_row = reference(name, problem, starts, args.dp_nodes)
-        rows = {"grid DP": dp_row}
+        measure = Measure(name, args.dp_nodes)
+        rows = {"grid DP": measure.dp_row}
         for label, overrides in LIBRARY.items():
-            result = run_library(name, overrides, ref)
+            result = measure.library(overrides)
             if result is not None:
                 rows[label] = result
                 print(name, label, json.dumps(result), flush=True)
         for label, (cls, options) in PROTOTYPES.items():
-            rows[label] = run_prototype(name, cls, options, ref)
+            rows[label] = measure.prototype(cls, options)
             print(name, label, json.dumps(rows[label]), flush=True)
         results[name] = rows
         meta[name] = {"seconds": time.perf_counter() - begin, "machine": platform.platform(), "dp_nodes": args.dp_nodes}

@@ -192,7 +192,8 @@ def versus_grid_dp(args) -> list[dict]:
         gc = evaluate(problem, sol.policy, starts, e.samples, e.seed)
         sys_cfg = system_config(cfg.problem.system, cfg.problem)
         dp = []
-        for n, (m, _) in zip(args.dp_nodes, grid_dp_runs(cfg, problem, sys_cfg, starts, args.dp_nodes)):
+        for n, result in zip(args.dp_nodes, grid_dp_runs(cfg, problem, sys_cfg, starts, args.dp_nodes)):
+            m = result.metrics
             dp.append({"nodes": n, **{k: m[k] for k in ("solve_seconds", "avg_reward", "outside_fraction")}})
             print(json.dumps({"scenario": label, **dp[-1]}), flush=True)
         as_good = [r for r in dp if r["avg_reward"] >= gc.avg_reward]

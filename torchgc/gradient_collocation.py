@@ -45,6 +45,23 @@ __all__ = ["GradientCollocation", "RusanovCollocation", "gradient_scheme", "spec
 MAX_SUBSTEPS = 1000
 
 
+def substep_counts(numbers: Tensor, cfl: float, n: int, dt: float, method: str, what: str, hint: str) -> Tensor:
+    """The equal sub-steps each goal's step takes so that its step number (``numbers``, (G,): dt times the
+    rate ``what`` names) stays at most ``cfl``, (G,) floats >= 1; a DivergenceError beyond MAX_SUBSTEPS or for a
+    non-finite number, with ``hint`` as the likely cause."""
+    counts = torch.ceil(numbers / cfl - 1e-9).clamp_min(1)
+    worst = float(numbers.max())
+    if not math.isfinite(worst) or float(counts.max()) > MAX_SUBSTEPS:
+        raise DivergenceError(
+            n,
+            n * dt,
+            f"{what} {worst:.3g} would need more than {MAX_SUBSTEPS} sub-steps to stay below solver.cfl = {cfl}: "
+            f"{hint}",
+            method,
+        )
+    return counts
+
+
 class GradientCollocation:
     """The gradient-collocation scheme on a degree-1 ``basis`` at collocation points X (P, d)."""
 
@@ -61,7 +78,7 @@ class GradientCollocation:
             raise ValueError("solve: several goals are solved with solver.targets: eulerian only")
         self.weight_shape = (basis.n_features, G * d)
         stochastic = problem.stochastic
-        self.order = order = 3 if stochastic else 2
+        order = 3 if stochastic else 2
         # The basis and its x-derivatives at the fixed points, stacked so that one product gives p and its
         # derivatives up to d2 p (d3 p with noise) at X; sparse matrices for a compact-support basis. The
         # stack's rows are derivative-order blocks, point-major within each: [Phi; dPhi; d2Phi (; d3Phi)],
@@ -135,17 +152,15 @@ class GradientCollocation:
         W, fields = evaluated
         p = self._field(fields)
         numbers = dt * self.stiffness(p)  # (G,)
-        worst = float(numbers.max())
-        counts = torch.ceil(numbers / self.settings.cfl - 1e-9).clamp_min(1)
-        if not math.isfinite(worst) or float(counts.max()) > MAX_SUBSTEPS:
-            raise DivergenceError(
-                n,
-                n * dt,
-                f"stiffness number {worst:.3g} = dt * max rho(J_f) would need more than {MAX_SUBSTEPS} sub-steps to "
-                f"stay below solver.cfl = {self.settings.cfl}: the fitted field's closed-loop flow exploded, or dt is "
-                "far too large for the problem's control authority",
-                self.method,
-            )
+        counts = substep_counts(
+            numbers,
+            self.settings.cfl,
+            n,
+            dt,
+            self.method,
+            "stiffness number dt * max rho(J_f)",
+            "the fitted field's closed-loop flow exploded, or dt is far too large for the problem's control authority",
+        )
         k = dt / counts
         removed = 0.0
         for j in range(1, int(counts.max())):  # the intermediate sub-steps; backward_pass fits the last
@@ -169,7 +184,7 @@ class GradientCollocation:
             W = torch.where(going.repeat_interleave(self.X.shape[1]), W_next, W)
         Y, info = self._sub_step(n, W, p, k)
         info["clamp_removed"] = (info["clamp_removed"] + removed).sum(0)
-        return Y, info | {"cfl": worst, "substeps": float(counts.max())}
+        return Y, info | {"cfl": float(numbers.max()), "substeps": float(counts.max())}
 
     def _field(self, fields: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
         """p and its derivatives at X for every goal, goal-major, from Phi_stack @ W: p0 (G P, i), p1 (G P, i, j),
@@ -287,20 +302,20 @@ class RusanovCollocation:
         # its policy is that of its own single-goal solve: the sub-steps run for every goal at once, and a
         # goal's field stops changing after its own count.
         dt, tau, d = self.problem.dt, self.problem.discount, self.X.shape[1]
-        g1 = self.rewards(n)[1].repeat(1, self.goals)  # (P, G d): the state reward is the goals' own
+        g1 = self.rewards(n)[1]  # (P, d): the goals share the state reward
+        if self.goals > 1:
+            g1 = g1.repeat(1, self.goals)
         p, grad_h, rate = self.stencils.evaluate(W)
         cfl = dt * rate  # (G,)
-        substeps = torch.ceil(cfl / self.settings.cfl - 1e-9).clamp_min(1)
-        worst = float(cfl.max())
-        if float(substeps.max()) > MAX_SUBSTEPS:
-            raise DivergenceError(
-                n,
-                n * dt,
-                f"CFL number {worst:.3g} = dt * max sum_j |f_j| / delta_j would need {int(substeps.max())} sub-steps "
-                f"(more than {MAX_SUBSTEPS}) to stay below solver.cfl = {self.settings.cfl}: the fitted flow speed "
-                "exploded, or dt is far too large for the grid spacing",
-                self.method,
-            )
+        substeps = substep_counts(
+            cfl,
+            self.settings.cfl,
+            n,
+            dt,
+            self.method,
+            "CFL number dt * max sum_j |f_j| / delta_j",
+            "the fitted flow speed exploded, or dt is far too large for the grid spacing",
+        )
         per_column = substeps.repeat_interleave(d)  # (G d,)
         k = dt / per_column
         decay = 1.0 if tau is None else 1.0 - k / tau
@@ -309,7 +324,8 @@ class RusanovCollocation:
             p_next, grad_h_next, _ = self.stencils.evaluate(W)
             going = per_column > j
             p, grad_h = torch.where(going, p_next, p), torch.where(going, grad_h_next, grad_h)
-        return self.field_targets(decay * p + k * (g1 + grad_h)), {"cfl": worst, "substeps": float(substeps.max())}
+        info = {"cfl": float(cfl.max()), "substeps": float(substeps.max())}
+        return self.field_targets(decay * p + k * (g1 + grad_h)), info
 
 
 def gradient_scheme(problem: Problem, basis: MixtureBasis, X: Tensor, settings: SolverSettings):
