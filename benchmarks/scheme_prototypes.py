@@ -139,9 +139,9 @@ class Differences:
 
             def eulerian(n, W):
                 p = (stack @ W).reshape(m, self.nd, d).permute(0, 2, 1)
-                grad_h, _ = terms.gradient(
+                grad_h = terms.gradient(
                     p[:, :, 0], p[:, :, 1 : 1 + d], p[:, :, 1 + d :].reshape(m, d, d, d), None, n
-                )
+                ).gradient
                 return decay * p[:, :, 0] + problem.dt * grad_h
 
             self.F = eulerian

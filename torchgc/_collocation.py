@@ -37,6 +37,7 @@ __all__ = [
     "FixedMatrix",
     "Design",
     "HJBTerms",
+    "HamiltonianGradient",
     "RewardJets",
     "Scheme",
     "ClampedHessian",
@@ -201,7 +202,7 @@ class Design:
         self.A = torch.cat([B.to_dense() if B.is_sparse else B for B in blocks])
         with quiet_csr():
             normal = sum((B.mT @ B).to_dense() if B.is_sparse else B.mT @ B for B in blocks)
-        evals, evecs = torch.linalg.eigh(normal)
+        evals = torch.linalg.eigvalsh(normal)
         top = evals[-1]
         rho = settings.ridge * top
         # The conditioning of what is solved: the ridge-regularised normal equations. The design itself is
@@ -210,7 +211,16 @@ class Design:
         self.effective_rank = int((evals > max(float(rho), float(top) * torch.finfo(top.dtype).eps)).sum())
         if self.factorization == "cached":
             A_target = self.A[:n_target_rows]
-            self.solve_matrix = FixedMatrix((evecs / (evals + rho)) @ (evecs.mT @ A_target.mT))  # (K, n_target_rows)
+            # (A'A + rho I)^-1 A_target' by Cholesky; where the ridge is too small for it to factor in this
+            # precision, by the eigendecomposition, which takes the inverse of every eigenvalue above rho.
+            regularised = normal + rho * torch.eye(normal.shape[0], dtype=normal.dtype, device=normal.device)
+            factor, failed = torch.linalg.cholesky_ex(regularised)
+            if not failed:
+                solve_matrix = torch.cholesky_solve(A_target.mT, factor)
+            else:
+                evals, evecs = torch.linalg.eigh(normal)
+                solve_matrix = (evecs / (evals + rho)) @ (evecs.mT @ A_target.mT)
+            self.solve_matrix = FixedMatrix(solve_matrix)  # (K, n_target_rows)
         else:
             eye = torch.eye(self.A.shape[1], dtype=self.A.dtype, device=self.A.device)
             self.A_ridge = torch.cat([self.A, torch.sqrt(rho) * eye])
@@ -287,21 +297,23 @@ def _clamp_2x2(Js: Tensor, upper: float | None) -> ClampedHessian:
 
     The eigenvalues are m -+ r, m = (a + c) / 2, r = hypot((a - c) / 2, b); with e_k = max(0, lambda_k -
     upper) the clamped matrix is Js - e_1 v_1 v_1' - e_2 v_2 v_2' = Js - e_1 I - (e_2 - e_1) v_2 v_2', and
-    v_2 v_2' = (Js - lambda_1 I) / (2 r). Where e_2 > e_1 the eigenvalues differ (r > 0); where r = 0, Js =
-    m I and Js - lambda_1 I is exactly 0, so the quotient is 0 whatever it is divided by. The error is a
-    round-off of the entries' size, eigenvectors never formed, and a point with nothing to clamp keeps Js
-    exactly.
+    v_2 v_2' = (Js - lambda_1 I) / (2 r), so it is (1 - c) Js + (c lambda_1 - e_1) I with c = (e_2 - e_1) / (2 r).
+    Where e_2 > e_1 the eigenvalues differ (r > 0); where r = 0, Js = m I and (1 - c) Js + (c lambda_1 - e_1) I =
+    (m - e_1) I whatever c is. The error is a round-off of the entries' size, eigenvectors never formed, and a
+    point with nothing to clamp keeps Js exactly (c = e_1 = 0).
     """
-    m = 0.5 * (Js[:, 0, 0] + Js[:, 1, 1])
-    r = torch.hypot(0.5 * (Js[:, 0, 0] - Js[:, 1, 1]), Js[:, 0, 1])
+    a, b, _, c = Js.reshape(-1, 4).unbind(1)
+    m = 0.5 * (a + c)
+    r = torch.hypot(0.5 * (a - c), b)
     low, top = m - r, m + r
     if upper is None:
         return ClampedHessian(Js, m.new_zeros(m.shape[0]), top)
-    e_low, e_top = (low - upper).clamp_min(0.0), (top - upper).clamp_min(0.0)
-    eye = torch.eye(2, dtype=Js.dtype, device=Js.device)
-    coef = (e_top - e_low) / (2 * r).clamp_min(torch.finfo(r.dtype).tiny)
-    hessian = Js - e_low[:, None, None] * eye - coef[:, None, None] * (Js - low[:, None, None] * eye)
-    return ClampedHessian(hessian, e_low + e_top, top)
+    e_low, e_top = (low - upper).clamp_min_(0.0), (top - upper).clamp_min_(0.0)
+    coef = (e_top - e_low).div_((2 * r).clamp_min_(torch.finfo(r.dtype).tiny))
+    keep, shift = 1.0 - coef, coef.mul_(low).sub_(e_low)
+    off = keep * b
+    hessian = torch.stack([keep * a + shift, off, off, keep * c + shift], 1).reshape(-1, 2, 2)
+    return ClampedHessian(hessian, e_low.add_(e_top), top)
 
 
 class RewardJets:
@@ -336,6 +348,15 @@ class RewardJets:
         """[g_s(X): (P,), its gradient (P, d), ...] for the fit of step n."""
         i = n if self.moving else 0
         return [G[i] for G in self.G]
+
+
+class HamiltonianGradient(NamedTuple):
+    """``HJBTerms.gradient``: grad_x h (P, d), the Hessian of h (P, d, d), and the optimal flow's Jacobian J_f
+    (P, d, d), a by-product of the same products."""
+
+    gradient: Tensor
+    hessian: Tensor
+    flow_jacobian: Tensor
 
 
 class HJBTerms:
@@ -387,9 +408,9 @@ class HJBTerms:
             f, Jf = f + self.a0, Jf + self.a1
         return f, Jf
 
-    def gradient(self, p0: Tensor, p1: Tensor, p2: Tensor, p3: Tensor | None, n: int) -> tuple[Tensor, Tensor]:
-        """grad_x h (P, d) and its Jacobian, the Hessian of h (P, d, d), for the fit of step n; p3 is needed
-        only with noise."""
+    def gradient(self, p0: Tensor, p1: Tensor, p2: Tensor, p3: Tensor | None, n: int) -> HamiltonianGradient:
+        """grad_x h (P, d), its Jacobian, the Hessian of h (P, d, d), and the optimal flow's Jacobian J_f (the
+        flow's, ``flow``, from the same products) for the fit of step n; p3 is needed only with noise."""
         _, g1, g2 = self.reward(n)
         a0, a1, a2, M0, M1, M2 = self.a0, self.a1, self.a2, self.M0, self.M1, self.M2
         P, d = p0.shape
@@ -397,12 +418,15 @@ class HJBTerms:
         pM0 = p0[:, None, :] @ M0  # (P, 1, d)
         grad_h = g1 + (p0[:, None, :] @ Mp1).squeeze(1)
         H = g2 + p1.mT @ Mp1 + (pM0 @ p2.reshape(P, d, d * d)).reshape(P, d, d)  # sum_i (p'M)_i d_j d_l p_i
+        Jf = Mp1
         if self.varying_b:
             pM1 = torch.einsum("Pi,Pilj->Plj", p0, M1)
             T = pM1.mT @ p1
+            Jf = Jf + pM1
             grad_h = grad_h + 0.5 * (p0[:, None, :] @ pM1).squeeze(1)
             H = H + T + T.mT + 0.5 * torch.einsum("Pi,Pijl->Pjl", p0, torch.einsum("Pr,Prijl->Pijl", p0, M2))
         if self.has_drift:
+            Jf = Jf + a1
             grad_h = grad_h + (p0[:, None, :] @ a1).squeeze(1) + (a0[:, None, :] @ p1).squeeze(1)
             ap = a1.mT @ p1
             a2p = (p0[:, None, :] @ a2.reshape(P, d, d * d)).reshape(P, d, d)
@@ -414,7 +438,7 @@ class HJBTerms:
             H = H + 0.5 * (
                 torch.einsum("Pirjl,Pir->Pjl", D2, p1) + D1p2 + D1p2.mT + torch.einsum("Pir,Pirjl->Pjl", D0, p3)
             )
-        return grad_h, H
+        return HamiltonianGradient(grad_h, H, Jf)
 
 
 class Scheme(Protocol):

@@ -26,12 +26,22 @@ is stiff, dt max rho(J_f) > solver.cfl, it is taken in equal sub-steps (docs/sch
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
 from . import sparse
-from ._collocation import Design, DivergenceError, FixedMatrix, HJBTerms, RewardJets, SolverSettings, clamp_hessian
+from ._collocation import (
+    Design,
+    DivergenceError,
+    FixedMatrix,
+    HamiltonianGradient,
+    HJBTerms,
+    RewardJets,
+    SolverSettings,
+    clamp_hessian,
+)
 from .basis import MixtureBasis
 from .derivatives import distinct_derivatives, jet
 from .linear_solvers import use_sparse
@@ -45,13 +55,23 @@ __all__ = ["GradientCollocation", "RusanovCollocation", "gradient_scheme", "spec
 MAX_SUBSTEPS = 1000
 
 
-def substep_counts(numbers: Tensor, cfl: float, n: int, dt: float, method: str, what: str, hint: str) -> Tensor:
+class SubSteps(NamedTuple):
+    """``substep_counts``: each goal's count (G,) floats >= 1, their largest (the loop's length) and the
+    largest step number, as Python numbers for the diagnostics."""
+
+    counts: Tensor
+    most: int
+    worst: float
+
+
+def substep_counts(numbers: Tensor, cfl: float, n: int, dt: float, method: str, what: str, hint: str) -> SubSteps:
     """The equal sub-steps each goal's step takes so that its step number (``numbers``, (G,): dt times the
-    rate ``what`` names) stays at most ``cfl``, (G,) floats >= 1; a DivergenceError beyond MAX_SUBSTEPS or for a
-    non-finite number, with ``hint`` as the likely cause."""
-    counts = torch.ceil(numbers / cfl - 1e-9).clamp_min(1)
+    rate ``what`` names) stays at most ``cfl``; a DivergenceError beyond MAX_SUBSTEPS or for a non-finite
+    number, with ``hint`` as the likely cause."""
+    counts = torch.ceil(numbers / cfl - 1e-9).clamp_min_(1)
     worst = float(numbers.max())
-    if not math.isfinite(worst) or float(counts.max()) > MAX_SUBSTEPS:
+    most = float(counts.max())
+    if not math.isfinite(worst) or most > MAX_SUBSTEPS:
         raise DivergenceError(
             n,
             n * dt,
@@ -59,7 +79,7 @@ def substep_counts(numbers: Tensor, cfl: float, n: int, dt: float, method: str, 
             f"{hint}",
             method,
         )
-    return counts
+    return SubSteps(counts, int(most), worst)
 
 
 class GradientCollocation:
@@ -85,6 +105,10 @@ class GradientCollocation:
         # so that its first P (1 + d) rows are the design's target rows without the Jacobian weight; the
         # higher blocks hold the distinct derivatives only (derivatives.distinct_derivatives).
         self.distinct = [distinct_derivatives(d, k, X.device) for k in range(order + 1)]
+        # _field's layout: each block's rows, and the map from its distinct derivatives to all d^k of them
+        # (None where every derivative is distinct: orders 0 and 1)
+        self._field_sizes = [P * len(flat) for flat, _ in self.distinct]
+        self._expand = [None if len(flat) == d**k else expand for k, (flat, expand) in enumerate(self.distinct)]
         if use_sparse(basis, settings.linear_solver):
             weights = settings.jacobian_weight, settings.curvature_weight, settings.agreement_weight
             A, Phi_stack = sparse.gradient_design(basis, X, order, *weights, [f for f, _ in self.distinct])
@@ -144,16 +168,19 @@ class GradientCollocation:
 
     def step(self, n: int, evaluated: tuple[Tensor, Tensor]) -> tuple[Tensor, dict]:
         """The targets of step n from the weights W of step n + 1 (``evaluate``), in equal sub-steps where the
-        step number dt ``stiffness`` exceeds ``settings.cfl`` (each sub-step one fit of the same factored design).
+        stiffness number dt max_x rho(J_f(x)) exceeds ``settings.cfl`` (each sub-step one fit of the same
+        factored design). J_f is the Jacobian of the optimal flow f = a + M p at the points: linearised, the
+        explicit step amplifies the value Hessian by 1 + k (lambda_i + lambda_j) for the eigenvalues lambda of
+        J_f, which stays in [-1, 1] for a stable closed loop while k rho(J_f) <= 1 (the stability bound).
         Each goal is sub-stepped at its own count, so that it equals its single-goal solve: the sub-steps run for
         every goal at once, and a goal's field stops changing after its own count. The clamp's
         max_hessian_eigenvalue and clamped_fraction describe the last sub-step, clamp_removed sums them all."""
         dt, P = self.problem.dt, self.X.shape[0]
         W, fields = evaluated
         p = self._field(fields)
-        numbers = dt * self.stiffness(p)  # (G,)
-        counts = substep_counts(
-            numbers,
+        grad = self.terms.gradient(*p, n)
+        sub = substep_counts(
+            dt * spectral_radius(grad.flow_jacobian).reshape(self.goals, -1).amax(1),  # (G,)
             self.settings.cfl,
             n,
             dt,
@@ -161,18 +188,18 @@ class GradientCollocation:
             "stiffness number dt * max rho(J_f)",
             "the fitted field's closed-loop flow exploded, or dt is far too large for the problem's control authority",
         )
-        k = dt / counts
+        k = dt / sub.counts
         removed = 0.0
-        for j in range(1, int(counts.max())):  # the intermediate sub-steps; backward_pass fits the last
-            Y, info = self._sub_step(n, W, p, k)
-            going = counts > j  # (G,): the goals still sub-stepping
+        for j in range(1, sub.most):  # the intermediate sub-steps; backward_pass fits the last
+            Y, info = self._sub_step(n, W, p, grad, k)
+            going = sub.counts > j  # (G,): the goals still sub-stepping
             removed = removed + info["clamp_removed"] * going[:, None]
             W_next = self.design.solve(Y)
             if not torch.isfinite(W_next).all():
                 raise DivergenceError(
                     n,
                     n * dt,
-                    f"the weights grew without bound within one step of {int(counts.max())} sub-steps (the field's "
+                    f"the weights grew without bound within one step of {sub.most} sub-steps (the field's "
                     "closed-loop flow stiffened faster than the sub-steps); enable or lower solver.hessian_clamp",
                     self.method,
                 )
@@ -182,35 +209,33 @@ class GradientCollocation:
                 for new, old in zip(self._field(self.Phi_stack(W_next)), p)
             )
             W = torch.where(going.repeat_interleave(self.X.shape[1]), W_next, W)
-        Y, info = self._sub_step(n, W, p, k)
-        info["clamp_removed"] = (info["clamp_removed"] + removed).sum(0)
-        return Y, info | {"cfl": float(numbers.max()), "substeps": float(counts.max())}
+            grad = self.terms.gradient(*p, n)
+        Y, info = self._sub_step(n, W, p, grad, k)
+        if sub.most > 1:
+            info["clamp_removed"] = info["clamp_removed"] + removed
+        info["clamp_removed"] = info["clamp_removed"].sum(0)
+        return Y, info | {"cfl": sub.worst, "substeps": float(sub.most)}
 
     def _field(self, fields: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
         """p and its derivatives at X for every goal, goal-major, from Phi_stack @ W: p0 (G P, i), p1 (G P, i, j),
         p2 (G P, i, j, l), and p3 with noise (else None)."""
         G, (P, d) = self.goals, self.X.shape
-        sizes = [P * len(flat) for flat, _ in self.distinct]
         p0, p1, p2, *p3 = (
-            F.reshape(P, -1, G, d).permute(2, 0, 3, 1)[..., expand].reshape(G * P, d, *[d] * k)
-            for k, (F, (_, expand)) in enumerate(zip(fields.split(sizes), self.distinct))
+            (T if expand is None else T[..., expand]).reshape(G * P, d, *[d] * k)
+            for k, (T, expand) in enumerate(
+                zip((F.reshape(P, -1, G, d).permute(2, 0, 3, 1) for F in fields.split(self._field_sizes)), self._expand)
+            )
         )
         return p0, p1, p2, p3[0] if p3 else None
 
-    def stiffness(self, p: tuple[Tensor, ...]) -> Tensor:
-        """Each goal's max_x rho(J_f(x)), (G,), J_f the Jacobian of the optimal flow f = a + M p at the points:
-        the explicit step's amplification of the value Hessian, 1 + k (lambda_i + lambda_j) for real eigenvalues
-        lambda of a stable closed loop's J_f, stays in [-1, 1] when k times this rate is at most 1 (the
-        stability bound)."""
-        _, Jf = self.terms.flow(p[0], p[1])
-        return spectral_radius(Jf).reshape(self.goals, -1).amax(1)
-
-    def _sub_step(self, n: int, W: Tensor, p: tuple[Tensor, ...], lengths: Tensor) -> tuple[Tensor, dict]:
-        """The targets of one sub-step from the field p (``_field``) of the weights W, each goal's of its own
-        length (``lengths``, (G,))."""
+    def _sub_step(
+        self, n: int, W: Tensor, p: tuple[Tensor, ...], grad: HamiltonianGradient, lengths: Tensor
+    ) -> tuple[Tensor, dict]:
+        """The targets of one sub-step from the field p (``_field``) of the weights W and the Hamiltonian's
+        gradient there (``HJBTerms.gradient``), each goal's of its own length (``lengths``, (G,))."""
         p0, p1, p2, p3 = p
         tau = self.problem.discount
-        grad_h, H = self.terms.gradient(p0, p1, p2, p3, n)
+        grad_h, H, _ = grad
         if self.goals > 1:  # a length per goal-major row; several goals have Eulerian targets (__init__)
             k = lengths.repeat_interleave(self.X.shape[0])[:, None]
             decay = torch.ones_like(k) if tau is None else 1.0 - k / tau
@@ -306,9 +331,8 @@ class RusanovCollocation:
         if self.goals > 1:
             g1 = g1.repeat(1, self.goals)
         p, grad_h, rate = self.stencils.evaluate(W)
-        cfl = dt * rate  # (G,)
-        substeps = substep_counts(
-            cfl,
+        sub = substep_counts(
+            dt * rate,  # (G,)
             self.settings.cfl,
             n,
             dt,
@@ -316,15 +340,15 @@ class RusanovCollocation:
             "CFL number dt * max sum_j |f_j| / delta_j",
             "the fitted flow speed exploded, or dt is far too large for the grid spacing",
         )
-        per_column = substeps.repeat_interleave(d)  # (G d,)
+        per_column = sub.counts.repeat_interleave(d)  # (G d,)
         k = dt / per_column
         decay = 1.0 if tau is None else 1.0 - k / tau
-        for j in range(1, int(substeps.max())):  # the intermediate sub-steps; backward_pass fits the last
+        for j in range(1, sub.most):  # the intermediate sub-steps; backward_pass fits the last
             W = self.design.solve(self.field_targets(decay * p + k * (g1 + grad_h)))
             p_next, grad_h_next, _ = self.stencils.evaluate(W)
             going = per_column > j
             p, grad_h = torch.where(going, p_next, p), torch.where(going, grad_h_next, grad_h)
-        info = {"cfl": float(cfl.max()), "substeps": float(substeps.max())}
+        info = {"cfl": sub.worst, "substeps": float(sub.most)}
         return self.field_targets(decay * p + k * (g1 + grad_h)), info
 
 

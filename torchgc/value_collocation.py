@@ -126,5 +126,5 @@ class ValueCollocation:
         h = self.terms.value(V[1], V[2], n)
         if not self.derivatives:
             return self._targets(decay * V[0] + dt * h, V[1], V[2])
-        grad_h, H = self.terms.gradient(V[1], V[2], V[3], V[4] if stochastic else None, n)
+        grad_h, H, _ = self.terms.gradient(V[1], V[2], V[3], V[4] if stochastic else None, n)
         return self._targets(decay * V[0] + dt * h, decay * V[1] + dt * grad_h, decay * V[2] + dt * H)
