@@ -23,12 +23,10 @@ solver:
   precision: [[4.5594532639052, 0.0], [0.0, 7.2]]
   # This value has positive curvature of its own (the swing-up's decision boundaries), which the default
   # clamp would remove: a higher clamp, lighter curvature and Jacobian rows (benchmarks/pendulum_settings.py
-  # --settings measures them). Semi-Lagrangian targets (solver.targets=semi_lagrangian, clamp 50) give a
-  # better policy at about 2.5x the solve time.
+  # --settings measures them; the README's table "Solver keys the configs still set" gives each its reason).
   hessian_clamp: 30.0
   curvature_weight: 0.1
   jacobian_weight: 0.3
-  agreement_weight: 0.02
 evaluation:
   starts: {low: [-3.141592653589793, -5.0], high: [9.42477796076938, 5.0], grid: [21, 21]}
 methods:

@@ -1,6 +1,7 @@
 # Scenario C (pendulum.yaml) with the grid-DP reference. Its grid is the start box padded by 0.4 pi in theta
-# and widened to |thetadot| <= 9 (the start grid padded by 10 % reaches 6 only, and the swing-ups reach about
-# 7.2, so a share of their states left it and saw V held at its boundary value); the run reports that share.
+# and widened to |thetadot| <= 9: the start grid padded by 10 % reaches |thetadot| = 6 only, which the
+# swing-ups exceed, so a share of their states left it and saw V held at its boundary value. The run
+# reports that share (states outside the grid).
 extends: pendulum.yaml
 name: pendulum_reference
 methods:

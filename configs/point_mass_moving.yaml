@@ -11,10 +11,8 @@ solver:
   clamp_to_domain: true   # a start on the wall at the domain's corner leaves the box; see docs/CONFIG.md
   # Scenario A's stabilisation (the defaults) diverges here: the wall lies on the collocation column x1 = 3,
   # where v has a kink; the best of a measured grid of stabilisers (README, "Where gradient collocation loses").
-  agreement_weight: 0.02
   curvature_weight: 0.1
   hessian_clamp: 1.0
-  jacobian_weight: 0.5
 methods:
   potential_field: {}     # the weight grids of point_mass_u.yaml; g at the bumps' positions at each time
   frozen_obstacles: {}

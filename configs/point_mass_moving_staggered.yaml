@@ -10,4 +10,3 @@ solver:
   agreement_weight: 0.05
   curvature_weight: 0.25
   hessian_clamp: 3.0
-  jacobian_weight: 0.5

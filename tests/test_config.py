@@ -66,3 +66,29 @@ def test_configs_are_the_documented_scenarios(name, scenario):
     x = case.starts
     t = torch.full((x.shape[0],), 0.5 * problem.horizon, dtype=x.dtype)
     assert torch.equal(problem.state_reward(t, x), case.problem.state_reward(t, x))
+
+
+@pytest.mark.parametrize("base", ["point_mass_u", "arm_2dof", "pendulum"])
+def test_fine_configs_change_only_the_resolution_at_the_same_s_h2(base):
+    """Issue 14's fine configs: the base config at more centres, S h^2 kept, nothing else changed."""
+    from omegaconf import OmegaConf
+
+    coarse, fine = (OmegaConf.to_container(load_config(ROOT / "configs" / f"{n}.yaml")) for n in (base, f"{base}_fine"))
+    for cfg in (coarse, fine):
+        for key in ("name", "methods"):
+            cfg.pop(key)
+        for key in ("centres", "collocation_points", "precision"):
+            cfg["solver"].pop(key)
+    assert fine == coarse
+
+    def s_h2(name):
+        solver = load_config(ROOT / "configs" / f"{name}.yaml").solver
+        c = solver.centres
+        h = (torch.tensor(c.high) - torch.tensor(c.low)) / (torch.tensor(c.grid) - 1)
+        return torch.tensor(solver.precision).diagonal() * h**2
+
+    assert (
+        load_config(ROOT / "configs" / f"{base}_fine.yaml").solver.centres.grid[0]
+        > (load_config(ROOT / "configs" / f"{base}.yaml").solver.centres.grid[0])
+    )
+    torch.testing.assert_close(s_h2(f"{base}_fine"), s_h2(base), rtol=1e-6, atol=0)

@@ -1,5 +1,6 @@
 """The Rusanov scheme (torchgc.numerical_hamiltonian, solver.scheme="lax_friedrichs") against closed forms."""
 
+import dataclasses
 import math
 
 import pytest
@@ -9,6 +10,7 @@ from torchgc.baselines.riccati import linear_riccati_policy
 from torchgc.basis import MixtureBasis, grid
 from torchgc.numerical_hamiltonian import refined_grid, rusanov_gradient, stencil_offsets
 from torchgc.problem import Problem, ProblemShapeError
+from torchgc.rollout import evaluate
 from torchgc.solver import DivergenceError, SolverSettings, solve
 from torchgc.systems import build_problem
 from torchgc.systems.linear import Config
@@ -70,16 +72,34 @@ def inward_lq(dtype=torch.float64, device="cpu", **overrides):
     return config, build_problem("linear", config, **like), basis
 
 
+STATE_NOISE = [[[0.4, 0.0], [0.1, 0.3]], [[0.0, 0.2], [-0.3, 0.1]]]  # c(x) = [G_1 x, G_2 x]
+
+
 @pytest.mark.parametrize(
-    "overrides", [{}, {"discount": 1.5}, {"C": [[0.3, 0.0], [0.1, 0.2]]}], ids=["plain", "discounted", "noisy"]
+    "overrides",
+    [
+        {},
+        {"discount": 1.5},
+        {"C": [[0.3, 0.0], [0.1, 0.2]]},
+        {"G": STATE_NOISE},
+        {"G": STATE_NOISE, "discount": 1.5},
+    ],
+    ids=["plain", "discounted", "additive-noise", "state-noise", "state-noise-discounted"],
 )
 def test_lq_matches_riccati_at_every_step(overrides):
+    # Additive noise adds a constant to v only; state-dependent noise adds sum_l G_l' P G_l to the Riccati
+    # equation, through the trace term evaluated with J_p at every stencil point.
     config, problem, basis = inward_lq(**overrides)
     solution = solve(problem, basis, settings=LAX_FRIEDRICHS)
     exact = linear_riccati_policy(problem, config)
+    if "G" in overrides:  # the noise changes the answer
+        noise_free = linear_riccati_policy(problem, dataclasses.replace(config, G=None))
+        assert not torch.allclose(exact.P[0], noise_free.P[0], rtol=1e-2)
     inner = grid([-1.5, -1.5], [1.5, 1.5], [5, 5], **F64)
     assert max_relative_gradient_error(solution.policy, exact, problem, inner) < 1e-6
     assert max_relative_gradient_error(solution.policy, exact, problem, solution.collocation_points) < 1e-6
+    gc, ric = evaluate(problem, solution.policy, inner), evaluate(problem, exact, inner)  # the same noise draws
+    assert abs(gc.avg_reward - ric.avg_reward) < 1e-5 * abs(ric.avg_reward)
     assert solution.clamp_removed is None  # no clamp in this scheme
 
 

@@ -71,10 +71,11 @@ def test_lq_with_additive_noise():
     assert abs(gc.avg_reward - value) < 4 * gc.stderr + 0.01 * abs(value)
 
 
-def test_state_dependent_noise_enters_through_the_trace_term():
+@pytest.mark.parametrize("discount", [None, 1.5], ids=["undiscounted", "discounted"])
+def test_state_dependent_noise_enters_through_the_trace_term(discount):
     # c(x) = [G_1 x, G_2 x]: the value stays quadratic, and the Riccati equation gains sum_l G_l' P G_l.
     G = [[[0.4, 0.0], [0.1, 0.3]], [[0.0, 0.2], [-0.3, 0.1]]]
-    sys_cfg, problem, basis, starts = problems.lqr(G=G)
+    sys_cfg, problem, basis, starts = problems.lqr(G=G, discount=discount)
     exact = linear_riccati_policy(problem, sys_cfg)
     noise_free = linear_riccati_policy(problem, dataclasses.replace(sys_cfg, G=None))
     assert not torch.allclose(exact.P[0], noise_free.P[0], rtol=1e-2)  # the noise matters

@@ -93,8 +93,8 @@ class SolverSettings:
             "clamped_jacobian": the stiffness number dt max_x rho(J_f), J_f the Jacobian of the optimal flow
             f = a + M p, at which the explicit step's amplification 1 + dt (lambda_i + lambda_j) of the value
             Hessian reaches -1, the stability bound (cheap control makes it large: M = b q^-1 b').
-        linear_solver: how the cached design is solved: "dense" (the eigendecomposition of the normal
-            matrix), "sparse" (the design as a sparse matrix, its normal matrix factored once by a sparse
+        linear_solver: how the cached design is solved: "dense" (the regularised normal matrix factored by
+            Cholesky, its eigenvalues for the diagnostics), "sparse" (the design as a sparse matrix, its normal matrix factored once by a sparse
             Cholesky), "cg" (sparse, warm-started conjugate gradients, no factor), or "auto": sparse for a
             truncated basis above the size where it is faster (linear_solvers.use_sparse). The sparse paths
             need factorization "cached" and the "clamped_jacobian" scheme.

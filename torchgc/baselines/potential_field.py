@@ -8,8 +8,8 @@ Notation (problem.py for the problem's):
 
 The search simulates every pair from every start with the same simulator and metric as every other method
 (rollout.py). Rows are pair-major: row r holds pair r // (S B). They are simulated in chunks of whole pairs,
-``max_rows`` rows at a time: one batch of all P * S * B = 63,206 rows on scenario A ran 4-15x slower per row
-than chunks of a few thousand, whose per-step tensors stay in the CPU cache. The chunks are independent
+``max_rows`` rows at a time: chunks of a few thousand rows keep their per-step tensors in the CPU cache,
+where one batch of all P * S * B rows does not, and is slower per row. The chunks are independent
 (a stochastic problem draws each chunk's noise from its own generator, seeded by ``seed`` and the chunk's
 first pair), so ``map_chunks`` may run them in parallel, e.g. as Ray tasks (experiment.sweep.map_runs),
 with the same numbers as in one process.

@@ -185,7 +185,7 @@ def moving_gif(ctx: RunContext, results: dict[str, MethodResult], path) -> None:
 
     fig.tight_layout(rect=(0, 0, 1, 0.95))
     # One canvas draw per frame, straight into Pillow (FuncAnimation.save with PillowWriter draws each frame
-    # three times: ~3x slower here, its cost is the axes and their tick labels).
+    # three times over, and most of a draw's cost is the axes and their tick labels).
     images = []
     for k in range(len(steps)):
         draw(k)
