@@ -70,25 +70,26 @@ def test_configs_are_the_documented_scenarios(name, scenario):
 
 @pytest.mark.parametrize("base", ["point_mass_u", "arm_2dof", "pendulum"])
 def test_fine_configs_change_only_the_resolution_at_the_same_s_h2(base):
-    """Issue 14's fine configs: the base config at more centres, S h^2 kept, nothing else changed."""
+    """Issue 14's fine configs: the base config on the same box at more centres per axis, S h^2 kept (h the
+    spacing per axis, S h^2 = diag(h) S diag(h)), nothing else changed but the name and the methods."""
     from omegaconf import OmegaConf
 
     coarse, fine = (OmegaConf.to_container(load_config(ROOT / "configs" / f"{n}.yaml")) for n in (base, f"{base}_fine"))
+    solvers = [cfg["solver"] for cfg in (coarse, fine)]
     for cfg in (coarse, fine):
         for key in ("name", "methods"):
             cfg.pop(key)
-        for key in ("centres", "collocation_points", "precision"):
-            cfg["solver"].pop(key)
+        cfg["solver"] = {
+            k: v for k, v in cfg["solver"].items() if k not in ("centres", "collocation_points", "precision")
+        }
     assert fine == coarse
-
-    def s_h2(name):
-        solver = load_config(ROOT / "configs" / f"{name}.yaml").solver
-        c = solver.centres
-        h = (torch.tensor(c.high) - torch.tensor(c.low)) / (torch.tensor(c.grid) - 1)
-        return torch.tensor(solver.precision).diagonal() * h**2
-
-    assert (
-        load_config(ROOT / "configs" / f"{base}_fine.yaml").solver.centres.grid[0]
-        > (load_config(ROOT / "configs" / f"{base}.yaml").solver.centres.grid[0])
-    )
-    torch.testing.assert_close(s_h2(f"{base}_fine"), s_h2(base), rtol=1e-6, atol=0)
+    c_coarse, c_fine = (s["centres"] for s in solvers)
+    scaled = []
+    assert (c_fine["low"], c_fine["high"]) == (c_coarse["low"], c_coarse["high"])
+    assert all(f > c for f, c in zip(c_fine["grid"], c_coarse["grid"]))
+    for s in solvers:
+        assert s["collocation_points"] is None  # the points are the centres in both
+        c = s["centres"]
+        h = (torch.tensor(c["high"]) - torch.tensor(c["low"])) / (torch.tensor(c["grid"]) - 1)
+        scaled.append(h[:, None] * torch.tensor(s["precision"]) * h[None, :])
+    torch.testing.assert_close(scaled[1], scaled[0], rtol=1e-6, atol=1e-9)

@@ -115,6 +115,16 @@ def test_lstsq_path_matches_cached_factorisation():
     assert torch.allclose(cached.policy.weights, direct.policy.weights, rtol=1e-8, atol=1e-9)
 
 
+def test_eigendecomposition_solves_where_cholesky_fails(monkeypatch):
+    # The dense design falls back to eigh where the regularised normal matrix does not factor (ridge 0 on a
+    # singular design); on a well-posed one both give the same solve.
+    _, problem, basis, starts = problems.lqr(horizon=0.1)
+    factored = solve(problem, basis)
+    monkeypatch.setattr(torch.linalg, "cholesky_ex", lambda A: (A, torch.ones((), dtype=torch.int32)))
+    fallback = solve(problem, basis)
+    torch.testing.assert_close(fallback.policy.weights, factored.policy.weights, rtol=1e-9, atol=1e-11)
+
+
 def test_divergence_is_detected_with_its_step():
     # A convex terminal reward (value Hessian +5 I) makes the Riccati equation escape in finite time.
     _, problem, basis, _ = problems.lqr(Qf=[[-5.0, 0.0], [0.0, -5.0]], horizon=1.0)
@@ -305,3 +315,27 @@ def test_stiffness_beyond_the_substep_limit_is_an_error():
     with pytest.raises(DivergenceError, match="stiffness number") as info:
         solve(problem, basis)
     assert info.value.step == problem.n_steps - 1
+
+
+def test_flow_jacobian_is_the_closed_loop_flows_derivative():
+    # The cart-pole has drift and a state-dependent b: J_f of f(x) = a(x) + b q^-1 b'(x) p(x), for a smooth field
+    # p, against forward-mode derivatives of f itself; the same as HJBTerms.flow's.
+    from torchgc.derivatives import jet
+
+    problem = build_problem("cartpole", {})
+    g = torch.Generator().manual_seed(1)
+    X = torch.rand(16, 4, generator=g, dtype=torch.float64) * 2 - 1
+    A = torch.randn(4, 4, generator=g, dtype=torch.float64)
+
+    def field(x):
+        return x @ A.mT + torch.sin(x).flip(-1)
+
+    def flow(x):
+        M = problem.control_matrix(x) @ torch.linalg.inv(problem.control_cost) @ problem.control_matrix(x).mT
+        return problem.drift(x) + (M @ field(x)[:, :, None]).squeeze(-1)
+
+    p0, p1, p2 = jet(field, X, 2)
+    terms = HJBTerms(problem, X)
+    Jf = terms.gradient(p0, p1, p2, None, 0).flow_jacobian
+    torch.testing.assert_close(Jf, jet(flow, X, 1)[1], rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(Jf, terms.flow(p0, p1)[1], rtol=0, atol=0)

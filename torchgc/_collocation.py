@@ -94,10 +94,11 @@ class SolverSettings:
             f = a + M p, at which the explicit step's amplification 1 + dt (lambda_i + lambda_j) of the value
             Hessian reaches -1, the stability bound (cheap control makes it large: M = b q^-1 b').
         linear_solver: how the cached design is solved: "dense" (the regularised normal matrix factored by
-            Cholesky, its eigenvalues for the diagnostics), "sparse" (the design as a sparse matrix, its normal matrix factored once by a sparse
-            Cholesky), "cg" (sparse, warm-started conjugate gradients, no factor), or "auto": sparse for a
-            truncated basis above the size where it is faster (linear_solvers.use_sparse). The sparse paths
-            need factorization "cached" and the "clamped_jacobian" scheme.
+            Cholesky, its eigenvalues for the diagnostics), "sparse" (the design as a sparse matrix, its normal
+            matrix factored once by a sparse Cholesky), "cg" (sparse, warm-started conjugate gradients, no
+            factor), or "auto": sparse for a truncated basis above the size where it is faster
+            (linear_solvers.use_sparse). The sparse paths need factorization "cached" and the
+            "clamped_jacobian" scheme.
     """
 
     ridge: float = 1e-12
@@ -212,7 +213,7 @@ class Design:
         if self.factorization == "cached":
             A_target = self.A[:n_target_rows]
             # (A'A + rho I)^-1 A_target' by Cholesky; where the ridge is too small for it to factor in this
-            # precision, by the eigendecomposition, which takes the inverse of every eigenvalue above rho.
+            # precision (ridge 0 on a singular design), by the eigendecomposition with the same 1 / (e + rho).
             regularised = normal + rho * torch.eye(normal.shape[0], dtype=normal.dtype, device=normal.device)
             factor, failed = torch.linalg.cholesky_ex(regularised)
             if not failed:
@@ -297,10 +298,10 @@ def _clamp_2x2(Js: Tensor, upper: float | None) -> ClampedHessian:
 
     The eigenvalues are m -+ r, m = (a + c) / 2, r = hypot((a - c) / 2, b); with e_k = max(0, lambda_k -
     upper) the clamped matrix is Js - e_1 v_1 v_1' - e_2 v_2 v_2' = Js - e_1 I - (e_2 - e_1) v_2 v_2', and
-    v_2 v_2' = (Js - lambda_1 I) / (2 r), so it is (1 - c) Js + (c lambda_1 - e_1) I with c = (e_2 - e_1) / (2 r).
-    Where e_2 > e_1 the eigenvalues differ (r > 0); where r = 0, Js = m I and (1 - c) Js + (c lambda_1 - e_1) I =
-    (m - e_1) I whatever c is. The error is a round-off of the entries' size, eigenvectors never formed, and a
-    point with nothing to clamp keeps Js exactly (c = e_1 = 0).
+    v_2 v_2' = (Js - lambda_1 I) / (2 r), so it is (1 - coef) Js + (coef lambda_1 - e_1) I with coef = (e_2 -
+    e_1) / (2 r). Where e_2 > e_1 the eigenvalues differ (r > 0); where r = 0, Js = m I and the result is
+    (m - e_1) I whatever coef is. The error is a round-off of the entries' size, eigenvectors never formed, and
+    a point with nothing to clamp keeps Js exactly (coef = e_1 = 0).
     """
     a, b, _, c = Js.reshape(-1, 4).unbind(1)
     m = 0.5 * (a + c)

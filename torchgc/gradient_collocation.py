@@ -106,7 +106,7 @@ class GradientCollocation:
         # higher blocks hold the distinct derivatives only (derivatives.distinct_derivatives).
         self.distinct = [distinct_derivatives(d, k, X.device) for k in range(order + 1)]
         # _field's layout: each block's rows, and the map from its distinct derivatives to all d^k of them
-        # (None where every derivative is distinct: orders 0 and 1)
+        # (None where every derivative is distinct: orders 0 and 1, and every order for d = 1)
         self._field_sizes = [P * len(flat) for flat, _ in self.distinct]
         self._expand = [None if len(flat) == d**k else expand for k, (flat, expand) in enumerate(self.distinct)]
         if use_sparse(basis, settings.linear_solver):

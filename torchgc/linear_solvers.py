@@ -4,7 +4,7 @@ Notation:
 
     A      the stacked design: (R, K), a torch sparse COO matrix (sparse.py builds it)
     N      the ridge normal matrix A'A + rho I: (K, K), sparse, symmetric positive definite
-    rho    ridge * lambda_max(A'A), lambda_max by power iteration (the dense path takes it from eigh)
+    rho    ridge * lambda_max(A'A), lambda_max by power iteration (the dense path takes it from eigvalsh)
     Y      targets: (R, n_out)           W = N^{-1} A'Y: (K, n_out)
 
 The design is the same at every step of the backward pass, so N is factored once:
