@@ -65,9 +65,9 @@ class Scenario(NamedTuple):
 # The reference configs carry the DP options (A2's and the pendulum's widened grid) and the same solver block.
 # Each ladder includes the config's own grid; --max-solve-seconds cuts it where the factorisation gets too slow.
 SCENARIOS = {
-    "A": Scenario("point_mass_u", (13, 17, 21, 25, 29)),
-    "B": Scenario("arm_2dof", (13, 17, 21, 25, 29)),
-    "C": Scenario("pendulum_reference", (17, 21, 25, 29, 33)),
+    "A": Scenario("point_mass_u", (13, 17, 21, 25, 29, 33, 37)),
+    "B": Scenario("arm_2dof", (13, 17, 21, 25, 29, 33)),
+    "C": Scenario("pendulum_reference", (17, 21, 25, 29, 33, 37, 41)),
     "A2": Scenario("point_mass_moving_reference", (13, 17, 21, 25, 29)),
 }
 
