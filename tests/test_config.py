@@ -93,3 +93,12 @@ def test_fine_configs_change_only_the_resolution_at_the_same_s_h2(base):
         h = (torch.tensor(c["high"]) - torch.tensor(c["low"])) / (torch.tensor(c["grid"]) - 1)
         scaled.append(h[:, None] * torch.tensor(s["precision"]) * h[None, :])
     torch.testing.assert_close(scaled[1], scaled[0], rtol=1e-6, atol=1e-9)
+
+
+def test_an_empty_mapping_override_empties_the_mapping():
+    # methods={} runs gradient collocation alone; a mapping with entries is merged into the config's
+    assert dict(load_config(ROOT / "configs" / "point_mass_u.yaml", ["methods={}"]).methods) == {}
+    merged = load_config(ROOT / "configs" / "point_mass_u.yaml", ["methods={grid_dp: {}}"]).methods
+    assert list(merged) == ["potential_field", "grid_dp"]
+    with pytest.raises(ConfigError, match=r"solver\.centres"):
+        load_config(LQR, ["solver.centres={}"])

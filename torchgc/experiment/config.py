@@ -142,7 +142,11 @@ def load_config(path: str | Path | None, overrides: list[str] = (), base: DictCo
         for item in overrides:
             key = item.split("=", 1)[0].strip()
             try:
-                cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([item]))
+                change = OmegaConf.from_dotlist([item])
+                if OmegaConf.select(change, key) == {}:  # key={} empties a mapping (a merge would keep it)
+                    OmegaConf.update(cfg, key, {}, merge=False)
+                    continue
+                cfg = OmegaConf.merge(cfg, change)
             except yaml.YAMLError as e:
                 problem = getattr(e, "problem", None) or str(e).splitlines()[0]
                 raise ConfigError(f"config key {key!r}: the override's value is not valid YAML ({problem})") from None
