@@ -35,11 +35,25 @@ def random_inputs(cfg, problem, batch):
     return t, x
 
 
-@pytest.fixture(scope="module", params=CONFIGS)
-def exported(request, tmp_path_factory):
-    cfg, problem, solution = tiny_solution(request.param)
-    path = export_policy(solution.policy, tmp_path_factory.mktemp(request.param) / "policy.pt2", problem.state_dim)
-    return cfg, problem, solution, path
+@pytest.fixture(scope="module")
+def exports(tmp_path_factory):
+    """Each config's tiny solution and its exported program, made once for the module: exports(name) ->
+    (cfg, problem, solution, path)."""
+    made = {}
+
+    def get(name):
+        if name not in made:
+            cfg, problem, solution = tiny_solution(name)
+            path = export_policy(solution.policy, tmp_path_factory.mktemp(name) / "policy.pt2", problem.state_dim)
+            made[name] = cfg, problem, solution, path
+        return made[name]
+
+    return get
+
+
+@pytest.fixture(params=CONFIGS)
+def exported(request, exports):
+    return exports(request.param)
 
 
 @pytest.mark.parametrize("batch", [1, 7, 1000])
@@ -51,20 +65,26 @@ def test_exported_equals_live(exported, batch):
     assert torch.allclose(u, solution.policy(t, x), rtol=1e-12, atol=1e-12)
 
 
-def test_exported_runs_without_torchgc(exported, tmp_path):
-    cfg, problem, solution, path = exported
-    t, x = random_inputs(cfg, problem, 7)
-    torch.save({"t": t, "x": x, "u": solution.policy(t, x)}, tmp_path / "io.pt")
+def test_exported_programs_run_without_torchgc(exports, tmp_path):
+    # every config's program in one fresh interpreter (one start-up of torch, not one per config)
+    cases = []
+    for name in CONFIGS:
+        cfg, problem, solution, path = exports(name)
+        t, x = random_inputs(cfg, problem, 7)
+        torch.save({"t": t, "x": x, "u": solution.policy(t, x)}, tmp_path / f"{name}.pt")
+        cases.append((name, str(path), str(tmp_path / f"{name}.pt")))
     script = (
         "import sys, torch\n"
-        f"m = torch.export.load({str(path)!r}).module()\n"
-        f"io = torch.load({str(tmp_path / 'io.pt')!r})\n"
+        f"cases = {cases!r}\n"
+        "for name, program, io in cases:\n"
+        "    m = torch.export.load(program).module()\n"
+        "    d = torch.load(io)\n"
+        "    assert torch.allclose(m(d['t'], d['x']), d['u'], rtol=1e-12, atol=1e-12), name\n"
         "assert 'torchgc' not in sys.modules, 'torchgc was imported'\n"
-        "assert torch.allclose(m(io['t'], io['x']), io['u'], rtol=1e-12, atol=1e-12)\n"
-        "print('ok')\n"
+        "print('ok', len(cases))\n"
     )
-    out = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+    out = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and out.stdout.strip() == f"ok {len(CONFIGS)}", out.stderr
 
 
 def test_onnx_equals_live(tmp_path):
