@@ -30,6 +30,25 @@ def test_feature_derivatives_match_finite_differences(degree):
         assert torch.allclose(D3[:, :, :, j], fd3, atol=1e-6)
 
 
+@pytest.mark.parametrize("degree", [1, 2])
+@pytest.mark.parametrize("d", [1, 2, 3])
+def test_closed_form_feature_derivatives_equal_forward_mode(d, degree):
+    # features_jet up to order 2 is closed-form on the dense basis; derivatives.jet differentiates features()
+    from torchgc.derivatives import jet
+
+    g = torch.Generator().manual_seed(10 * d + degree)
+    centres = torch.rand(5 ** min(d, 2), d, generator=g, dtype=torch.float64) * 4 - 2
+    A = torch.randn(d, d, generator=g, dtype=torch.float64)
+    basis = MixtureBasis(centres, A @ A.mT + d * torch.eye(d, dtype=torch.float64), degree)
+    x = torch.cat([torch.randn(6, d, generator=g, dtype=torch.float64), torch.full((1, d), 40.0, dtype=torch.float64)])
+    reference = [t.movedim(1, -1) for t in jet(basis.features, x, 2)]
+    for order in range(3):
+        closed = basis.features_jet(x, order)
+        assert len(closed) == order + 1
+        for c, r in zip(closed, reference):
+            torch.testing.assert_close(c, r, rtol=1e-10, atol=1e-10)
+
+
 def test_model_reproduces_linear_fields_and_is_finite_far_away():
     centres = grid([0.0, 0.0], [1.0, 1.0], [4, 4], dtype=torch.float64)
     basis = MixtureBasis(centres, 10 * torch.eye(2, dtype=torch.float64))

@@ -291,9 +291,56 @@ class MixtureBasis(nn.Module):
         return (alpha[..., None] * phi).reshape(x.shape[0], -1)
 
     def features_jet(self, x: Tensor, order: int) -> list[Tensor]:
-        """Phi and its x-derivatives at x: entry n has shape (B, *(d,) * n, K), derivative axes before K."""
+        """Phi and its x-derivatives at x: entry n has shape (B, *(d,) * n, K), derivative axes before K.
+
+        Up to order 2 on the dense basis in closed form (``_features_jet2``); higher orders and the truncated
+        basis by forward-mode derivatives (derivatives.jet)."""
+        if order <= 2 and not self.truncated:
+            return self._features_jet2(x, order)
         out = jet(self.features, x, order)
         return [t.movedim(1, -1) for t in out]
+
+    def _features_jet2(self, x: Tensor, order: int) -> list[Tensor]:
+        """``features_jet`` up to order 2 in closed form, for the dense basis.
+
+        The logits l_k = 2 x'S mu_k - mu_k'S mu_k are linear in x with gradient g_k = 2 S mu_k, so with
+        c_k = g_k - sum_m alpha_m g_m the responsibilities' derivatives are d_i alpha_k = alpha_k c_ki and
+        d_ij alpha_k = alpha_k (c_ki c_kj - sum_m alpha_m c_mi c_mj). Phi_kl = alpha_k phi_l(x - mu_k) then
+        follows by the product rule, the local features phi being polynomials of degree <= 2.
+        """
+        B, (k, d) = x.shape[0], self.centres.shape
+        alpha = self.responsibilities(x)  # (B, k)
+        diff = x[:, None, :] - self.centres  # (B, k, d)
+        phi = self._local(diff)  # (B, k, L)
+        out = [(alpha[..., None] * phi).reshape(B, -1)]
+        if order == 0:
+            return out
+        g = 2.0 * self.centres @ self.precision  # (k, d): S is symmetric
+        c = g - (alpha @ g)[:, None, :]  # (B, k, d)
+        d_alpha = alpha[..., None] * c
+        eye = torch.eye(d, dtype=x.dtype, device=x.device)
+        one_hot = [eye[self._pair_rows], eye[self._pair_cols]] if self.degree == 2 else []  # (R, d) each
+        # d phi_l / d x_i: (B, k, L, d)
+        d_phi = [torch.zeros_like(diff)[:, :, None, :], eye.expand(B, k, d, d)]
+        if self.degree == 2:
+            a, b = one_hot
+            d_phi.append(diff[..., self._pair_cols, None] * a + diff[..., self._pair_rows, None] * b)
+        d_phi = torch.cat(d_phi, dim=2)
+        d1 = d_alpha[:, :, None, :] * phi[..., None] + alpha[..., None, None] * d_phi  # (B, k, L, i)
+        out.append(d1.reshape(B, -1, d).movedim(-1, 1))
+        if order == 1:
+            return out
+        cov = torch.einsum("bk,bki,bkj->bij", alpha, c, c)
+        d2_alpha = alpha[..., None, None] * (c[..., :, None] * c[..., None, :] - cov[:, None])  # (B, k, i, j)
+        d2 = d2_alpha[:, :, None] * phi[..., None, None]
+        cross = d_alpha[:, :, None, :, None] * d_phi[..., None, :]  # d_i alpha d_j phi: (B, k, L, i, j)
+        d2 = d2 + cross + cross.transpose(-1, -2)
+        if self.degree == 2:  # d_ij of the pair (a, b): e_a e_b' + e_b e_a'
+            a, b = one_hot
+            pair = a[:, :, None] * b[:, None, :]
+            d2[:, :, 1 + d :] += alpha[..., None, None, None] * (pair + pair.transpose(-1, -2))
+        out.append(d2.reshape(B, -1, d, d).movedim(1, -1))
+        return out
 
     def forward(self, x: Tensor, weights: Tensor) -> Tensor:
         """The model ``Phi(x) @ weights``: (B, n_out) for weights (K, n_out).
