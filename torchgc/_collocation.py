@@ -477,17 +477,17 @@ def _fit(scheme: Scheme, Y: Tensor, info: dict, n: int, dt: float, max_residual:
     (and the entries are below the square root of the dtype's largest number, beyond which the pass has
     diverged in any case)."""
     t_n = n * dt
-    target_norm = float(Y.norm())
+    target_norm = float(torch.linalg.vector_norm(Y))
     if not math.isfinite(target_norm):
         raise DivergenceError(
             n, t_n, "non-finite targets: the dynamics, rewards or the previous fit gave NaN/inf", scheme.method
         )
     W = scheme.design.solve(Y)
-    weight_norm = float(W.norm())
+    weight_norm = float(torch.linalg.vector_norm(W))
     if not math.isfinite(weight_norm):
         raise DivergenceError(n, t_n, "the least-squares fit returned non-finite weights", scheme.method)
     fitted, evaluated = scheme.evaluate(W)
-    residual = float((fitted - Y).norm()) / max(target_norm, 1e-300)
+    residual = float(torch.linalg.vector_norm(fitted - Y)) / max(target_norm, 1e-300)
     if residual > max_residual:
         raise DivergenceError(
             n,

@@ -244,7 +244,10 @@ class GradientCollocation:
         k = float(lengths[0])
         decay = 1.0 if tau is None else 1.0 - k / tau
         if self.settings.targets == "eulerian":
-            F, JF = (decay * p0).add_(grad_h, alpha=k), (decay * p1).add_(H, alpha=k)
+            F, JF = p0.add(grad_h, alpha=k), p1.add(H, alpha=k)
+            if tau is not None:  # the discount's decay 1 - k / tau of the previous field
+                F.sub_(p0, alpha=k / tau)
+                JF.sub_(p1, alpha=k / tau)
         else:
             # Semi-Lagrangian: p_s is read at the foot of the characteristic y = x + k f(x) instead of advected,
             # and the sources stay at x. The discount stays at x too, so that the step is the Riccati recursion
@@ -275,8 +278,9 @@ def spectral_radius(J: Tensor) -> Tensor:
     from torch.linalg.eigvals otherwise."""
     if J.shape[-1] != 2:
         return torch.linalg.eigvals(J).abs().amax(-1)
-    half_trace = 0.5 * (J[..., 0, 0] + J[..., 1, 1])
-    det = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
+    a, b, c, d = J.flatten(-2).unbind(-1)
+    half_trace = 0.5 * (a + d)
+    det = a * d - b * c
     disc = half_trace.square() - det
     return torch.where(disc >= 0, half_trace.abs() + disc.clamp_min(0).sqrt(), det.clamp_min(0).sqrt())
 
