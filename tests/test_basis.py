@@ -102,3 +102,15 @@ def test_fast_model_equals_features_times_weights():
     W = torch.randn(basis.n_features, 3, dtype=torch.float64)
     x = 3 * torch.randn(50, 2, dtype=torch.float64)
     assert torch.allclose(basis(x, W), basis.features(x) @ W, rtol=1e-12, atol=1e-12)
+
+
+def test_closed_form_feature_derivatives_in_chunks_of_points():
+    # 1000 points of a 4-D basis with 1280 features exceed one chunk of the closed form's temporaries
+    basis = MixtureBasis(
+        grid([-1.0] * 4, [1.0] * 4, [4] * 4, dtype=torch.float64), 2.0 * torch.eye(4, dtype=torch.float64)
+    )
+    x = torch.randn(1000, 4, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    whole = basis.features_jet(x, 2)
+    for part, rows in zip(basis.features_jet(x[:7], 2), whole):
+        torch.testing.assert_close(rows[:7], part, rtol=1e-13, atol=1e-13)
+    assert [t.shape for t in whole] == [(1000, 1280), (1000, 4, 1280), (1000, 4, 4, 1280)]

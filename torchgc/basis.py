@@ -296,7 +296,10 @@ class MixtureBasis(nn.Module):
         Up to order 2 on the dense basis in closed form (``_features_jet2``); higher orders and the truncated
         basis by forward-mode derivatives (derivatives.jet)."""
         if order <= 2 and not self.truncated:
-            return self._features_jet2(x, order)
+            # in chunks of points, so that the (points, centres, features, d, d) temporaries stay bounded
+            per_point = self.n_features * self.dim**order
+            chunks = [self._features_jet2(c, order) for c in x.split(max(1, 2**24 // per_point))]
+            return [torch.cat(parts) for parts in zip(*chunks)] if len(chunks) > 1 else chunks[0]
         out = jet(self.features, x, order)
         return [t.movedim(1, -1) for t in out]
 
