@@ -111,6 +111,7 @@ def test_closed_form_feature_derivatives_in_chunks_of_points():
     )
     x = torch.randn(1000, 4, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
     whole = basis.features_jet(x, 2)
-    for part, rows in zip(basis.features_jet(x[:7], 2), whole):
-        torch.testing.assert_close(rows[:7], part, rtol=1e-13, atol=1e-13)
+    for rows in (slice(0, 7), slice(-7, None)):  # in the first chunk and in the last
+        for part, full in zip(basis.features_jet(x[rows], 2), whole):
+            torch.testing.assert_close(full[rows], part, rtol=1e-13, atol=1e-13)
     assert [t.shape for t in whole] == [(1000, 1280), (1000, 4, 1280), (1000, 4, 4, 1280)]

@@ -100,5 +100,9 @@ def test_an_empty_mapping_override_empties_the_mapping():
     assert dict(load_config(ROOT / "configs" / "point_mass_u.yaml", ["methods={}"]).methods) == {}
     merged = load_config(ROOT / "configs" / "point_mass_u.yaml", ["methods={grid_dp: {}}"]).methods
     assert list(merged) == ["potential_field", "grid_dp"]
-    with pytest.raises(ConfigError, match=r"solver\.centres"):
-        load_config(LQR, ["solver.centres={}"])
+    for key in ("solver.centres", "solver"):  # settings blocks keep their keys: set those instead
+        with pytest.raises(ConfigError, match=rf"'{key}': key={{}} empties a free mapping only"):
+            load_config(LQR, [f"{key}={{}}"])
+    with pytest.raises(ConfigError, match="inside a list"):
+        load_config(ROOT / "configs" / "point_mass_u.yaml", ["problem.obstacles.0={}"])
+    assert load_config(LQR, ["solver.ridge=${solver.truncation}"]).solver.ridge == 0.0  # interpolations still load

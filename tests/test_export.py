@@ -77,6 +77,7 @@ def test_exported_programs_run_without_torchgc(exports, tmp_path):
         "import sys, torch\n"
         f"cases = {cases!r}\n"
         "for name, program, io in cases:\n"
+        "    print(name, flush=True)\n"
         "    m = torch.export.load(program).module()\n"
         "    d = torch.load(io)\n"
         "    assert torch.allclose(m(d['t'], d['x']), d['u'], rtol=1e-12, atol=1e-12), name\n"
@@ -84,7 +85,8 @@ def test_exported_programs_run_without_torchgc(exports, tmp_path):
         "print('ok', len(cases))\n"
     )
     out = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0 and out.stdout.strip() == f"ok {len(CONFIGS)}", out.stderr
+    # stdout names each config as it starts: the last one named is the one that failed
+    assert out.returncode == 0 and out.stdout.splitlines()[-1] == f"ok {len(CONFIGS)}", out.stdout + out.stderr
 
 
 def test_onnx_equals_live(tmp_path):

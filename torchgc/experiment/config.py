@@ -18,7 +18,7 @@ from typing import Any, Optional
 
 import torch
 import yaml
-from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from ..solver import SolverSettings
@@ -119,6 +119,25 @@ def _read_with_parents(path: Path, seen: tuple[Path, ...] = ()) -> list[DictConf
     return _read_with_parents(path.parent / parent, (*seen, path.resolve())) + [raw]
 
 
+def _empties_a_mapping(cfg: DictConfig, key: str, value: str) -> bool:
+    """Whether the override key={} empties a free mapping of cfg (methods, methods.NAME, problem), where a merge
+    would keep its entries. A key that is new, or inside a list, is left to the merge (and its errors); a
+    settings block or a value is an error."""
+    if value.strip() != "{}":
+        return False
+    parts = key.split(".")
+    prefixes = [".".join(parts[: i + 1]) for i in range(len(parts))]
+    nodes = [OmegaConf.select(cfg, p, throw_on_resolution_failure=False) for p in prefixes]
+    if nodes[-1] is None or any(isinstance(n, ListConfig) for n in nodes[:-1]):
+        return False
+    if not OmegaConf.is_dict(nodes[-1]) or OmegaConf.get_type(nodes[-1]) is not dict:
+        raise ConfigError(
+            f"config key {key!r}: key={{}} empties a free mapping only (methods, methods.NAME, problem); set this "
+            "key's own entries instead"
+        )
+    return True
+
+
 def load_config(path: str | Path | None, overrides: list[str] = (), base: DictConfig | None = None) -> DictConfig:
     """Read a YAML config, merge dotted ``key=value`` overrides, and validate it against RunConfig.
 
@@ -142,11 +161,10 @@ def load_config(path: str | Path | None, overrides: list[str] = (), base: DictCo
         for item in overrides:
             key = item.split("=", 1)[0].strip()
             try:
-                change = OmegaConf.from_dotlist([item])
-                if OmegaConf.select(change, key) == {}:  # key={} empties a mapping (a merge would keep it)
+                if _empties_a_mapping(cfg, key, item.split("=", 1)[1]):
                     OmegaConf.update(cfg, key, {}, merge=False)
                     continue
-                cfg = OmegaConf.merge(cfg, change)
+                cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([item]))
             except yaml.YAMLError as e:
                 problem = getattr(e, "problem", None) or str(e).splitlines()[0]
                 raise ConfigError(f"config key {key!r}: the override's value is not valid YAML ({problem})") from None
