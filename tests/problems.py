@@ -35,6 +35,21 @@ def _case(system: str, config: Any, low, high, n: int, width: float, starts: Ten
     return Case(config, build_problem(system, config), basis, starts)
 
 
+def integrator(terminal_reward, horizon: float, dt: float = 0.01) -> Problem:
+    """dx/dt = u in 1-D, reward -1/2 u^2, the given terminal reward: the closed forms' test bed (a kinked value,
+    a stiff closed loop)."""
+    return Problem(
+        state_dim=1,
+        drift=torch.zeros_like,
+        control_matrix=lambda x: torch.ones(x.shape[0], 1, 1, dtype=x.dtype, device=x.device),
+        control_cost=torch.eye(1, **F64),
+        state_reward=lambda t, x: torch.zeros_like(x[:, 0]),
+        terminal_reward=terminal_reward,
+        horizon=horizon,
+        dt=dt,
+    )
+
+
 def lqr(grid_n: int = 9, **changes) -> Case:
     """A coupled 2-D linear-quadratic problem (a damped oscillator, rank-1 control)."""
     config = linear_system.Config(

@@ -15,6 +15,7 @@ from torchgc.solver import DivergenceError, SolverSettings, solve
 from torchgc.systems import build_problem
 from torchgc.systems.linear import Config
 
+from . import problems
 from .test_solver import max_relative_gradient_error
 
 F64 = dict(dtype=torch.float64)
@@ -120,15 +121,8 @@ LAM, HORIZON, HALF_WIDTH = 1.0, 1.0, 3.0
 
 def kinked_problem(dt: float = 0.01) -> Problem:
     """dx/dt = u, reward -1/2 u^2, terminal max(-lam (x-1)^2, -lam (x+1)^2): p jumps at x = 0."""
-    return Problem(
-        state_dim=1,
-        drift=torch.zeros_like,
-        control_matrix=lambda x: torch.ones(x.shape[0], 1, 1, dtype=x.dtype, device=x.device),
-        control_cost=torch.eye(1, **F64),
-        state_reward=lambda t, x: torch.zeros_like(x[:, 0]),
-        terminal_reward=lambda x: torch.maximum(-LAM * (x[:, 0] - 1) ** 2, -LAM * (x[:, 0] + 1) ** 2),
-        horizon=HORIZON,
-        dt=dt,
+    return problems.integrator(
+        lambda x: torch.maximum(-LAM * (x[:, 0] - 1) ** 2, -LAM * (x[:, 0] + 1) ** 2), HORIZON, dt
     )
 
 
@@ -156,16 +150,7 @@ def test_kinked_value_converges_at_first_order():
 
 def test_cfl_violation_beyond_the_substep_limit_is_an_error():
     # p = -2e6 x at the terminal time: the CFL number dt |p| / delta is far beyond what sub-steps may fix.
-    problem = Problem(
-        state_dim=1,
-        drift=torch.zeros_like,
-        control_matrix=lambda x: torch.ones(x.shape[0], 1, 1, dtype=x.dtype, device=x.device),
-        control_cost=torch.eye(1, **F64),
-        state_reward=lambda t, x: torch.zeros_like(x[:, 0]),
-        terminal_reward=lambda x: -1e6 * x[:, 0] ** 2,
-        horizon=0.1,
-        dt=0.01,
-    )
+    problem = problems.integrator(lambda x: -1e6 * x[:, 0] ** 2, horizon=0.1)
     basis = MixtureBasis(grid([-1.0], [1.0], [9], **F64), torch.tensor([[25.0]], **F64))
     with pytest.raises(DivergenceError, match="CFL number") as info:
         solve(problem, basis, settings=LAX_FRIEDRICHS)

@@ -298,19 +298,9 @@ def test_solution_tensors_are_ordinary_tensors():
 def test_stiffness_beyond_the_substep_limit_is_an_error():
     # v = -1e6 x^2 at the terminal time: the closed loop's dt rho(J_f) = 2e4 is beyond what sub-steps may fix.
     from torchgc import MixtureBasis, grid
-    from torchgc.problem import Problem
 
     f64 = dict(dtype=torch.float64)
-    problem = Problem(
-        state_dim=1,
-        drift=torch.zeros_like,
-        control_matrix=lambda x: torch.ones(x.shape[0], 1, 1, dtype=x.dtype, device=x.device),
-        control_cost=torch.eye(1, **f64),
-        state_reward=lambda t, x: torch.zeros_like(x[:, 0]),
-        terminal_reward=lambda x: -1e6 * x[:, 0] ** 2,
-        horizon=0.1,
-        dt=0.01,
-    )
+    problem = problems.integrator(lambda x: -1e6 * x[:, 0] ** 2, horizon=0.1)
     basis = MixtureBasis(grid([-1.0], [1.0], [9], **f64), torch.tensor([[25.0]], **f64))
     with pytest.raises(DivergenceError, match="stiffness number") as info:
         solve(problem, basis)

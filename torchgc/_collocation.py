@@ -399,15 +399,20 @@ class HJBTerms:
             h = h + 0.5 * torch.einsum("Pij,Pij->P", self.D0, p1)
         return h
 
+    def velocity(self, p0: Tensor) -> Tensor:
+        """The optimal flow f = a + M p at X: (P, d)."""
+        f = (self.M0 @ p0[:, :, None]).squeeze(-1)
+        return f + self.a0 if self.has_drift else f
+
     def flow(self, p0: Tensor, p1: Tensor) -> tuple[Tensor, Tensor]:
         """The optimal flow f = a + M p at X (P, d) and its Jacobian (P, d, d)."""
-        f = (self.M0 @ p0[:, :, None]).squeeze(-1)
-        Jf = self.M0 @ p1
-        if self.varying_b:
-            Jf = Jf + torch.einsum("Pi,Pilj->Plj", p0, self.M1)
-        if self.has_drift:
-            f, Jf = f + self.a0, Jf + self.a1
-        return f, Jf
+        pM1 = torch.einsum("Pi,Pilj->Plj", p0, self.M1) if self.varying_b else None
+        return self.velocity(p0), self._flow_jacobian(self.M0 @ p1, pM1)
+
+    def _flow_jacobian(self, Mp1: Tensor, pM1: Tensor | None) -> Tensor:
+        """J_f = M J_p + sum_i p_i dM_i + J_a from M J_p (P, d, d) and, where b varies, p' dM (P, d, d)."""
+        Jf = Mp1 if pM1 is None else Mp1 + pM1
+        return Jf + self.a1 if self.has_drift else Jf
 
     def gradient(self, p0: Tensor, p1: Tensor, p2: Tensor, p3: Tensor | None, n: int) -> HamiltonianGradient:
         """grad_x h (P, d), its Jacobian, the Hessian of h (P, d, d), and the optimal flow's Jacobian J_f (the
@@ -419,15 +424,13 @@ class HJBTerms:
         pM0 = p0[:, None, :] @ M0  # (P, 1, d)
         grad_h = g1 + (p0[:, None, :] @ Mp1).squeeze(1)
         H = g2 + p1.mT @ Mp1 + (pM0 @ p2.reshape(P, d, d * d)).reshape(P, d, d)  # sum_i (p'M)_i d_j d_l p_i
-        Jf = Mp1
+        pM1 = None
         if self.varying_b:
             pM1 = torch.einsum("Pi,Pilj->Plj", p0, M1)
             T = pM1.mT @ p1
-            Jf = Jf + pM1
             grad_h = grad_h + 0.5 * (p0[:, None, :] @ pM1).squeeze(1)
             H = H + T + T.mT + 0.5 * torch.einsum("Pi,Pijl->Pjl", p0, torch.einsum("Pr,Prijl->Pijl", p0, M2))
         if self.has_drift:
-            Jf = Jf + a1
             grad_h = grad_h + (p0[:, None, :] @ a1).squeeze(1) + (a0[:, None, :] @ p1).squeeze(1)
             ap = a1.mT @ p1
             a2p = (p0[:, None, :] @ a2.reshape(P, d, d * d)).reshape(P, d, d)
@@ -439,7 +442,7 @@ class HJBTerms:
             H = H + 0.5 * (
                 torch.einsum("Pirjl,Pir->Pjl", D2, p1) + D1p2 + D1p2.mT + torch.einsum("Pir,Pirjl->Pjl", D0, p3)
             )
-        return HamiltonianGradient(grad_h, H, Jf)
+        return HamiltonianGradient(grad_h, H, self._flow_jacobian(Mp1, pM1))
 
 
 class Scheme(Protocol):

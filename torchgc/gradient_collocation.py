@@ -252,7 +252,7 @@ class GradientCollocation:
             # Semi-Lagrangian: p_s is read at the foot of the characteristic y = x + k f(x) instead of advected,
             # and the sources stay at x. The discount stays at x too, so that the step is the Riccati recursion
             # exactly on linear-quadratic problems.
-            f, Jf = self.terms.flow(p0, p1)
+            f, Jf = self.terms.velocity(p0), grad.flow_jacobian
             src = grad_h - (p1.mT @ f[:, :, None]).squeeze(-1)
             Jsrc = H - torch.einsum("Pijl,Pi->Pjl", p2, f) - p1.mT @ Jf
             Py = self.basis.features_jet(self.X + k * f, 1)

@@ -136,7 +136,7 @@ class StencilHamiltonian:
         f0 = self.a[:m] + (self.M[:m] @ P[0, :, :d, None]).squeeze(-1)  # (G m, d) flow at X (P[0, :, :d] is p)
         opposite = torch.cat([torch.arange(d + 1, 2 * d + 1), torch.arange(1, d + 1)]).to(P.device)
         sign = torch.cat([f0.new_ones(d), -f0.new_ones(d)])  # the side of stencils 1..2d
-        leaves = (sign[:, None] * f0.mT.repeat(2, 1)) > 0  # (2d, m): the flow at x points at that ghost
+        leaves = (sign[:, None] * f0.mT.repeat(2, 1)) > 0  # (2d, G m): the flow at x points at that ghost
         ghost = torch.where(leaves[:, :, None], P[0], 2 * P[0] - P[opposite])
         return torch.cat([P[:1], ghost])
 
