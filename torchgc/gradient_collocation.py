@@ -48,6 +48,7 @@ from .linear_solvers import use_sparse
 from .numerical_hamiltonian import StencilHamiltonian, refined_grid
 from .policy import GradientPolicy
 from .problem import Problem
+from .separable import SeparableJet
 
 __all__ = ["GradientCollocation", "RusanovCollocation", "gradient_scheme", "spectral_radius"]
 
@@ -121,13 +122,17 @@ class GradientCollocation:
                 blocks.append(settings.curvature_weight * Phi[2][:, rows, cols].reshape(P * len(rows), -1))
             if settings.agreement_weight > 0:
                 blocks.append(settings.agreement_weight * basis.neighbour_agreement(sparse=True))
-            Phi_stack = torch.cat(
-                [
-                    T.reshape(P, d**k, -1)[:, f].reshape(-1, T.shape[-1])
-                    for k, (T, (f, _)) in enumerate(zip(Phi, self.distinct))
-                ]
-            )
-        self.Phi_stack = FixedMatrix(Phi_stack)
+            # at a tensor grid of points, with a diagonal precision, the stack's product is taken one axis at a
+            # time without forming it (separable.py)
+            Phi_stack = SeparableJet.build(basis, X, order, [f for f, _ in self.distinct])
+            if Phi_stack is None:
+                Phi_stack = torch.cat(
+                    [
+                        T.reshape(P, d**k, -1)[:, f].reshape(-1, T.shape[-1])
+                        for k, (T, (f, _)) in enumerate(zip(Phi, self.distinct))
+                    ]
+                )
+        self.Phi_stack = Phi_stack if isinstance(Phi_stack, SeparableJet) else FixedMatrix(Phi_stack)
         self.design = Design(blocks, P * (1 + d), settings)
         # the target rows' weights: 1 on the value rows, the Jacobian weight on the Jacobian rows
         self.row_weights = X.new_full((P * (1 + d), 1), settings.jacobian_weight)

@@ -1,0 +1,77 @@
+import pytest
+import torch
+
+from torchgc import solve
+from torchgc.basis import MixtureBasis, grid
+from torchgc.derivatives import distinct_derivatives
+from torchgc.gradient_collocation import GradientCollocation
+from torchgc.separable import SeparableJet, tensor_axes
+from torchgc.solver import SolverSettings
+
+from .problems import lqr
+
+F64 = dict(dtype=torch.float64)
+
+
+def stacked(basis, X, order):
+    """The dense Phi_stack of GradientCollocation: derivative blocks, point-major, distinct derivatives."""
+    d = X.shape[1]
+    Phi = basis.features_jet(X, order)
+    blocks = []
+    for k, T in enumerate(Phi):
+        flat, _ = distinct_derivatives(d, k)
+        blocks.append(T.reshape(X.shape[0], d**k, -1)[:, flat].reshape(-1, T.shape[-1]))
+    return torch.cat(blocks)
+
+
+def uneven_axes(n, d, generator):
+    return [torch.sort(torch.rand(n, generator=generator, **F64) * 4 - 2).values for _ in range(d)]
+
+
+def product(axes):
+    return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(axes))
+
+
+@pytest.mark.parametrize("degree", [1, 2])
+@pytest.mark.parametrize("d", [1, 2, 3])
+def test_separable_products_equal_the_dense_stack(d, degree):
+    # uneven centre and point axes (not the same sets), a diagonal precision, orders 0 .. 3, several columns
+    g = torch.Generator().manual_seed(10 * d + degree)
+    centres = product(uneven_axes(5 if d < 3 else 3, d, g))
+    X = product([torch.linspace(-2.5, 2.5, n, **F64) for n in (6, 4, 3)[:d]])
+    basis = MixtureBasis(centres, torch.diag(torch.rand(d, generator=g, **F64) + 0.5), degree)
+    W = torch.randn(basis.n_features, 3, generator=g, **F64)
+    for order in range(4):
+        jet = SeparableJet.build(basis, X, order, [distinct_derivatives(d, k)[0] for k in range(order + 1)])
+        reference = stacked(basis, X, order) @ W
+        torch.testing.assert_close(jet(W), reference, rtol=1e-11, atol=1e-11 * float(reference.abs().max()))
+
+
+def test_separable_needs_grids_and_a_diagonal_precision():
+    centres = grid([-1.0, -1.0], [1.0, 1.0], [3, 4], **F64)
+    X = grid([-1.0, -1.0], [1.0, 1.0], [5, 5], **F64)
+    S = torch.diag(torch.tensor([2.0, 1.0], **F64))
+    flats = [distinct_derivatives(2, k)[0] for k in range(3)]
+    assert SeparableJet.build(MixtureBasis(centres, S), X, 2, flats) is not None
+    assert SeparableJet.build(MixtureBasis(centres, S + 0.1 * torch.ones(2, 2, **F64)), X, 2, flats) is None
+    assert SeparableJet.build(MixtureBasis(centres, S, truncation=1e-3), X, 2, flats) is None
+    assert SeparableJet.build(MixtureBasis(centres.flip(0), S), X, 2, flats) is None  # not row-major
+    assert SeparableJet.build(MixtureBasis(centres, S), X[1:], 2, flats) is None  # not a full grid
+    assert SeparableJet.build(MixtureBasis(centres, S), X.flip(0), 2, flats) is None
+    assert tensor_axes(X) is not None and tensor_axes(torch.randn(6, 2, **F64)) is None
+
+
+def test_solve_is_the_same_with_and_without_the_separable_products():
+    # The collocation points in another order are no tensor grid: the dense stack; the fit is the same.
+    case = lqr()
+    X = case.basis.centres
+    assert isinstance(GradientCollocation(case.problem, case.basis, X, SolverSettings()).Phi_stack, SeparableJet)
+    order = torch.randperm(X.shape[0], generator=torch.Generator().manual_seed(0))
+    assert not isinstance(
+        GradientCollocation(case.problem, case.basis, X[order], SolverSettings()).Phi_stack, SeparableJet
+    )
+    a = solve(case.problem, case.basis, collocation_points=X)
+    b = solve(case.problem, case.basis, collocation_points=X[order])
+    for n in (0, case.problem.n_steps // 2):
+        ua, ub = a.policy.control_at_step(n, case.starts), b.policy.control_at_step(n, case.starts)
+        torch.testing.assert_close(ua, ub, rtol=1e-10, atol=1e-10)

@@ -1,0 +1,118 @@
+"""The dense basis and its x-derivatives at a tensor grid of points, applied to weights one axis at a time.
+
+Notation: basis.py, and r = (r_1, .., r_d) a multi-index of derivative counts per axis.
+
+With a diagonal precision S and centres on a tensor grid (every combination of per-axis values mu^1 x .. x
+mu^d, row-major as ``basis.grid`` returns them, the spacings free), the normaliser of the kernels is a product
+of one-dimensional sums, so the responsibilities factorise,
+
+    alpha_k(x) = prod_j u^j_{k_j}(x_j),     u^j_c(y) = softmax_c( -S_jj (y - mu^j_c)^2 ),
+
+and every local feature is a monomial prod_j (x_j - mu_kj)^{s_j}. A basis function and each of its derivatives
+d^r is then a product over the axes of the one-dimensional factors
+
+    E^j[r_j, s_j]_{i c} = d^{r_j} / dy^{r_j} [ u^j_c(y) (y - mu^j_c)^{s_j} ]   at y = x^j_i,
+
+when the points too are a tensor grid X = x^1 x .. x x^d. Phi_r(X) W for every r up to an order is then d
+products of a small (R n_j, c_j) factor with the weights, one axis at a time: O(P K^(1/d)) per column of W
+instead of the dense O(P K), and the same sums as ``features_jet`` to rounding.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import torch
+from torch import Tensor
+
+from .basis import MixtureBasis
+from .derivatives import jet
+
+__all__ = ["SeparableJet", "tensor_axes"]
+
+
+def tensor_axes(points: Tensor) -> list[Tensor] | None:
+    """The per-axis values of ``points`` (n, d) if they are exactly their tensor grid in row-major order
+    (``basis.grid``'s layout, any spacings), else None."""
+    axes = [torch.unique(points[:, j]) for j in range(points.shape[1])]
+    if math.prod(len(a) for a in axes) != points.shape[0]:
+        return None
+    product = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(points.shape)
+    return axes if torch.equal(product, points) else None
+
+
+class SeparableJet:
+    """``Phi_stack @ W`` for the dense ``basis`` at tensor-grid points X, without Phi_stack (module docstring).
+
+    The rows are GradientCollocation's Phi_stack layout: derivative-order blocks n = 0 .. order, point-major
+    within each, the derivatives of block n those of the flat indices ``distinct[n]`` (into the d^n entries of
+    ``features_jet``, row-major). ``build`` returns None where the basis or the points do not factorise.
+    """
+
+    def __init__(self, factors: list[Tensor], centres: list[int], index: list[Tensor], n_local: int):
+        self.factors = factors  # per axis j: (L, R n_j, c_j), the last folded to (R n_d, L c_d)
+        self.centres = centres  # c_j
+        self.index = index  # each row's position on the last axis and on the others (``build``)
+        self.n_local = n_local
+
+    @classmethod
+    def build(cls, basis: MixtureBasis, X: Tensor, order: int, distinct: list[Tensor]) -> SeparableJet | None:
+        S = basis.precision
+        if basis.truncated or not torch.equal(S, torch.diag_embed(torch.diagonal(S))):
+            return None
+        mu_axes, x_axes = tensor_axes(basis.centres), tensor_axes(X)
+        if mu_axes is None or x_axes is None:
+            return None
+        d, L, R = X.shape[1], basis.n_local_features, order + 1
+        # each local feature's monomial powers s (L, d), in basis._local's order: 1, x - mu, pair products
+        eye = torch.eye(d, dtype=torch.long)
+        powers = [torch.zeros(d, dtype=torch.long), *eye]
+        if basis.degree == 2:
+            powers += [eye[a] + eye[b] for a, b in zip(basis._pair_rows.tolist(), basis._pair_cols.tolist())]
+        factors = []
+        for j, (y, c) in enumerate(zip(x_axes, mu_axes)):
+            E = _axis_factors(y, c, S[j, j], basis.degree, order)  # (R, degree + 1, n_j, c_j)
+            factor = torch.stack([E[:, int(s[j])] for s in powers])  # (L, R, n_j, c_j)
+            factors.append(factor.reshape(L, R * len(y), len(c)))
+        # the last axis's product also sums over the local features: one (R n_d, L c_d) matrix
+        factors[-1] = factors[-1].permute(1, 0, 2).reshape(factors[-1].shape[1], -1)
+        n = [len(y) for y in x_axes]
+        # ``__call__`` leaves the products in the layout (R n_d, n_out, R n_1, .., R n_{d-1}); a row (point i,
+        # multi-index r) has a_j = r_j n_j + i_j on axis j, and m = its row-major position over axes 1 .. d-1.
+        point = torch.stack(torch.meshgrid(*[torch.arange(nj) for nj in n], indexing="ij"), -1).reshape(-1, d)
+        strides = [math.prod(R * nj for nj in n[j + 1 : d - 1]) for j in range(d - 1)]
+        last, middle = [], []
+        for k, flat in enumerate(distinct):
+            counts = torch.tensor(
+                [[m.count(j) for j in range(d)] for m in itertools.product(range(d), repeat=k)], dtype=torch.long
+            ).reshape(-1, d)[flat.cpu()]  # (E_k, d): r of each distinct derivative of order k
+            a = counts[None] * torch.tensor(n) + point[:, None]  # (P, E_k, d), point-major
+            last.append(a[..., -1].reshape(-1))
+            middle.append(sum((a[..., j] * strides[j] for j in range(d - 1)), torch.zeros_like(a[..., 0])).reshape(-1))
+        index = [torch.cat(t).to(X.device) for t in (last, middle)]
+        return cls(factors, [len(c) for c in mu_axes], index, L)
+
+    def __call__(self, W: Tensor) -> Tensor:
+        """Phi_stack @ W for weights W (K, n_out): (n_rows, n_out)."""
+        n_out, L = W.shape[1], self.n_local
+        A = W.reshape(*self.centres, L, n_out).movedim(-2, 0).contiguous()  # (L, c_1, .., c_d, n_out)
+        for factor in self.factors[:-1]:
+            # contract the leading centre axis c_j, and rotate its result axis R n_j to the end
+            A = (factor @ A.reshape(L, factor.shape[-1], -1)).transpose(1, 2).contiguous()
+        # (L, c_d, n_out, R n_1, ..) summed over the features: (R n_d, n_out, R n_1 .. R n_{d-1})
+        A = self.factors[-1] @ A.reshape(self.factors[-1].shape[1], -1)
+        last, middle = self.index
+        return A.reshape(A.shape[0], n_out, -1)[last, :, middle]
+
+
+def _axis_factors(y: Tensor, c: Tensor, s_jj: Tensor, degree: int, order: int) -> Tensor:
+    """E[r, s, i, k] = d^r / dy^r [u_k(y) (y - c_k)^s] at y = y_i, u = softmax(-s_jj (y - c)^2) over the axis's
+    centres c: (order + 1, degree + 1, len(y), len(c)), by forward mode (one variable, at setup)."""
+
+    def f(y: Tensor) -> Tensor:
+        diff = y - c  # (n, c_j)
+        u = torch.softmax(-s_jj * diff * diff, dim=-1)
+        return torch.stack([u * diff**s for s in range(degree + 1)], 1).reshape(y.shape[0], -1)
+
+    return torch.stack([t.reshape(len(y), degree + 1, len(c)) for t in jet(f, y[:, None], order)]).transpose(1, 2)
