@@ -75,3 +75,19 @@ def test_solve_is_the_same_with_and_without_the_separable_products():
     for n in (0, case.problem.n_steps // 2):
         ua, ub = a.policy.control_at_step(n, case.starts), b.policy.control_at_step(n, case.starts)
         torch.testing.assert_close(ua, ub, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("noise", [None, [[[0.4, 0.0], [0.1, 0.3]], [[0.0, 0.2], [-0.3, 0.1]]]], ids=["plain", "noise"])
+def test_stencil_fields_equal_the_dense_basis(monkeypatch, noise):
+    # The Rusanov stencils (X shifted along each axis) take the separable products; the dense basis gives the same.
+    from torchgc import numerical_hamiltonian
+
+    case = lqr(grid_n=7, G=noise)
+    X, spacing = numerical_hamiltonian.refined_grid(case.basis.centres, 2)
+    W = torch.randn(case.basis.n_features, 2, generator=torch.Generator().manual_seed(1), **F64)
+    fast = numerical_hamiltonian.StencilHamiltonian(case.problem, case.basis, X, spacing)
+    monkeypatch.setattr(numerical_hamiltonian.SeparableJet, "build", classmethod(lambda cls, *args: None))
+    dense = numerical_hamiltonian.StencilHamiltonian(case.problem, case.basis, X, spacing)
+    assert fast.jets is not None and dense.jets is None and fast.stochastic == (noise is not None)
+    for a, b in zip(fast.evaluate(W), dense.evaluate(W)):
+        torch.testing.assert_close(a, b, rtol=1e-11, atol=1e-11 * float(b.abs().max()))

@@ -34,7 +34,9 @@ import torch
 from torch import Tensor
 
 from .basis import MixtureBasis
+from .derivatives import distinct_derivatives
 from .problem import Problem, ProblemShapeError
+from .separable import SeparableJet
 
 __all__ = ["refined_grid", "rusanov_gradient", "StencilHamiltonian"]
 
@@ -119,11 +121,31 @@ class StencilHamiltonian:
         self.M = per_goal(problem.control_matrix(Y) @ q_inv @ problem.control_matrix(Y).mT)  # (S G m, d, d)
         self.a = per_goal(problem.drift(Y))
         if self.stochastic:
-            Phi = basis.features_jet(Y, 1)
-            self.Phi = torch.cat([Phi[0][:, None], Phi[1]], 1).reshape(-1, basis.n_features)  # (S m (1+d), K)
             self.D = per_goal(problem.diffusion(Y) @ problem.diffusion(Y).mT)
-        else:
-            self.Phi = basis.features(Y)
+        # p (and J_p with noise) on the stencils: each stencil is X shifted along one axis, so where X is a tensor
+        # grid and the basis factorises, one axis at a time (separable.py); else the dense (S m rows, K) basis
+        order = 1 if self.stochastic else 0
+        flats = [distinct_derivatives(d, k, X.device)[0] for k in range(order + 1)]
+        self.jets = [SeparableJet.build(basis, Ys, order, flats) for Ys in Y.reshape(S, m, d)]
+        self.Phi = None
+        if any(jet is None for jet in self.jets):
+            self.jets = None
+            if self.stochastic:
+                Phi = basis.features_jet(Y, 1)
+                self.Phi = torch.cat([Phi[0][:, None], Phi[1]], 1).reshape(-1, basis.n_features)  # (S m (1+d), K)
+            else:
+                self.Phi = basis.features(Y)
+
+    def _fields(self, W: Tensor) -> Tensor:
+        """The model on the stencils, Phi @ W: (S m rows, n_out), rows = 1 (p) or 1 + d (p, then J_p's columns)
+        per stencil point."""
+        if self.jets is None:
+            return self.Phi @ W
+        m, d, n = self.m, self.d, W.shape[1]
+        blocks = [jet(W) for jet in self.jets]  # (m, n) or (m (1 + d), n): the value rows, then the derivatives
+        if self.stochastic:
+            blocks = [torch.cat([b[:m].reshape(m, 1, n), b[m:].reshape(m, d, n)], 1) for b in blocks]
+        return torch.cat(blocks).reshape(-1, n)
 
     def _ghosts(self, P: Tensor) -> Tensor:
         """Boundary values for the stencil points outside the box, from the rows P (S, G m, n) at the stencils
@@ -146,7 +168,7 @@ class StencilHamiltonian:
         max sum_j alpha_j / delta_j (G,). The goals are folded into the points, goal-major."""
         S, m, d, G = 2 * self.d + 1, self.m, self.d, self.goals
         rows = 1 + d if self.stochastic else 1  # p, and J_p with noise, per stencil point
-        P = (self.Phi @ W).reshape(S, m, rows, G, d).permute(0, 3, 1, 2, 4).reshape(S, G * m, rows * d)
+        P = self._fields(W).reshape(S, m, rows, G, d).permute(0, 3, 1, 2, 4).reshape(S, G * m, rows * d)
         m = G * m
         P = torch.where(self.outside[:, :, None], self._ghosts(P), P).reshape(S * m, -1)
         if self.stochastic:

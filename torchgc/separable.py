@@ -27,7 +27,6 @@ import torch
 from torch import Tensor
 
 from .basis import MixtureBasis
-from .derivatives import jet
 
 __all__ = ["SeparableJet", "tensor_axes"]
 
@@ -108,11 +107,26 @@ class SeparableJet:
 
 def _axis_factors(y: Tensor, c: Tensor, s_jj: Tensor, degree: int, order: int) -> Tensor:
     """E[r, s, i, k] = d^r / dy^r [u_k(y) (y - c_k)^s] at y = y_i, u = softmax(-s_jj (y - c)^2) over the axis's
-    centres c: (order + 1, degree + 1, len(y), len(c)), by forward mode (one variable, at setup)."""
+    centres c: (order + 1, degree + 1, len(y), len(c)), in closed form.
 
-    def f(y: Tensor) -> Tensor:
-        diff = y - c  # (n, c_j)
-        u = torch.softmax(-s_jj * diff * diff, dim=-1)
-        return torch.stack([u * diff**s for s in range(degree + 1)], 1).reshape(y.shape[0], -1)
-
-    return torch.stack([t.reshape(len(y), degree + 1, len(c)) for t in jet(f, y[:, None], order)]).transpose(1, 2)
+    With the logits' derivative g = -2 s_jj (y - c), u' = u q for q = g - u.g, and since the u^(i), i >= 1, sum
+    to 0 and g'' = 0, q^(j) = -u^(j).g for j >= 1; Leibniz's rule gives u^(r+1) = sum_i C(r, i) u^(i) q^(r-i),
+    and then the derivatives of u times the monomial (y - c)^s."""
+    diff = y[:, None] - c  # (n, c_j)
+    g = -2.0 * s_jj * diff
+    u = [torch.softmax(-s_jj * diff * diff, dim=-1)]
+    q = [g - (u[0] * g).sum(-1, keepdim=True)]
+    for r in range(order):
+        u.append(sum(math.comb(r, i) * u[i] * q[r - i] for i in range(r + 1)))
+        q.append(-(u[-1] * g).sum(-1, keepdim=True))
+    return torch.stack(
+        [
+            torch.stack(
+                [
+                    sum(math.comb(r, i) * math.perm(s, i) * u[r - i] * diff ** (s - i) for i in range(min(r, s) + 1))
+                    for s in range(degree + 1)
+                ]
+            )
+            for r in range(order + 1)
+        ]
+    )
