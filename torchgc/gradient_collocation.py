@@ -327,11 +327,14 @@ class RusanovCollocation:
         g1 = jet(self.problem.terminal_reward, self.X, 1)[1]  # (P, d), or (P, G, d) for G goals
         return self.field_targets(g1.reshape(self.X.shape[0], -1)), {}
 
-    def evaluate(self, W: Tensor) -> tuple[Tensor, Tensor]:
-        """The fitted target rows, and W itself for ``step``."""
-        return self.design.fitted(W), W
+    def evaluate(self, W: Tensor) -> tuple[Tensor, tuple[Tensor, Tensor]]:
+        """The fitted target rows (the value rows at X: the model on the stencils' centres), and for ``step`` W
+        with the model on the stencils."""
+        fields = self.stencils.fields(W)
+        m, n_out = self.X.shape[0], W.shape[1]
+        return fields[: m * self.stencils.rows].reshape(m, -1, n_out)[:, 0], (W, fields)
 
-    def step(self, n: int, W: Tensor) -> tuple[Tensor, dict]:
+    def step(self, n: int, evaluated: tuple[Tensor, Tensor]) -> tuple[Tensor, dict]:
         # Goals share the design and the state reward. Each goal is sub-stepped at its own CFL number, so that
         # its policy is that of its own single-goal solve: the sub-steps run for every goal at once, and a
         # goal's field stops changing after its own count.
@@ -339,7 +342,8 @@ class RusanovCollocation:
         g1 = self.rewards(n)[1]  # (P, d): the goals share the state reward
         if self.goals > 1:
             g1 = g1.repeat(1, self.goals)
-        p, grad_h, rate = self.stencils.evaluate(W)
+        W, fields = evaluated
+        p, grad_h, rate = self.stencils.evaluate(W, fields)
         sub = substep_counts(
             dt * rate,  # (G,)
             self.settings.cfl,

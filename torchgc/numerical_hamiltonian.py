@@ -117,6 +117,7 @@ class StencilHamiltonian:
         outside = ((Y < low - spacing / 2) | (Y > high + spacing / 2)).any(-1)
         self.outside = per_goal(outside).reshape(S, goals * m)
         self.stochastic = problem.stochastic
+        self.rows = 1 + d if self.stochastic else 1  # model rows per stencil point: p, and J_p with noise
         q_inv = torch.linalg.inv(problem.control_cost)
         self.M = per_goal(problem.control_matrix(Y) @ q_inv @ problem.control_matrix(Y).mT)  # (S G m, d, d)
         self.a = per_goal(problem.drift(Y))
@@ -136,9 +137,9 @@ class StencilHamiltonian:
             else:
                 self.Phi = basis.features(Y)
 
-    def _fields(self, W: Tensor) -> Tensor:
+    def fields(self, W: Tensor) -> Tensor:
         """The model on the stencils, Phi @ W: (S m rows, n_out), rows = 1 (p) or 1 + d (p, then J_p's columns)
-        per stencil point."""
+        per stencil point, stencil-major: its first m rows (of p) are the model's values at X."""
         if self.jets is None:
             return self.Phi @ W
         m, d, n = self.m, self.d, W.shape[1]
@@ -162,13 +163,14 @@ class StencilHamiltonian:
         ghost = torch.where(leaves[:, :, None], P[0], 2 * P[0] - P[opposite])
         return torch.cat([P[:1], ghost])
 
-    def evaluate(self, W: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def evaluate(self, W: Tensor, fields: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
         """For the fields p = Phi @ W of G goals (W: (K, G d), column g d + i goal g's component i): p at X
         (m, G d), the Rusanov grad h there (m, G d) and each goal's largest CFL rate over X,
-        max sum_j alpha_j / delta_j (G,). The goals are folded into the points, goal-major."""
+        max sum_j alpha_j / delta_j (G,). The goals are folded into the points, goal-major. ``fields``: W's
+        ``fields``, where the caller has them."""
         S, m, d, G = 2 * self.d + 1, self.m, self.d, self.goals
-        rows = 1 + d if self.stochastic else 1  # p, and J_p with noise, per stencil point
-        P = self._fields(W).reshape(S, m, rows, G, d).permute(0, 3, 1, 2, 4).reshape(S, G * m, rows * d)
+        P = (self.fields(W) if fields is None else fields).reshape(S, m, self.rows, G, d)
+        P = P.permute(0, 3, 1, 2, 4).reshape(S, G * m, self.rows * d)
         m = G * m
         P = torch.where(self.outside[:, :, None], self._ghosts(P), P).reshape(S * m, -1)
         if self.stochastic:
