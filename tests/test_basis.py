@@ -115,3 +115,16 @@ def test_closed_form_feature_derivatives_in_chunks_of_points():
         for part, full in zip(basis.features_jet(x[rows], 2), whole):
             torch.testing.assert_close(full[rows], part, rtol=1e-13, atol=1e-13)
     assert [t.shape for t in whole] == [(1000, 1280), (1000, 4, 1280), (1000, 4, 4, 1280)]
+
+
+@pytest.mark.parametrize("truncation", [0.0, 1e-3])
+@pytest.mark.parametrize("degree", [1, 2])
+def test_an_empty_batch_gives_empty_features_and_values(degree, truncation):
+    basis = MixtureBasis(
+        grid([0.0, 0.0], [1.0, 1.0], [3, 3], dtype=torch.float64), torch.eye(2, dtype=torch.float64), degree, truncation
+    )
+    x, K = torch.zeros(0, 2, dtype=torch.float64), basis.n_features
+    assert basis.features(x).shape == (0, K)
+    for order in (2, 3):
+        assert [t.shape for t in basis.features_jet(x, order)] == [(0, *[2] * n, K) for n in range(order + 1)]
+    assert basis(x, torch.ones(K, 3, dtype=torch.float64)).shape == (0, 3)

@@ -285,10 +285,10 @@ class MixtureBasis(nn.Module):
             idx, keep = self.neighbourhood(x)
             local = self.local_features(x, idx, keep)
             Phi = x.new_zeros(x.shape[0], self.n_centres, local.shape[-1])
-            return Phi.scatter_(1, idx[..., None].expand_as(local), local).reshape(x.shape[0], -1)
+            return Phi.scatter_(1, idx[..., None].expand_as(local), local).reshape(x.shape[0], self.n_features)
         alpha = self.responsibilities(x)
         phi = self._local(x[:, None, :] - self.centres)
-        return (alpha[..., None] * phi).reshape(x.shape[0], -1)
+        return (alpha[..., None] * phi).reshape(x.shape[0], self.n_features)
 
     def features_jet(self, x: Tensor, order: int) -> list[Tensor]:
         """Phi and its x-derivatives at x: entry n has shape (B, *(d,) * n, K), derivative axes before K.
@@ -298,7 +298,8 @@ class MixtureBasis(nn.Module):
         if order <= 2 and not self.truncated:
             # in chunks of points, so that the (points, centres, features, d, d) temporaries stay bounded
             per_point = self.n_features * self.dim**order
-            chunks = [self._features_jet2(c, order) for c in x.split(max(1, 2**24 // per_point))]
+            pieces = x.split(max(1, 2**24 // per_point)) if x.shape[0] else (x,)  # an empty batch: one empty chunk
+            chunks = [self._features_jet2(c, order) for c in pieces]
             return [torch.cat(parts) for parts in zip(*chunks)] if len(chunks) > 1 else chunks[0]
         out = jet(self.features, x, order)
         return [t.movedim(1, -1) for t in out]
@@ -315,7 +316,7 @@ class MixtureBasis(nn.Module):
         alpha = self.responsibilities(x)  # (B, k)
         diff = x[:, None, :] - self.centres  # (B, k, d)
         phi = self._local(diff)  # (B, k, L)
-        out = [(alpha[..., None] * phi).reshape(B, -1)]
+        out = [(alpha[..., None] * phi).reshape(B, self.n_features)]
         if order == 0:
             return out
         g = 2.0 * self.centres @ self.precision  # (k, d): S is symmetric
@@ -330,7 +331,7 @@ class MixtureBasis(nn.Module):
             d_phi.append(diff[..., self._pair_cols, None] * a + diff[..., self._pair_rows, None] * b)
         d_phi = torch.cat(d_phi, dim=2)
         d1 = d_alpha[:, :, None, :] * phi[..., None] + alpha[..., None, None] * d_phi  # (B, k, L, i)
-        out.append(d1.reshape(B, -1, d).movedim(-1, 1))
+        out.append(d1.reshape(B, self.n_features, d).movedim(-1, 1))
         if order == 1:
             return out
         cov = torch.einsum("bk,bki,bkj->bij", alpha, c, c)
@@ -342,7 +343,7 @@ class MixtureBasis(nn.Module):
             a, b = one_hot
             pair = a[:, :, None] * b[:, None, :]
             d2[:, :, 1 + d :] += alpha[..., None, None, None] * (pair + pair.transpose(-1, -2))
-        out.append(d2.reshape(B, -1, d, d).movedim(1, -1))
+        out.append(d2.reshape(B, self.n_features, d, d).movedim(1, -1))
         return out
 
     def forward(self, x: Tensor, weights: Tensor) -> Tensor:
@@ -361,5 +362,5 @@ class MixtureBasis(nn.Module):
         w = weights.reshape(k, d + 1, -1)
         alpha = self.responsibilities(x)
         offset = w[:, 0] - torch.einsum("ki,kio->ko", self.centres, w[:, 1:])
-        slope = (alpha @ w[:, 1:].reshape(k, -1)).reshape(x.shape[0], d, -1)
+        slope = (alpha @ w[:, 1:].reshape(k, -1)).reshape(x.shape[0], d, weights.shape[1])
         return alpha @ offset + (x.unsqueeze(-1) * slope).sum(1)
