@@ -91,3 +91,18 @@ def test_stencil_fields_equal_the_dense_basis(monkeypatch, noise):
     assert fast.jets is not None and dense.jets is None and fast.stochastic == (noise is not None)
     for a, b in zip(fast.evaluate(W), dense.evaluate(W)):
         torch.testing.assert_close(a, b, rtol=1e-11, atol=1e-11 * float(b.abs().max()))
+
+
+@pytest.mark.parametrize("d", [1, 2, 3])
+def test_separable_gram_equals_the_dense_normal_matrix(d):
+    g = torch.Generator().manual_seed(d)
+    centres = product(uneven_axes(4 if d < 3 else 3, d, g))
+    X = product([torch.linspace(-2.5, 2.5, n, **F64) for n in (5, 4, 3)[:d]])
+    basis = MixtureBasis(centres, torch.diag(torch.rand(d, generator=g, **F64) + 0.5))
+    flats = [distinct_derivatives(d, k)[0] for k in range(3)]
+    jet = SeparableJet.build(basis, X, 2, flats)
+    rows = [stacked(basis, X, k)[-X.shape[0] * len(flats[k]) :] for k in range(3)]  # order k's rows alone
+    for weights in ([1.0], [1.0, 0.5], [1.0, 0.5, 0.15], [1.0, 0.0, 0.3]):
+        A = torch.cat([w * R for w, R in zip(weights, rows)])
+        normal = A.mT @ A
+        torch.testing.assert_close(jet.gram(weights), normal, rtol=1e-11, atol=1e-12 * float(normal.abs().max()))

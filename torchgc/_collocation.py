@@ -187,10 +187,12 @@ class Design:
     (sparse.py): it is then solved by a SparseRidgeSolver, which reports no spectrum (condition_number nan,
     effective_rank None). Otherwise the design is dense, and a sparse block among several (the agreement
     rows, MixtureBasis.neighbour_agreement(sparse=True)) adds its share of the normal matrix A'A at the cost
-    of its nonzeros.
+    of its nonzeros. ``gram``, where the caller forms the dense rows' share of A'A without them
+    (separable.py, for the cached factorization only): the blocks then need hold only the target rows and the
+    sparse rows.
     """
 
-    def __init__(self, blocks: list[Tensor], n_target_rows: int, settings: SolverSettings):
+    def __init__(self, blocks: list[Tensor], n_target_rows: int, settings: SolverSettings, gram: Tensor | None = None):
         self.n_target_rows = n_target_rows
         self.factorization = settings.factorization
         self.sparse_solver = None
@@ -200,9 +202,12 @@ class Design:
             self.sparse_solver = SparseRidgeSolver(self.A, settings.ridge, method, n_target_rows)
             self.condition_number, self.effective_rank = float("nan"), None
             return
+        if gram is not None and self.factorization != "cached":
+            raise ValueError("Design: a gram in place of the dense rows needs factorization 'cached'")
         self.A = torch.cat([B.to_dense() if B.is_sparse else B for B in blocks])
         with quiet_csr():
-            normal = sum((B.mT @ B).to_dense() if B.is_sparse else B.mT @ B for B in blocks)
+            shares = [(B.mT @ B).to_dense() if B.is_sparse else B.mT @ B for B in blocks if gram is None or B.is_sparse]
+            normal = sum(shares, gram if gram is not None else 0.0)
         evals = torch.linalg.eigvalsh(normal)
         top = evals[-1]
         rho = settings.ridge * top

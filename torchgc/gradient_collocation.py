@@ -110,22 +110,27 @@ class GradientCollocation:
         # (None where every derivative is distinct: orders 0 and 1, and every order for d = 1)
         self._field_sizes = [P * len(flat) for flat, _ in self.distinct]
         self._expand = [None if len(flat) == d**k else expand for k, (flat, expand) in enumerate(self.distinct)]
+        gram = None  # the dense design's normal matrix where it is formed without the dense rows (below)
         if use_sparse(basis, settings.linear_solver):
             weights = settings.jacobian_weight, settings.curvature_weight, settings.agreement_weight
             A, Phi_stack = sparse.gradient_design(basis, X, order, *weights, [f for f, _ in self.distinct])
             blocks = [A]
         else:
-            Phi = basis.features_jet(X, order)
-            rows, cols = torch.triu_indices(d, d, device=X.device)
+            # At a tensor grid of points, with a diagonal precision, the stack's product is taken one axis at a
+            # time without forming it, and the normal matrix of the value, Jacobian and curvature rows comes from
+            # the axes' Gram matrices, so that only the target rows are formed (separable.py).
+            separable = SeparableJet.build(basis, X, order, [f for f, _ in self.distinct])
+            if separable is not None and settings.factorization == "cached":
+                gram = separable.gram([1.0, settings.jacobian_weight, settings.curvature_weight])
+            Phi = basis.features_jet(X, 1 if gram is not None else order)
             blocks = [Phi[0], settings.jacobian_weight * Phi[1].reshape(P * d, -1)]
-            if settings.curvature_weight > 0:
+            if settings.curvature_weight > 0 and gram is None:
+                rows, cols = torch.triu_indices(d, d, device=X.device)
                 blocks.append(settings.curvature_weight * Phi[2][:, rows, cols].reshape(P * len(rows), -1))
             if settings.agreement_weight > 0:
                 blocks.append(settings.agreement_weight * basis.neighbour_agreement(sparse=True))
-            # at a tensor grid of points, with a diagonal precision, the stack's product is taken one axis at a
-            # time without forming it (separable.py)
-            Phi_stack = SeparableJet.build(basis, X, order, [f for f, _ in self.distinct])
-            if Phi_stack is None:
+            Phi_stack = separable
+            if separable is None:
                 Phi_stack = torch.cat(
                     [
                         T.reshape(P, d**k, -1)[:, f].reshape(-1, T.shape[-1])
@@ -133,7 +138,7 @@ class GradientCollocation:
                     ]
                 )
         self.Phi_stack = Phi_stack if isinstance(Phi_stack, SeparableJet) else FixedMatrix(Phi_stack)
-        self.design = Design(blocks, P * (1 + d), settings)
+        self.design = Design(blocks, P * (1 + d), settings, gram)
         # the target rows' weights: 1 on the value rows, the Jacobian weight on the Jacobian rows
         self.row_weights = X.new_full((P * (1 + d), 1), settings.jacobian_weight)
         self.row_weights[:P] = 1.0
@@ -309,12 +314,15 @@ class RusanovCollocation:
         P, d = self.X.shape
         self.goals = problem.n_goals
         self.weight_shape = (basis.n_features, self.goals * d)
+        self.stencils = StencilHamiltonian(problem, basis, self.X, spacing, self.goals)
         blocks = [basis.features(self.X)]
         if settings.agreement_weight > 0:
             blocks.append(settings.agreement_weight * basis.neighbour_agreement(sparse=True))
-        self.design = Design(blocks, P, settings)
+        gram = None  # the value rows' normal matrix from the axes' Gram matrices, where X's stencil factorises
+        if self.stencils.jets is not None and settings.factorization == "cached":
+            gram = self.stencils.jets[0].gram([1.0])
+        self.design = Design(blocks, P, settings, gram)
         self.rewards = RewardJets(problem, self.X, order=1)  # the stencils hold the rest of the Hamiltonian
-        self.stencils = StencilHamiltonian(problem, basis, self.X, spacing, self.goals)
 
     needs_jacobian = False  # value rows only
 

@@ -15,7 +15,8 @@ d^r is then a product over the axes of the one-dimensional factors
 
 when the points too are a tensor grid X = x^1 x .. x x^d. Phi_r(X) W for every r up to an order is then d
 products of a small (R n_j, c_j) factor with the weights, one axis at a time: O(P K^(1/d)) per column of W
-instead of the dense O(P K), and the same sums as ``features_jet`` to rounding.
+instead of the dense O(P K), and the same sums as ``features_jet`` to rounding. The normal matrix of such rows
+is likewise a sum of Kronecker products of the axes' (c_j, c_j) Gram matrices (``SeparableJet.gram``).
 """
 
 from __future__ import annotations
@@ -49,11 +50,15 @@ class SeparableJet:
     ``features_jet``, row-major). ``build`` returns None where the basis or the points do not factorise.
     """
 
-    def __init__(self, factors: list[Tensor], centres: list[int], index: list[Tensor], n_local: int):
-        self.factors = factors  # per axis j: (L, R n_j, c_j), the last folded to (R n_d, L c_d)
-        self.centres = centres  # c_j
+    def __init__(self, axes: list[Tensor], multi_indices: list[Tensor], index: list[Tensor]):
+        self.axes = axes  # per axis j, each feature's 1-D factors E^j[r, s_j(l)]: (L, R, n_j, c_j)
+        self.multi_indices = multi_indices  # per order k, the r of each row's derivative: (E_k, d)
         self.index = index  # each row's position on the last axis and on the others (``build``)
-        self.n_local = n_local
+        L = axes[0].shape[0]
+        self.n_local, self.centres = L, [F.shape[-1] for F in axes]
+        self.factors = [F.reshape(L, -1, F.shape[-1]) for F in axes]  # (L, R n_j, c_j)
+        # the last axis's product also sums over the local features: one (R n_d, L c_d) matrix
+        self.factors[-1] = self.factors[-1].permute(1, 0, 2).reshape(self.factors[-1].shape[1], -1)
 
     @classmethod
     def build(cls, basis: MixtureBasis, X: Tensor, order: int, distinct: list[Tensor]) -> SeparableJet | None:
@@ -63,34 +68,52 @@ class SeparableJet:
         mu_axes, x_axes = tensor_axes(basis.centres), tensor_axes(X)
         if mu_axes is None or x_axes is None:
             return None
-        d, L, R = X.shape[1], basis.n_local_features, order + 1
+        d, R = X.shape[1], order + 1
         # each local feature's monomial powers s (L, d), in basis._local's order: 1, x - mu, pair products
         eye = torch.eye(d, dtype=torch.long)
         powers = [torch.zeros(d, dtype=torch.long), *eye]
         if basis.degree == 2:
             powers += [eye[a] + eye[b] for a, b in zip(basis._pair_rows.tolist(), basis._pair_cols.tolist())]
-        factors = []
+        axes = []
         for j, (y, c) in enumerate(zip(x_axes, mu_axes)):
             E = _axis_factors(y, c, S[j, j], basis.degree, order)  # (R, degree + 1, n_j, c_j)
-            factor = torch.stack([E[:, int(s[j])] for s in powers])  # (L, R, n_j, c_j)
-            factors.append(factor.reshape(L, R * len(y), len(c)))
-        # the last axis's product also sums over the local features: one (R n_d, L c_d) matrix
-        factors[-1] = factors[-1].permute(1, 0, 2).reshape(factors[-1].shape[1], -1)
+            axes.append(torch.stack([E[:, int(s[j])] for s in powers]))  # (L, R, n_j, c_j)
         n = [len(y) for y in x_axes]
         # ``__call__`` leaves the products in the layout (R n_d, n_out, R n_1, .., R n_{d-1}); a row (point i,
         # multi-index r) has a_j = r_j n_j + i_j on axis j, and m = its row-major position over axes 1 .. d-1.
         point = torch.stack(torch.meshgrid(*[torch.arange(nj) for nj in n], indexing="ij"), -1).reshape(-1, d)
         strides = [math.prod(R * nj for nj in n[j + 1 : d - 1]) for j in range(d - 1)]
-        last, middle = [], []
+        last, middle, multi_indices = [], [], []
         for k, flat in enumerate(distinct):
             counts = torch.tensor(
                 [[m.count(j) for j in range(d)] for m in itertools.product(range(d), repeat=k)], dtype=torch.long
             ).reshape(-1, d)[flat.cpu()]  # (E_k, d): r of each distinct derivative of order k
+            multi_indices.append(counts)
             a = counts[None] * torch.tensor(n) + point[:, None]  # (P, E_k, d), point-major
             last.append(a[..., -1].reshape(-1))
             middle.append(sum((a[..., j] * strides[j] for j in range(d - 1)), torch.zeros_like(a[..., 0])).reshape(-1))
         index = [torch.cat(t).to(X.device) for t in (last, middle)]
-        return cls(factors, [len(c) for c in mu_axes], index, L)
+        return cls(axes, multi_indices, index)
+
+    def gram(self, weights: list[float]) -> Tensor:
+        """The normal matrix sum_k weights[k]^2 Phi_k' Phi_k (K, K) of the rows of orders k < len(weights) (each
+        order's distinct derivatives at every point, as in ``__call__``), from Kronecker products of the axes'
+        (c_j, c_j) Gram matrices E^j[r_j, s]' E^j[r_j, s'] instead of a (rows, K) x (rows, K) product."""
+        L = self.n_local
+        total = 0.0
+        for k, weight in enumerate(weights):
+            for r in self.multi_indices[k].tolist() if weight != 0 else []:
+                T = None
+                for F, r_j in zip(self.axes, r):
+                    G = torch.einsum("lic,mie->lmce", F[:, r_j], F[:, r_j])  # (L, L, c_j, c_j): features l, m
+                    if T is not None:  # the Kronecker product over the axes so far, centres row-major
+                        G = (T[:, :, :, None, :, None] * G[:, :, None, :, None, :]).reshape(
+                            L, L, T.shape[2] * G.shape[2], -1
+                        )
+                    T = G
+                total = total + weight**2 * T
+        C = math.prod(self.centres)
+        return total.permute(2, 0, 3, 1).reshape(C * L, C * L)  # feature index (centre, local feature)
 
     def __call__(self, W: Tensor) -> Tensor:
         """Phi_stack @ W for weights W (K, n_out): (n_rows, n_out)."""
