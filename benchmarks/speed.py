@@ -145,6 +145,7 @@ def config_setup(name: str, device: str, overrides=()):
 
 def truncation(args) -> list[dict]:
     cfg, problem, basis, points, starts = config_setup("point_mass_u", args.device)
+    solve_config(cfg, problem, basis, points)  # warms torch.func up, so that the first row's time is a solve's
     reference = None
     rows = []
     for tol in (0.0, 1e-9, 1e-6, 1e-4, 1e-3, 1e-2):
