@@ -44,6 +44,7 @@ def main() -> None:
     angles = grid([margin, margin], [math.pi - margin] * 2, [args.goals, args.goals], dtype=f64)
     goals = arm.end_effector(angles).tolist()
 
+    solve_config(cfg, problem, basis, points)  # warms torch.func up, so that neither timed solve pays its import
     single = solve_config(cfg, problem, basis, points)
     several_problem = planar_arm.with_goals(problem, config, goals)
     several = solve_config(cfg, several_problem, basis, points)

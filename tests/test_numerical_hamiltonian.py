@@ -36,7 +36,8 @@ def test_central_difference_is_exact_on_a_quadratic_hamiltonian():
     p = Y @ P.mT + c
     h = 0.5 * ((p @ M) * p).sum(-1) + ((Y @ A.mT) * p).sum(-1)
     f = Y @ A.mT + p @ M
-    estimate, rate = rusanov_gradient(p, h, f, spacing)
+    estimate, rate = rusanov_gradient(p.movedim(-1, 0), h, f.movedim(-1, 0), spacing)  # components first
+    estimate = estimate.mT
     x_p = X @ P.mT + c
     exact = x_p @ M @ P + (X @ A.mT) @ P + x_p @ A  # grad of 1/2 p'Mp + (Ax)'p
     assert torch.allclose(estimate, exact, rtol=1e-12, atol=1e-12)
@@ -51,8 +52,8 @@ def test_dissipation_is_alpha_delta_over_two_times_the_second_derivative():
     x = torch.tensor([[-1.0], [0.5], [2.0]], **F64)
     Y = x[None] + stencil_offsets(torch.tensor([delta], **F64))[:, None]  # (3, 3, 1)
     p, h, f = Y**2, torch.zeros(3, 3, **F64), torch.full((3, 3, 1), -c, **F64)
-    estimate, rate = rusanov_gradient(p, h, f, torch.tensor([delta], **F64))
-    assert torch.allclose(estimate, torch.full((3, 1), c * delta, **F64), rtol=1e-14)
+    estimate, rate = rusanov_gradient(p.movedim(-1, 0), h, f.movedim(-1, 0), torch.tensor([delta], **F64))
+    assert torch.allclose(estimate, torch.full((1, 3), c * delta, **F64), rtol=1e-14)
     assert torch.allclose(rate, torch.full((3,), c / delta, **F64), rtol=1e-14)
 
 

@@ -88,7 +88,7 @@ def test_stencil_fields_equal_the_dense_basis(monkeypatch, noise):
     fast = numerical_hamiltonian.StencilHamiltonian(case.problem, case.basis, X, spacing)
     monkeypatch.setattr(numerical_hamiltonian.SeparableJet, "build", classmethod(lambda cls, *args: None))
     dense = numerical_hamiltonian.StencilHamiltonian(case.problem, case.basis, X, spacing)
-    assert fast.jets is not None and dense.jets is None and fast.stochastic == (noise is not None)
+    assert fast.jet is not None and dense.jet is None and fast.stochastic == (noise is not None)
     for a, b in zip(fast.evaluate(W), dense.evaluate(W)):
         torch.testing.assert_close(a, b, rtol=1e-11, atol=1e-11 * float(b.abs().max()))
 

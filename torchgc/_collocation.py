@@ -165,17 +165,23 @@ class SolverSettings:
             raise ValueError(f"SolverSettings: refinement must be an integer >= 1, got {self.refinement!r}")
 
 
-class FixedMatrix:
-    """A fixed matrix M (R, K), dense or sparse, applied at every step to right-hand sides W (K, n) of a few
-    columns: ``M(W)`` is M @ W. A dense M is held as M' (row-major) and applied as (W' M')', which reads M'
-    row by row; with a few columns the CPU's BLAS does that faster than M @ W (the same sums)."""
+# Below this many right-hand-side columns a dense FixedMatrix is applied from its transpose (FixedMatrix).
+FEW_COLUMNS = 8
 
-    def __init__(self, M: Tensor):
+
+class FixedMatrix:
+    """A fixed matrix M (R, K), dense or sparse, applied at every step to right-hand sides W (K, n) of
+    ``columns`` columns: ``M(W)`` is M @ W. For fewer than FEW_COLUMNS a dense M is held as M' (row-major) and
+    applied as (W' M')', which reads M' row by row: with a few columns the CPU's BLAS does that faster than
+    M @ W (the same sums); with many (several goals) the plain product is the faster one."""
+
+    def __init__(self, M: Tensor, columns: int = 1):
         self.sparse = M.layout != torch.strided  # COO or CSR
-        self.matrix = M if self.sparse else M.mT.contiguous()
+        self.transposed = not self.sparse and columns < FEW_COLUMNS
+        self.matrix = M.mT.contiguous() if self.transposed else M
 
     def __call__(self, W: Tensor) -> Tensor:
-        return self.matrix @ W if self.sparse else (W.mT @ self.matrix).mT
+        return (W.mT @ self.matrix).mT if self.transposed else self.matrix @ W
 
 
 class Design:
@@ -189,10 +195,17 @@ class Design:
     rows, MixtureBasis.neighbour_agreement(sparse=True)) adds its share of the normal matrix A'A at the cost
     of its nonzeros. ``gram``, where the caller forms the dense rows' share of A'A without them
     (separable.py, for the cached factorization only): the blocks then need hold only the target rows and the
-    sparse rows.
+    sparse rows. ``columns``: the right-hand sides' columns (FixedMatrix).
     """
 
-    def __init__(self, blocks: list[Tensor], n_target_rows: int, settings: SolverSettings, gram: Tensor | None = None):
+    def __init__(
+        self,
+        blocks: list[Tensor],
+        n_target_rows: int,
+        settings: SolverSettings,
+        gram: Tensor | None = None,
+        columns: int = 1,
+    ):
         self.n_target_rows = n_target_rows
         self.factorization = settings.factorization
         self.sparse_solver = None
@@ -226,7 +239,7 @@ class Design:
             else:
                 evals, evecs = torch.linalg.eigh(normal)
                 solve_matrix = (evecs / (evals + rho)) @ (evecs.mT @ A_target.mT)
-            self.solve_matrix = FixedMatrix(solve_matrix)  # (K, n_target_rows)
+            self.solve_matrix = FixedMatrix(solve_matrix, columns)  # (K, n_target_rows)
         else:
             eye = torch.eye(self.A.shape[1], dtype=self.A.dtype, device=self.A.device)
             self.A_ridge = torch.cat([self.A, torch.sqrt(rho) * eye])

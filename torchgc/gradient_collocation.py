@@ -137,8 +137,9 @@ class GradientCollocation:
                         for k, (T, (f, _)) in enumerate(zip(Phi, self.distinct))
                     ]
                 )
-        self.Phi_stack = Phi_stack if isinstance(Phi_stack, SeparableJet) else FixedMatrix(Phi_stack)
-        self.design = Design(blocks, P * (1 + d), settings, gram)
+        columns = self.weight_shape[1]
+        self.Phi_stack = Phi_stack if isinstance(Phi_stack, SeparableJet) else FixedMatrix(Phi_stack, columns)
+        self.design = Design(blocks, P * (1 + d), settings, gram, columns)
         # the target rows' weights: 1 on the value rows, the Jacobian weight on the Jacobian rows
         self.row_weights = X.new_full((P * (1 + d), 1), settings.jacobian_weight)
         self.row_weights[:P] = 1.0
@@ -318,10 +319,11 @@ class RusanovCollocation:
         blocks = [basis.features(self.X)]
         if settings.agreement_weight > 0:
             blocks.append(settings.agreement_weight * basis.neighbour_agreement(sparse=True))
-        gram = None  # the value rows' normal matrix from the axes' Gram matrices, where X's stencil factorises
-        if self.stencils.jets is not None and settings.factorization == "cached":
-            gram = self.stencils.jets[0].gram([1.0])
-        self.design = Design(blocks, P, settings, gram)
+        gram = None  # the value rows' normal matrix from the axes' Gram matrices, where the basis factorises
+        values = SeparableJet.build(basis, self.X, 0, [distinct_derivatives(d, 0, self.X.device)[0]])
+        if values is not None and settings.factorization == "cached":
+            gram = values.gram([1.0])
+        self.design = Design(blocks, P, settings, gram, self.weight_shape[1])
         self.rewards = RewardJets(problem, self.X, order=1)  # the stencils hold the rest of the Hamiltonian
 
     needs_jacobian = False  # value rows only
@@ -338,9 +340,8 @@ class RusanovCollocation:
     def evaluate(self, W: Tensor) -> tuple[Tensor, tuple[Tensor, Tensor]]:
         """The fitted target rows (the value rows at X: the model on the stencils' centres), and for ``step`` W
         with the model on the stencils."""
-        fields = self.stencils.fields(W)
-        m, n_out = self.X.shape[0], W.shape[1]
-        return fields[: m * self.stencils.rows].reshape(m, -1, n_out)[:, 0], (W, fields)
+        fields = self.stencils.fields(W)  # (rows, d, stencil, point, goal)
+        return fields[0, :, 0].permute(1, 2, 0).reshape(self.X.shape[0], -1), (W, fields)
 
     def step(self, n: int, evaluated: tuple[Tensor, Tensor]) -> tuple[Tensor, dict]:
         # Goals share the design and the state reward. Each goal is sub-stepped at its own CFL number, so that

@@ -30,13 +30,15 @@ stencil tensors carry s first: p (S, m, d), h (S, m), f (S, m, d), S = 2d + 1.
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
 from .basis import MixtureBasis
 from .derivatives import distinct_derivatives
 from .problem import Problem, ProblemShapeError
-from .separable import SeparableJet
+from .separable import SeparableJet, tensor_axes
 
 __all__ = ["refined_grid", "rusanov_gradient", "StencilHamiltonian"]
 
@@ -74,22 +76,24 @@ def rusanov_gradient(p: Tensor, h: Tensor, f: Tensor, spacing: Tensor) -> tuple[
     """The Rusanov estimate of grad_x h at the stencil centres, and each centre's CFL rate.
 
     Args:
-        p: (2d+1, m, d) the gradient field on the stencils; h: (2d+1, m) the Hamiltonian's p-dependent part
-        there; f: (2d+1, m, d) the flow dH/dp there; spacing: (d,) delta_j.
+        p: (d, 2d+1, m) the gradient field's components on the stencils; h: (2d+1, m) the Hamiltonian's
+        p-dependent part there; f: (d, 2d+1, m) the flow dH/dp there; spacing: (d,) delta_j. Components lead,
+        so that every operation below runs over the points, contiguous.
 
     Returns:
-        (m, d) the central difference of h plus the dissipation (module docstring), and (m,) the rate
+        (d, m) the central difference of h plus the dissipation (module docstring), and (m,) the rate
         sum_j alpha_j / delta_j, so that dt * rate is the local CFL number.
     """
     d = spacing.shape[0]
-    plus, minus = slice(1, 1 + d), slice(1 + d, 1 + 2 * d)
-    central = (h[plus] - h[minus]).mT / (2 * spacing)  # (m, d): component i differenced along axis i
-    # alpha_j = max |f_j| over the stencil along axis j (x, x + delta_j e_j, x - delta_j e_j): (m, j)
-    alpha = torch.maximum(f[0].abs(), torch.maximum(f[plus].abs(), f[minus].abs()).diagonal(dim1=0, dim2=2))
-    second = (p[plus] - 2 * p[0] + p[minus]).permute(1, 2, 0)  # (m, a, j): delta_j^2 times d_j^2 p_a
-    dissipation = (alpha[:, None] * second / (2 * spacing)).sum(-1)
-    rate = (alpha / spacing).sum(-1)
-    return central + dissipation, rate
+    plus, minus, axes = slice(1, 1 + d), slice(1 + d, 1 + 2 * d), torch.arange(d, device=p.device)
+    delta = spacing[:, None]
+    central = (h[plus] - h[minus]) / (2 * delta)  # (d, m): component i differenced along axis i
+    # alpha_j = max |f_j| over the stencil along axis j (x, x + delta_j e_j, x - delta_j e_j): (j, m)
+    speed = f.abs()
+    alpha = torch.maximum(speed[:, 0], torch.maximum(speed[axes, 1 + axes], speed[axes, 1 + d + axes]))
+    second = p[:, plus] - 2 * p[:, :1] + p[:, minus]  # (a, j, m): delta_j^2 times d_j^2 p_a
+    dissipation = ((alpha / (2 * delta))[None] * second).sum(1)
+    return central + dissipation, (alpha / delta).sum(0)
 
 
 class StencilHamiltonian:
@@ -106,31 +110,47 @@ class StencilHamiltonian:
         Y = (X[None] + stencil_offsets(spacing)[:, None]).reshape(-1, d)  # ((2d+1) m, d)
         S = 2 * d + 1
 
-        def per_goal(t: Tensor) -> Tensor:
-            """A term at the stencil points, (S m, ...), laid out for G goals' fields: (S G m, ...) goal-major."""
-            t = t.reshape(S, 1, m, *t.shape[1:])
-            return t.expand(S, goals, *t.shape[2:]).reshape(S * goals * m, *t.shape[3:])
-
-        # Stencil points outside X's bounding box are ghosts (see evaluate): no row fits the model there.
+        # Stencil points outside X's bounding box are ghosts (see _ghosts): no row fits the model there. They
+        # lie on multiples of the spacing: half of it separates inside from outside in any dtype.
         low, high = X.amin(0), X.amax(0)
-        # stencil points lie on multiples of the spacing: half of it separates inside from outside in any dtype
-        outside = ((Y < low - spacing / 2) | (Y > high + spacing / 2)).any(-1)
-        self.outside = per_goal(outside).reshape(S, goals * m)
+        outside = ((Y < low - spacing / 2) | (Y > high + spacing / 2)).any(-1).reshape(S, m)
+        self.ghost_stencil, self.ghost_point = torch.nonzero(outside, as_tuple=True)  # (stencil, point) pairs
         self.stochastic = problem.stochastic
         self.rows = 1 + d if self.stochastic else 1  # model rows per stencil point: p, and J_p with noise
+        # the problem's terms at the stencils, shared by the goals, components first and a goal axis of 1:
+        # M and D (d, d, S, m, 1), a (d, S, m, 1) (``evaluate``'s layout)
         q_inv = torch.linalg.inv(problem.control_cost)
-        self.M = per_goal(problem.control_matrix(Y) @ q_inv @ problem.control_matrix(Y).mT)  # (S G m, d, d)
-        self.a = per_goal(problem.drift(Y))
+        M = problem.control_matrix(Y) @ q_inv @ problem.control_matrix(Y).mT
+        self.M = M.reshape(S, m, d, d).permute(2, 3, 0, 1)[..., None].contiguous()
+        self.a = problem.drift(Y).reshape(S, m, d).permute(2, 0, 1)[..., None].contiguous()
         if self.stochastic:
-            self.D = per_goal(problem.diffusion(Y) @ problem.diffusion(Y).mT)
-        # p (and J_p with noise) on the stencils: each stencil is X shifted along one axis, so where X is a tensor
-        # grid and the basis factorises, one axis at a time (separable.py); else the dense (S m rows, K) basis
-        order = 1 if self.stochastic else 0
-        flats = [distinct_derivatives(d, k, X.device)[0] for k in range(order + 1)]
-        self.jets = [SeparableJet.build(basis, Ys, order, flats) for Ys in Y.reshape(S, m, d)]
-        self.Phi = None
-        if any(jet is None for jet in self.jets):
-            self.jets = None
+            D = problem.diffusion(Y) @ problem.diffusion(Y).mT
+            self.D = D.reshape(S, m, d, d).permute(2, 3, 0, 1)[..., None].contiguous()
+        # p (and J_p with noise) on the stencils. On a uniform tensor grid the stencil points are grid points
+        # or one spacing beyond it, so where the basis factorises, one product over the grid extended by a
+        # point each side gives every stencil as a window of it (separable.py); else the dense basis there.
+        self.jet, self.Phi = None, None
+        axes = tensor_axes(X)
+        if axes is not None and all(
+            len(a) > 1 and torch.allclose(a.diff(), h.expand(len(a) - 1), rtol=1e-9, atol=0.0)
+            for a, h in zip(axes, spacing)
+        ):
+            extended = [torch.cat([a[:1] - h, a, a[-1:] + h]) for a, h in zip(axes, spacing)]
+            order = 1 if self.stochastic else 0
+            flats = [distinct_derivatives(d, k, X.device)[0] for k in range(order + 1)]
+            grid_points = torch.stack(torch.meshgrid(*extended, indexing="ij"), dim=-1).reshape(-1, d)
+            self.jet = SeparableJet.build(basis, grid_points, order, flats)
+            # each stencil's points in the extended grid: x, x + delta_j e_j, x - delta_j e_j, (S, m) indices
+            shape = [len(a) for a in extended]
+            strides = torch.tensor([math.prod(shape[j + 1 :]) for j in range(d)], device=X.device)
+            cells = torch.stack(
+                torch.meshgrid(*[torch.arange(1, n - 1, device=X.device) for n in shape], indexing="ij"), -1
+            )
+            shifts = torch.cat(
+                [torch.zeros(1, d, dtype=torch.long), torch.eye(d, dtype=torch.long), -torch.eye(d, dtype=torch.long)]
+            ).to(X.device)
+            self.windows = ((cells.reshape(1, -1, d) + shifts[:, None]) * strides).sum(-1).reshape(-1)
+        if self.jet is None:
             if self.stochastic:
                 Phi = basis.features_jet(Y, 1)
                 self.Phi = torch.cat([Phi[0][:, None], Phi[1]], 1).reshape(-1, basis.n_features)  # (S m (1+d), K)
@@ -138,55 +158,53 @@ class StencilHamiltonian:
                 self.Phi = basis.features(Y)
 
     def fields(self, W: Tensor) -> Tensor:
-        """The model on the stencils, Phi @ W: (S m rows, n_out), rows = 1 (p) or 1 + d (p, then J_p's columns)
-        per stencil point, stencil-major: its first m rows (of p) are the model's values at X."""
-        if self.jets is None:
-            return self.Phi @ W
-        m, d, n = self.m, self.d, W.shape[1]
-        blocks = [jet(W) for jet in self.jets]  # (m, n) or (m (1 + d), n): the value rows, then the derivatives
-        if self.stochastic:
-            blocks = [torch.cat([b[:m].reshape(m, 1, n), b[m:].reshape(m, d, n)], 1) for b in blocks]
-        return torch.cat(blocks).reshape(-1, n)
+        """The model on the stencils, Phi @ W for W (K, G d), laid out (row, component, stencil, point, goal):
+        (rows, d, S, m, G), row 0 p and with noise rows 1 + j its derivatives d_j; stencil 0 is X."""
+        S, m, d, G, rows = 2 * self.d + 1, self.m, self.d, self.goals, self.rows
+        if self.jet is None:
+            return (self.Phi @ W).reshape(S, m, rows, G, d).permute(2, 4, 0, 1, 3).contiguous()
+        F = self.jet(W)  # the value rows, then with noise the derivative rows, on the extended grid
+        P = F.shape[0] // rows
+        F = F.reshape(P, 1, G, d) if rows == 1 else torch.cat([F[:P].reshape(P, 1, G, d), F[P:].reshape(P, d, G, d)], 1)
+        return F.permute(1, 3, 0, 2).index_select(2, self.windows).reshape(rows, d, S, m, G)
 
-    def _ghosts(self, P: Tensor) -> Tensor:
-        """Boundary values for the stencil points outside the box, from the rows P (S, G m, n) at the stencils
-        (p, and J_p with noise; P[0] at X): where the flow f_j(x) enters the box at x (the upwind side is
-        inside), the field extrapolated linearly, p(x -+ delta e_j) = 2 p(x) - p(x +- delta e_j), exact on a
-        linear field; where it leaves, p(x) itself, since no information comes from outside: the one-sided
-        upwind scheme of transport, stable under the CFL bound, where linear extrapolation would be
-        downwind and grow."""
-        m, d = self.goals * self.m, self.d
-        f0 = self.a[:m] + (self.M[:m] @ P[0, :, :d, None]).squeeze(-1)  # (G m, d) flow at X (P[0, :, :d] is p)
-        opposite = torch.cat([torch.arange(d + 1, 2 * d + 1), torch.arange(1, d + 1)]).to(P.device)
-        sign = torch.cat([f0.new_ones(d), -f0.new_ones(d)])  # the side of stencils 1..2d
-        leaves = (sign[:, None] * f0.mT.repeat(2, 1)) > 0  # (2d, G m): the flow at x points at that ghost
-        ghost = torch.where(leaves[:, :, None], P[0], 2 * P[0] - P[opposite])
-        return torch.cat([P[:1], ghost])
+    def _ghosts(self, P: Tensor) -> None:
+        """Set, in place, the stencil points outside the box of P (rows, d, S, m, G), the rows at the stencils
+        (p, and J_p with noise; stencil 0 at X), to boundary values: where the flow f_j(x) enters the box at x
+        (the upwind side is inside), the field extrapolated linearly, p(x -+ delta e_j) = 2 p(x) - p(x +- delta
+        e_j), exact on a linear field; where it leaves, p(x) itself, since no information comes from outside:
+        the one-sided upwind scheme of transport, stable under the CFL bound, where linear extrapolation would
+        be downwind and grow. Only the outside (stencil, point) pairs are computed."""
+        d, s, i = self.d, self.ghost_stencil, self.ghost_point
+        if len(s) == 0:
+            return
+        axis = (s - 1) % d  # the stencil's axis and side
+        side = torch.where(s <= d, 1.0, -1.0).to(P.dtype)
+        opposite = torch.where(s <= d, s + d, s - d)
+        centre = P[:, :, 0, i]  # (rows, d, k, G)
+        f0 = self.a[:, 0, i] + sum(self.M[:, j, 0, i] * centre[0, j] for j in range(d))  # flow at x: (d, k, G)
+        leaves = side[:, None] * f0[axis, torch.arange(len(s), device=P.device)] > 0  # (k, G)
+        P[:, :, s, i] = torch.where(leaves, centre, 2 * centre - P[:, :, opposite, i])
 
     def evaluate(self, W: Tensor, fields: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
         """For the fields p = Phi @ W of G goals (W: (K, G d), column g d + i goal g's component i): p at X
         (m, G d), the Rusanov grad h there (m, G d) and each goal's largest CFL rate over X,
-        max sum_j alpha_j / delta_j (G,). The goals are folded into the points, goal-major. ``fields``: W's
-        ``fields``, where the caller has them."""
+        max sum_j alpha_j / delta_j (G,). The tensors are laid out (component, stencil, point, goal), so
+        that the goals share the problem's terms and every operation runs over contiguous points and goals.
+        ``fields``: W's ``fields``, where the caller has them; its ghost points are set in place."""
         S, m, d, G = 2 * self.d + 1, self.m, self.d, self.goals
-        P = (self.fields(W) if fields is None else fields).reshape(S, m, self.rows, G, d)
-        P = P.permute(0, 3, 1, 2, 4).reshape(S, G * m, self.rows * d)
-        m = G * m
-        P = torch.where(self.outside[:, :, None], self._ghosts(P), P).reshape(S * m, -1)
-        if self.stochastic:
-            P = P.reshape(S * m, 1 + d, d)
-            p, J = P[:, 0], P[:, 1:].mT  # J[y, a, j] = d_j p_a
-        else:
-            p = P
-        Mp = (self.M @ p[:, :, None]).squeeze(-1)
-        h = 0.5 * (p * Mp).sum(-1) + (self.a * p).sum(-1)
-        if self.stochastic:
-            h = h + 0.5 * torch.einsum("yab,yab->y", self.D, J)
+        P = self.fields(W) if fields is None else fields
+        self._ghosts(P)
+        p = P[0]  # (d, S, m, G)
+        Mp = sum(self.M[:, j] * p[j] for j in range(d))
+        h = (p * (0.5 * Mp + self.a)).sum(0)  # p' (M p / 2 + a): (S, m, G)
+        if self.stochastic:  # + 1/2 Tr[D J_p], J_p[a, b] = d_b p_a = P[1 + b, a]
+            h = h + 0.5 * (self.D * P[1:].transpose(0, 1)).sum((0, 1))
         f = self.a + Mp
-        p, h, f = p.reshape(S, m, d), h.reshape(S, m), f.reshape(S, m, d)
-        grad_h, rate = rusanov_gradient(p, h, f, self.spacing)
+        # rusanov_gradient is pointwise: the (point, goal) pairs are its points
+        grad_h, rate = rusanov_gradient(p.reshape(d, S, -1), h.reshape(S, -1), f.reshape(d, S, -1), self.spacing)
 
-        def columns(t: Tensor) -> Tensor:  # (G m, d) -> (m, G d)
-            return t.reshape(G, self.m, d).permute(1, 0, 2).reshape(self.m, G * d)
+        def columns(t: Tensor) -> Tensor:  # (d, m, G) -> (m, G d)
+            return t.reshape(d, m, G).permute(1, 2, 0).reshape(m, G * d)
 
-        return columns(p[0]), columns(grad_h), rate.reshape(G, self.m).amax(1)
+        return columns(p[:, 0]), columns(grad_h), rate.reshape(m, G).amax(0)
