@@ -25,7 +25,7 @@ which keeps LQ exact, and the boundary value where it leaves, which is stable bu
 information comes from outside the fitted box).
 
 Notation: m points X (m, d); stencil index s = 0 (x), 1..d (x + delta_j e_j), d+1..2d (x - delta_j e_j);
-stencil tensors carry s first: p (S, m, d), h (S, m), f (S, m, d), S = 2d + 1.
+S = 2d + 1 stencils; stencil tensors carry the component first, then s: p (d, S, m), h (S, m), f (d, S, m).
 """
 
 from __future__ import annotations
