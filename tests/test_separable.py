@@ -1,3 +1,5 @@
+import math
+
 import pytest
 import torch
 
@@ -77,17 +79,18 @@ def test_solve_is_the_same_with_and_without_the_separable_products():
         torch.testing.assert_close(ua, ub, rtol=1e-10, atol=1e-10)
 
 
+@pytest.mark.parametrize("goals", [1, 2])
 @pytest.mark.parametrize("noise", [None, [[[0.4, 0.0], [0.1, 0.3]], [[0.0, 0.2], [-0.3, 0.1]]]], ids=["plain", "noise"])
-def test_stencil_fields_equal_the_dense_basis(monkeypatch, noise):
+def test_stencil_fields_equal_the_dense_basis(monkeypatch, noise, goals):
     # The Rusanov stencils (X shifted along each axis) take the separable products; the dense basis gives the same.
     from torchgc import numerical_hamiltonian
 
     case = lqr(grid_n=7, G=noise)
     X, spacing = numerical_hamiltonian.refined_grid(case.basis.centres, 2)
-    W = torch.randn(case.basis.n_features, 2, generator=torch.Generator().manual_seed(1), **F64)
-    fast = numerical_hamiltonian.StencilHamiltonian(case.problem, case.basis, X, spacing)
+    W = torch.randn(case.basis.n_features, 2 * goals, generator=torch.Generator().manual_seed(1), **F64)
+    fast = numerical_hamiltonian.StencilHamiltonian(case.problem, case.basis, X, spacing, goals)
     monkeypatch.setattr(numerical_hamiltonian.SeparableJet, "build", classmethod(lambda cls, *args: None))
-    dense = numerical_hamiltonian.StencilHamiltonian(case.problem, case.basis, X, spacing)
+    dense = numerical_hamiltonian.StencilHamiltonian(case.problem, case.basis, X, spacing, goals)
     assert fast.jet is not None and dense.jet is None and fast.stochastic == (noise is not None)
     for a, b in zip(fast.evaluate(W), dense.evaluate(W)):
         torch.testing.assert_close(a, b, rtol=1e-11, atol=1e-11 * float(b.abs().max()))
@@ -106,3 +109,15 @@ def test_separable_gram_equals_the_dense_normal_matrix(d):
         A = torch.cat([w * R for w, R in zip(weights, rows)])
         normal = A.mT @ A
         torch.testing.assert_close(jet.gram(weights), normal, rtol=1e-11, atol=1e-12 * float(normal.abs().max()))
+
+
+def test_float32_stencils_take_the_separable_products():
+    # a float32 grid's spacings differ by rounding; the stencils still see a uniform grid
+    from torchgc import numerical_hamiltonian
+    from torchgc.systems import build_problem
+
+    case = lqr(grid_n=21)
+    basis = MixtureBasis(case.basis.centres.float() * math.pi, case.basis.precision.float())
+    X, spacing = numerical_hamiltonian.refined_grid(basis.centres, 2)
+    problem = build_problem("linear", case.config, dtype=torch.float32)
+    assert numerical_hamiltonian.StencilHamiltonian(problem, basis, X, spacing).jet is not None

@@ -122,7 +122,8 @@ class GradientCollocation:
             separable = SeparableJet.build(basis, X, order, [f for f, _ in self.distinct])
             if separable is not None and settings.factorization == "cached":
                 gram = separable.gram([1.0, settings.jacobian_weight, settings.curvature_weight])
-            Phi = basis.features_jet(X, 1 if gram is not None else order)
+            # the design's rows need orders <= 2; the dense stack, formed only without the separable products, all
+            Phi = basis.features_jet(X, 1 if gram is not None else order if separable is None else min(order, 2))
             blocks = [Phi[0], settings.jacobian_weight * Phi[1].reshape(P * d, -1)]
             if settings.curvature_weight > 0 and gram is None:
                 rows, cols = torch.triu_indices(d, d, device=X.device)

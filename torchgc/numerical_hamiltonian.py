@@ -131,9 +131,9 @@ class StencilHamiltonian:
         # point each side gives every stencil as a window of it (separable.py); else the dense basis there.
         self.jet, self.Phi = None, None
         axes = tensor_axes(X)
+        eps = torch.finfo(X.dtype).eps  # uniform up to the rounding of the grid's coordinates, in any dtype
         if axes is not None and all(
-            len(a) > 1 and torch.allclose(a.diff(), h.expand(len(a) - 1), rtol=1e-9, atol=0.0)
-            for a, h in zip(axes, spacing)
+            len(a) > 1 and bool(((a.diff() - h).abs() <= 64 * eps * a.abs().max()).all()) for a, h in zip(axes, spacing)
         ):
             extended = [torch.cat([a[:1] - h, a, a[-1:] + h]) for a, h in zip(axes, spacing)]
             order = 1 if self.stochastic else 0

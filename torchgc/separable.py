@@ -13,9 +13,11 @@ d^r is then a product over the axes of the one-dimensional factors
 
     E^j[r_j, s_j]_{i c} = d^{r_j} / dy^{r_j} [ u^j_c(y) (y - mu^j_c)^{s_j} ]   at y = x^j_i,
 
-when the points too are a tensor grid X = x^1 x .. x x^d. Phi_r(X) W for every r up to an order is then d
-products of a small (R n_j, c_j) factor with the weights, one axis at a time: O(P K^(1/d)) per column of W
-instead of the dense O(P K), and the same sums as ``features_jet`` to rounding. The normal matrix of such rows
+when the points too are a tensor grid X = x^1 x .. x x^d. Phi_r(X) W for every r with each r_j <= the order
+is then d products of small one-dimensional factors with the weights, one axis at a time (the last also sums
+over the local features): of order R n_j K per column of W for the axis j, instead of the dense stack's
+P K, and the same sums as ``features_jet`` to rounding (R^d multi-indices are formed, of which those with
+|r| <= the order are kept). The normal matrix of such rows
 is likewise a sum of Kronecker products of the axes' (c_j, c_j) Gram matrices (``SeparableJet.gram``).
 """
 
@@ -99,6 +101,11 @@ class SeparableJet:
         """The normal matrix sum_k weights[k]^2 Phi_k' Phi_k (K, K) of the rows of orders k < len(weights) (each
         order's distinct derivatives at every point, as in ``__call__``), from Kronecker products of the axes'
         (c_j, c_j) Gram matrices E^j[r_j, s]' E^j[r_j, s'] instead of a (rows, K) x (rows, K) product."""
+        if len(weights) > len(self.multi_indices):
+            raise ValueError(
+                f"SeparableJet.gram: weights for {len(weights)} row orders, but it was built up to order "
+                f"{len(self.multi_indices) - 1}"
+            )
         L = self.n_local
         total = 0.0
         for k, weight in enumerate(weights):
@@ -132,9 +139,10 @@ def _axis_factors(y: Tensor, c: Tensor, s_jj: Tensor, degree: int, order: int) -
     """E[r, s, i, k] = d^r / dy^r [u_k(y) (y - c_k)^s] at y = y_i, u = softmax(-s_jj (y - c)^2) over the axis's
     centres c: (order + 1, degree + 1, len(y), len(c)), in closed form.
 
-    With the logits' derivative g = -2 s_jj (y - c), u' = u q for q = g - u.g, and since the u^(i), i >= 1, sum
-    to 0 and g'' = 0, q^(j) = -u^(j).g for j >= 1; Leibniz's rule gives u^(r+1) = sum_i C(r, i) u^(i) q^(r-i),
-    and then the derivatives of u times the monomial (y - c)^s."""
+    With the logits' derivative g = -2 s_jj (y - c), u' = u q for q = g - u.g. Since g' = -2 s_jj is the same for
+    every centre, u sums to 1 and its derivatives u^(i), i >= 1, sum to 0, and g'' = 0: q^(j) = -u^(j).g for
+    j >= 1. Leibniz's rule gives u^(r+1) = sum_i C(r, i) u^(i) q^(r-i), and then the derivatives of u times
+    the monomial (y - c)^s."""
     diff = y[:, None] - c  # (n, c_j)
     g = -2.0 * s_jj * diff
     u = [torch.softmax(-s_jj * diff * diff, dim=-1)]
