@@ -33,13 +33,20 @@ from torch import Tensor, nn
 
 from .derivatives import jet
 
-__all__ = ["MixtureBasis", "grid"]
+__all__ = ["MixtureBasis", "grid", "axes_product"]
 
 
 def grid(low: Sequence[float], high: Sequence[float], n: Sequence[int], *, dtype=None, device=None) -> Tensor:
     """The points of ``meshgrid(linspace(low_i, high_i, n_i)..., indexing="ij")`` flattened row-major: (prod n, d)."""
     _check_grid(low, high, n, dtype)
-    axes = [torch.linspace(lo, hi, int(ni), dtype=dtype, device=device) for lo, hi, ni in zip(low, high, n)]
+    return axes_product(
+        [torch.linspace(lo, hi, int(ni), dtype=dtype, device=device) for lo, hi, ni in zip(low, high, n)]
+    )
+
+
+def axes_product(axes: Sequence[Tensor]) -> Tensor:
+    """Every combination of the per-axis values ``axes`` (1-D tensors), row-major (the last axis fastest):
+    (prod len(a), d), the layout of ``grid``."""
     return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, len(axes))
 
 

@@ -122,8 +122,10 @@ class GradientCollocation:
             separable = SeparableJet.build(basis, X, order, [f for f, _ in self.distinct])
             if separable is not None and settings.factorization == "cached":
                 gram = separable.gram([1.0, settings.jacobian_weight, settings.curvature_weight])
-            # the design's rows need orders <= 2; the dense stack, formed only without the separable products, all
-            Phi = basis.features_jet(X, 1 if gram is not None else order if separable is None else min(order, 2))
+            # The basis derivatives formed: the dense stack's (all orders) without the separable products, else the
+            # design's rows: the target rows (order 1), and the curvature rows (order 2) unless the gram has them.
+            formed = order if separable is None else 1 if gram is not None else 2
+            Phi = basis.features_jet(X, formed)
             blocks = [Phi[0], settings.jacobian_weight * Phi[1].reshape(P * d, -1)]
             if settings.curvature_weight > 0 and gram is None:
                 rows, cols = torch.triu_indices(d, d, device=X.device)

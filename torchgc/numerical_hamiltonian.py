@@ -35,7 +35,7 @@ import math
 import torch
 from torch import Tensor
 
-from .basis import MixtureBasis
+from .basis import MixtureBasis, axes_product
 from .derivatives import distinct_derivatives
 from .problem import Problem, ProblemShapeError
 from .separable import SeparableJet, tensor_axes
@@ -63,7 +63,7 @@ def refined_grid(X: Tensor, refinement: int) -> tuple[Tensor, Tensor]:
         for a, n in zip(axes, counts)
     ]
     spacing = torch.stack([a[1] - a[0] for a in fine])
-    return torch.stack(torch.meshgrid(*fine, indexing="ij"), dim=-1).reshape(-1, d), spacing
+    return axes_product(fine), spacing
 
 
 def stencil_offsets(spacing: Tensor) -> Tensor:
@@ -89,8 +89,7 @@ def rusanov_gradient(p: Tensor, h: Tensor, f: Tensor, spacing: Tensor) -> tuple[
     delta = spacing[:, None]
     central = (h[plus] - h[minus]) / (2 * delta)  # (d, m): component i differenced along axis i
     # alpha_j = max |f_j| over the stencil along axis j (x, x + delta_j e_j, x - delta_j e_j): (j, m)
-    speed = f.abs()
-    alpha = torch.maximum(speed[:, 0], torch.maximum(speed[axes, 1 + axes], speed[axes, 1 + d + axes]))
+    alpha = torch.maximum(f[:, 0].abs(), torch.maximum(f[axes, 1 + axes].abs(), f[axes, 1 + d + axes].abs()))
     second = p[:, plus] - 2 * p[:, :1] + p[:, minus]  # (a, j, m): delta_j^2 times d_j^2 p_a
     dissipation = ((alpha / (2 * delta))[None] * second).sum(1)
     return central + dissipation, (alpha / delta).sum(0)
@@ -138,14 +137,11 @@ class StencilHamiltonian:
             extended = [torch.cat([a[:1] - h, a, a[-1:] + h]) for a, h in zip(axes, spacing)]
             order = 1 if self.stochastic else 0
             flats = [distinct_derivatives(d, k, X.device)[0] for k in range(order + 1)]
-            grid_points = torch.stack(torch.meshgrid(*extended, indexing="ij"), dim=-1).reshape(-1, d)
-            self.jet = SeparableJet.build(basis, grid_points, order, flats)
+            self.jet = SeparableJet.build(basis, axes_product(extended), order, flats)
             # each stencil's points in the extended grid: x, x + delta_j e_j, x - delta_j e_j, (S, m) indices
             shape = [len(a) for a in extended]
             strides = torch.tensor([math.prod(shape[j + 1 :]) for j in range(d)], device=X.device)
-            cells = torch.stack(
-                torch.meshgrid(*[torch.arange(1, n - 1, device=X.device) for n in shape], indexing="ij"), -1
-            )
+            cells = axes_product([torch.arange(1, n - 1, device=X.device) for n in shape])  # X's, (m, d)
             shifts = torch.cat(
                 [torch.zeros(1, d, dtype=torch.long), torch.eye(d, dtype=torch.long), -torch.eye(d, dtype=torch.long)]
             ).to(X.device)
@@ -182,7 +178,9 @@ class StencilHamiltonian:
         side = torch.where(s <= d, 1.0, -1.0).to(P.dtype)
         opposite = torch.where(s <= d, s + d, s - d)
         centre = P[:, :, 0, i]  # (rows, d, k, G)
-        f0 = self.a[:, 0, i] + sum(self.M[:, j, 0, i] * centre[0, j] for j in range(d))  # flow at x: (d, k, G)
+        f0 = self.a[:, 0, i] + self.M[:, 0, 0, i] * centre[0, 0]  # the flow at x: (d, k, G)
+        for j in range(1, d):
+            f0 = f0 + self.M[:, j, 0, i] * centre[0, j]
         leaves = side[:, None] * f0[axis, torch.arange(len(s), device=P.device)] > 0  # (k, G)
         P[:, :, s, i] = torch.where(leaves, centre, 2 * centre - P[:, :, opposite, i])
 
@@ -196,8 +194,10 @@ class StencilHamiltonian:
         P = self.fields(W) if fields is None else fields
         self._ghosts(P)
         p = P[0]  # (d, S, m, G)
-        Mp = sum(self.M[:, j] * p[j] for j in range(d))
-        h = (p * (0.5 * Mp + self.a)).sum(0)  # p' (M p / 2 + a): (S, m, G)
+        Mp = self.M[:, 0] * p[0]
+        for j in range(1, d):
+            Mp = Mp + self.M[:, j] * p[j]
+        h = (p * torch.add(self.a, Mp, alpha=0.5)).sum(0)  # p' (M p / 2 + a): (S, m, G)
         if self.stochastic:  # + 1/2 Tr[D J_p], J_p[a, b] = d_b p_a = P[1 + b, a]
             h = h + 0.5 * (self.D * P[1:].transpose(0, 1)).sum((0, 1))
         f = self.a + Mp

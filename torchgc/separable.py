@@ -29,7 +29,7 @@ import math
 import torch
 from torch import Tensor
 
-from .basis import MixtureBasis
+from .basis import MixtureBasis, axes_product
 
 __all__ = ["SeparableJet", "tensor_axes"]
 
@@ -40,8 +40,7 @@ def tensor_axes(points: Tensor) -> list[Tensor] | None:
     axes = [torch.unique(points[:, j]) for j in range(points.shape[1])]
     if math.prod(len(a) for a in axes) != points.shape[0]:
         return None
-    product = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(points.shape)
-    return axes if torch.equal(product, points) else None
+    return axes if torch.equal(axes_product(axes), points) else None
 
 
 class SeparableJet:
@@ -83,7 +82,7 @@ class SeparableJet:
         n = [len(y) for y in x_axes]
         # ``__call__`` leaves the products in the layout (R n_d, n_out, R n_1, .., R n_{d-1}); a row (point i,
         # multi-index r) has a_j = r_j n_j + i_j on axis j, and m = its row-major position over axes 1 .. d-1.
-        point = torch.stack(torch.meshgrid(*[torch.arange(nj) for nj in n], indexing="ij"), -1).reshape(-1, d)
+        point = axes_product([torch.arange(nj) for nj in n])  # each point's index per axis (P, d)
         strides = [math.prod(R * nj for nj in n[j + 1 : d - 1]) for j in range(d - 1)]
         last, middle, multi_indices = [], [], []
         for k, flat in enumerate(distinct):

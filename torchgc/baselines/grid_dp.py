@@ -42,7 +42,7 @@ import torch
 from torch import Tensor
 
 from .._collocation import DivergenceError, SolverSettings
-from ..basis import MixtureBasis
+from ..basis import MixtureBasis, axes_product
 from ..gradient_collocation import gradient_scheme
 from ..policy import GradientPolicy
 from ..problem import Problem
@@ -103,7 +103,7 @@ class CubicSpline2D:
     @property
     def nodes(self) -> Tensor:
         """(n1 n2, 2), row-major like torchgc.basis.grid."""
-        return torch.stack(torch.meshgrid(*self.axes, indexing="ij"), dim=-1).reshape(-1, 2)
+        return axes_product(self.axes)
 
     def coefficients(self, values: Tensor) -> Tensor:
         """C (n1 + 2, n2 + 2) from node values (n1, n2)."""
