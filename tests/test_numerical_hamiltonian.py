@@ -8,7 +8,7 @@ import torch
 
 from torchgc.baselines.riccati import linear_riccati_policy
 from torchgc.basis import MixtureBasis, grid
-from torchgc.numerical_hamiltonian import refined_grid, rusanov_gradient, stencil_offsets
+from torchgc.numerical_hamiltonian import StencilHamiltonian, refined_grid, rusanov_gradient
 from torchgc.problem import Problem, ProblemShapeError
 from torchgc.rollout import evaluate
 from torchgc.solver import DivergenceError, SolverSettings, solve
@@ -22,39 +22,46 @@ F64 = dict(dtype=torch.float64)
 LAX_FRIEDRICHS = SolverSettings(scheme="lax_friedrichs")
 
 
+def extended_grid(low: list[float], spacing: torch.Tensor, counts: list[int]) -> torch.Tensor:
+    """The grid of ``counts`` points per axis from ``low`` at ``spacing``, extended by one point each side:
+    (n_1 + 2, .., n_d + 2, d)."""
+    axes = [lo + h * torch.arange(-1, n + 1, **F64) for lo, h, n in zip(low, spacing, counts)]
+    return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1)
+
+
 def test_central_difference_is_exact_on_a_quadratic_hamiltonian():
     # p linear, M constant, a linear: h = 1/2 p'Mp + a'p is quadratic, its central difference exact and
     # the second differences of p zero, so the estimate is grad h itself.
     g = torch.Generator().manual_seed(0)
-    d, m = 3, 5
+    d = 3
     P, c = torch.randn(d, d, generator=g, **F64), torch.randn(d, generator=g, **F64)
     A, L = torch.randn(d, d, generator=g, **F64), torch.randn(d, d, generator=g, **F64)
     M = L @ L.mT
     spacing = torch.tensor([0.3, 0.2, 0.5], **F64)
-    X = torch.randn(m, d, generator=g, **F64)
-    Y = X[None] + stencil_offsets(spacing)[:, None]  # (2d+1, m, d)
+    Y = extended_grid([-0.4, 0.1, -1.0], spacing, [4, 3, 5])[..., None, :]  # (6, 5, 7, B = 1, d)
     p = Y @ P.mT + c
     h = 0.5 * ((p @ M) * p).sum(-1) + ((Y @ A.mT) * p).sum(-1)
     f = Y @ A.mT + p @ M
     estimate, rate = rusanov_gradient(p.movedim(-1, 0), h, f.movedim(-1, 0), spacing)  # components first
-    estimate = estimate.mT
+    assert estimate.shape == (d, 4, 3, 5, 1) and rate.shape == (4, 3, 5, 1)
+    X = Y[1:-1, 1:-1, 1:-1]
     x_p = X @ P.mT + c
     exact = x_p @ M @ P + (X @ A.mT) @ P + x_p @ A  # grad of 1/2 p'Mp + (Ax)'p
-    assert torch.allclose(estimate, exact, rtol=1e-12, atol=1e-12)
-    alpha = f.abs().amax(0)  # every axis: the max over its own 3 points is at most the max over all 2d+1
-    assert (rate <= (alpha / spacing).sum(-1) + 1e-12).all() and (rate > 0).all()
+    assert torch.allclose(estimate.movedim(0, -1), exact, rtol=1e-12, atol=1e-12)
+    # every axis: the max of |f_j| over its own 3 points is at most the max over the whole grid
+    assert (rate <= (f.abs().amax((0, 1, 2)) / spacing).sum(-1) + 1e-12).all() and (rate > 0).all()
 
 
 def test_dissipation_is_alpha_delta_over_two_times_the_second_derivative():
     # 1-D: h = 0 and p = x^2 on the stencil, a constant flow speed c: the estimate is the dissipation alone,
     # c / (2 delta) (p(x+delta) - 2 p(x) + p(x-delta)) = c delta, and the CFL rate is c / delta.
     delta, c = 0.25, 3.0
-    x = torch.tensor([[-1.0], [0.5], [2.0]], **F64)
-    Y = x[None] + stencil_offsets(torch.tensor([delta], **F64))[:, None]  # (3, 3, 1)
-    p, h, f = Y**2, torch.zeros(3, 3, **F64), torch.full((3, 3, 1), -c, **F64)
-    estimate, rate = rusanov_gradient(p.movedim(-1, 0), h, f.movedim(-1, 0), torch.tensor([delta], **F64))
-    assert torch.allclose(estimate, torch.full((1, 3), c * delta, **F64), rtol=1e-14)
-    assert torch.allclose(rate, torch.full((3,), c / delta, **F64), rtol=1e-14)
+    spacing = torch.tensor([delta], **F64)
+    Y = extended_grid([-1.0], spacing, [7])  # (9, 1): the field's points, with one batch column
+    p, h, f = Y**2, torch.zeros(9, 1, **F64), torch.full((9, 1), -c, **F64)
+    estimate, rate = rusanov_gradient(p[None], h, f[None], spacing)
+    assert torch.allclose(estimate, torch.full((1, 7, 1), c * delta, **F64), rtol=1e-14)
+    assert torch.allclose(rate, torch.full((7, 1), c / delta, **F64), rtol=1e-14)
 
 
 def inward_lq(dtype=torch.float64, device="cpu", **overrides):
@@ -169,3 +176,8 @@ def test_refined_grid_and_its_errors():
         SolverSettings(scheme="godunov")
     with pytest.raises(ValueError, match="cfl"):
         SolverSettings(cfl=1.5)
+    _, problem, basis = inward_lq()
+    with pytest.raises(ProblemShapeError, match="uniform tensor grid"):  # not row-major
+        StencilHamiltonian(problem, basis, fine.flip(0), spacing)
+    with pytest.raises(ProblemShapeError, match="uniform tensor grid"):  # not at this spacing
+        StencilHamiltonian(problem, basis, fine, 2 * spacing)

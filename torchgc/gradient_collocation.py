@@ -343,8 +343,8 @@ class RusanovCollocation:
     def evaluate(self, W: Tensor) -> tuple[Tensor, tuple[Tensor, Tensor]]:
         """The fitted target rows (the value rows at X: the model on the stencils' centres), and for ``step`` W
         with the model on the stencils."""
-        fields = self.stencils.fields(W)  # (rows, d, stencil, point, goal)
-        return fields[0, :, 0].permute(1, 2, 0).reshape(self.X.shape[0], -1), (W, fields)
+        fields = self.stencils.fields(W)  # (rows, d, *extended grid, goal)
+        return self.stencils.at_points(fields[0]), (W, fields)
 
     def step(self, n: int, evaluated: tuple[Tensor, Tensor]) -> tuple[Tensor, dict]:
         # Goals share the design and the state reward. Each goal is sub-stepped at its own CFL number, so that

@@ -24,13 +24,12 @@ stencil reads ghost values (StencilHamiltonian._ghosts): linear extrapolation wh
 which keeps LQ exact, and the boundary value where it leaves, which is stable but not exact on LQ there (no
 information comes from outside the fitted box).
 
-Notation: m points X (m, d); stencil index s = 0 (x), 1..d (x + delta_j e_j), d+1..2d (x - delta_j e_j);
-S = 2d + 1 stencils; stencil tensors carry the component first, then s: p (d, S, m), h (S, m), f (d, S, m).
+Notation: X (m, d) a uniform tensor grid of n_1 x .. x n_d points; the stencils' points x and x +- delta_j e_j
+are the points of the grid extended by one point each side, (n_1 + 2) x .. x (n_d + 2); fields there carry the
+component first: p (d, n_1 + 2, .., n_d + 2, B), h (n_1 + 2, .., n_d + 2, B), f like p.
 """
 
 from __future__ import annotations
-
-import math
 
 import torch
 from torch import Tensor
@@ -66,145 +65,151 @@ def refined_grid(X: Tensor, refinement: int) -> tuple[Tensor, Tensor]:
     return axes_product(fine), spacing
 
 
-def stencil_offsets(spacing: Tensor) -> Tensor:
-    """(2d + 1, d): 0, +delta_j e_j, -delta_j e_j (module notation)."""
-    step = torch.diag(spacing)
-    return torch.cat([torch.zeros_like(step[:1]), step, -step])
+def grid_window(t: Tensor, lead: int, d: int, axis: int | None = None, shift: int = 0) -> Tensor:
+    """The view of t (*lead, n_1 + 2, .., n_d + 2, *rest), a field on a grid extended by one point each side,
+    at the grid's own points shifted by ``shift`` (-1, 0 or 1) points along ``axis``: (*lead, n_1, .., n_d,
+    *rest). ``lead``: the number of leading axes."""
+    index = [slice(None)] * lead + [slice(1, -1)] * d
+    if axis is not None and shift:
+        index[lead + axis] = slice(1 + shift, t.shape[lead + axis] - 1 + shift)
+    return t[tuple(index)]
+
+
+def _face(t: Tensor, lead: int, d: int, axis: int, k: int) -> Tensor:
+    """The view of t (*lead, n_1 + 2, .., n_d + 2, *rest) at index k of ``axis``, inside along the others."""
+    index = [slice(None)] * lead + [slice(1, -1)] * d
+    index[lead + axis] = k
+    return t[tuple(index)]
 
 
 def rusanov_gradient(p: Tensor, h: Tensor, f: Tensor, spacing: Tensor) -> tuple[Tensor, Tensor]:
-    """The Rusanov estimate of grad_x h at the stencil centres, and each centre's CFL rate.
+    """The Rusanov estimate of grad_x h at the points of a uniform grid, and each point's CFL rate.
 
     Args:
-        p: (d, 2d+1, m) the gradient field's components on the stencils; h: (2d+1, m) the Hamiltonian's
-        p-dependent part there; f: (d, 2d+1, m) the flow dH/dp there; spacing: (d,) delta_j. Components lead,
-        so that every operation below runs over the points, contiguous.
+        p: (d, n_1 + 2, .., n_d + 2, B) the gradient field's components on the grid extended by one point each
+        side (the points its stencils read), B fields at once; h: (n_1 + 2, .., n_d + 2, B) the Hamiltonian's
+        p-dependent part there; f: (d, n_1 + 2, .., n_d + 2, B) the flow dH/dp there; spacing: (d,) delta_j.
+        Components lead, so that every operation runs over contiguous points.
 
     Returns:
-        (d, m) the central difference of h plus the dissipation (module docstring), and (m,) the rate
-        sum_j alpha_j / delta_j, so that dt * rate is the local CFL number.
+        (d, n_1, .., n_d, B) the central difference of h plus the dissipation (module docstring) at the grid's
+        points, and (n_1, .., n_d, B) the rate sum_j alpha_j / delta_j, so that dt * rate is the local CFL
+        number. The extended grid's corners (outside along two axes) are read by no stencil.
     """
     d = spacing.shape[0]
-    plus, minus, axes = slice(1, 1 + d), slice(1 + d, 1 + 2 * d), torch.arange(d, device=p.device)
-    delta = spacing[:, None]
-    central = (h[plus] - h[minus]) / (2 * delta)  # (d, m): component i differenced along axis i
-    # alpha_j = max |f_j| over the stencil along axis j (x, x + delta_j e_j, x - delta_j e_j): (j, m)
-    alpha = torch.maximum(f[:, 0].abs(), torch.maximum(f[axes, 1 + axes].abs(), f[axes, 1 + d + axes].abs()))
-    second = p[:, plus] - 2 * p[:, :1] + p[:, minus]  # (a, j, m): delta_j^2 times d_j^2 p_a
-    dissipation = ((alpha / (2 * delta))[None] * second).sum(1)
-    return central + dissipation, (alpha / delta).sum(0)
+    centre = grid_window(p, 1, d)
+    central, dissipation, rate = [], 0.0, 0.0
+    for j in range(d):
+        delta = spacing[j]
+        central.append((grid_window(h, 0, d, j, 1) - grid_window(h, 0, d, j, -1)) / (2 * delta))
+        # alpha_j = max |f_j| over the stencil along axis j: x, x + delta_j e_j, x - delta_j e_j
+        speed = f[j].abs()
+        alpha = torch.maximum(
+            grid_window(speed, 0, d), torch.maximum(grid_window(speed, 0, d, j, 1), grid_window(speed, 0, d, j, -1))
+        )
+        second = grid_window(p, 1, d, j, 1) - 2 * centre + grid_window(p, 1, d, j, -1)  # delta_j^2 d_j^2 p: (d, ..)
+        dissipation = dissipation + (alpha / (2 * delta)) * second
+        rate = rate + alpha / delta
+    return torch.stack(central) + dissipation, rate
 
 
 class StencilHamiltonian:
-    """The stencils of points X (m, d) at spacing (d,), with the basis and the problem's terms there
-    precomputed, so that a step's targets are a few matrix products of the weights.
+    """The stencils of the points X (m, d) of a uniform row-major tensor grid at spacing (d,)
+    (``refined_grid``), with the basis and the problem's terms precomputed on the grid extended by one point
+    each side. Every stencil point x +- delta_j e_j is a point of that extended grid, so each term is
+    computed once per point, not once per stencil that reads it, and a stencil is a window of it
+    (``grid_window``).
 
-    ``evaluate(W)`` reads p_s = Phi @ W on the stencils; the target of a step of length k is then
-    F = (1 - k / tau) p_s(X) + k (grad g + the Rusanov grad h), monotone while k * rate <= 1.
+    ``evaluate(W)`` reads p = Phi @ W there; the target of a step of length k is then
+    F = (1 - k / tau) p(X) + k (grad g + the Rusanov grad h), monotone while k * rate <= 1.
     """
 
     def __init__(self, problem: Problem, basis: MixtureBasis, X: Tensor, spacing: Tensor, goals: int = 1):
         m, d = X.shape
         self.m, self.d, self.spacing, self.goals = m, d, spacing, goals
-        Y = (X[None] + stencil_offsets(spacing)[:, None]).reshape(-1, d)  # ((2d+1) m, d)
-        S = 2 * d + 1
-
-        # Stencil points outside X's bounding box are ghosts (see _ghosts): no row fits the model there. They
-        # lie on multiples of the spacing: half of it separates inside from outside in any dtype.
-        low, high = X.amin(0), X.amax(0)
-        outside = ((Y < low - spacing / 2) | (Y > high + spacing / 2)).any(-1).reshape(S, m)
-        self.ghost_stencil, self.ghost_point = torch.nonzero(outside, as_tuple=True)  # (stencil, point) pairs
-        self.stochastic = problem.stochastic
-        self.rows = 1 + d if self.stochastic else 1  # model rows per stencil point: p, and J_p with noise
-        # the problem's terms at the stencils, shared by the goals, components first and a goal axis of 1:
-        # M and D (d, d, S, m, 1), a (d, S, m, 1) (``evaluate``'s layout)
-        q_inv = torch.linalg.inv(problem.control_cost)
-        M = problem.control_matrix(Y) @ q_inv @ problem.control_matrix(Y).mT
-        self.M = M.reshape(S, m, d, d).permute(2, 3, 0, 1)[..., None].contiguous()
-        self.a = problem.drift(Y).reshape(S, m, d).permute(2, 0, 1)[..., None].contiguous()
-        if self.stochastic:
-            D = problem.diffusion(Y) @ problem.diffusion(Y).mT
-            self.D = D.reshape(S, m, d, d).permute(2, 3, 0, 1)[..., None].contiguous()
-        # p (and J_p with noise) on the stencils. On a uniform tensor grid the stencil points are grid points
-        # or one spacing beyond it, so where the basis factorises, one product over the grid extended by a
-        # point each side gives every stencil as a window of it (separable.py); else the dense basis there.
-        self.jet, self.Phi = None, None
         axes = tensor_axes(X)
         eps = torch.finfo(X.dtype).eps  # uniform up to the rounding of the grid's coordinates, in any dtype
-        if axes is not None and all(
+        if axes is None or not all(
             len(a) > 1 and bool(((a.diff() - h).abs() <= 64 * eps * a.abs().max()).all()) for a, h in zip(axes, spacing)
         ):
-            extended = [torch.cat([a[:1] - h, a, a[-1:] + h]) for a, h in zip(axes, spacing)]
-            order = 1 if self.stochastic else 0
-            flats = [distinct_derivatives(d, k, X.device)[0] for k in range(order + 1)]
-            self.jet = SeparableJet.build(basis, axes_product(extended), order, flats)
-            # each stencil's points in the extended grid: x, x + delta_j e_j, x - delta_j e_j, (S, m) indices
-            shape = [len(a) for a in extended]
-            strides = torch.tensor([math.prod(shape[j + 1 :]) for j in range(d)], device=X.device)
-            cells = axes_product([torch.arange(1, n - 1, device=X.device) for n in shape])  # X's, (m, d)
-            shifts = torch.cat(
-                [torch.zeros(1, d, dtype=torch.long), torch.eye(d, dtype=torch.long), -torch.eye(d, dtype=torch.long)]
-            ).to(X.device)
-            self.windows = ((cells.reshape(1, -1, d) + shifts[:, None]) * strides).sum(-1).reshape(-1)
+            raise ProblemShapeError(
+                "StencilHamiltonian: X must be a uniform tensor grid in row-major order at the given spacing, with "
+                "at least 2 points per axis (numerical_hamiltonian.refined_grid returns one)"
+            )
+        extended = [torch.cat([a[:1] - h, a, a[-1:] + h]) for a, h in zip(axes, spacing)]
+        self.shape = tuple(len(a) for a in extended)  # (n_1 + 2, .., n_d + 2)
+        E = axes_product(extended)  # the stencils' points; those outside X's box are ghosts (_ghosts)
+        self.stochastic = problem.stochastic
+        self.rows = 1 + d if self.stochastic else 1  # model rows per point: p, and J_p with noise
+
+        def on_grid(T: Tensor) -> Tensor:  # (points, *lead) -> (*lead, *shape, 1), contiguous
+            return T.movedim(0, -1).reshape(*T.shape[1:], *self.shape, 1).contiguous()
+
+        # the problem's terms, shared by the goals, components first and a goal axis of 1 (``evaluate``)
+        B = problem.control_matrix(E)
+        self.M = on_grid(B @ torch.linalg.inv(problem.control_cost) @ B.mT)  # (d, d, *shape, 1)
+        self.a = on_grid(problem.drift(E))  # (d, *shape, 1)
+        if self.stochastic:
+            C = problem.diffusion(E)
+            self.D = on_grid(C @ C.mT)
+        # the model rows on the extended grid (value rows, then with noise the derivative rows, point-major):
+        # separable products where the basis factorises (separable.py), else the dense basis there
+        order = 1 if self.stochastic else 0
+        flats = [distinct_derivatives(d, k, X.device)[0] for k in range(order + 1)]
+        self.jet, self.Phi = SeparableJet.build(basis, E, order, flats), None
         if self.jet is None:
-            if self.stochastic:
-                Phi = basis.features_jet(Y, 1)
-                self.Phi = torch.cat([Phi[0][:, None], Phi[1]], 1).reshape(-1, basis.n_features)  # (S m (1+d), K)
-            else:
-                self.Phi = basis.features(Y)
+            Phi = basis.features_jet(E, order)
+            self.Phi = torch.cat([Phi[0], Phi[1].reshape(-1, basis.n_features)]) if self.stochastic else Phi[0]
 
     def fields(self, W: Tensor) -> Tensor:
-        """The model on the stencils, Phi @ W for W (K, G d), laid out (row, component, stencil, point, goal):
-        (rows, d, S, m, G), row 0 p and with noise rows 1 + j its derivatives d_j; stencil 0 is X."""
-        S, m, d, G, rows = 2 * self.d + 1, self.m, self.d, self.goals, self.rows
-        if self.jet is None:
-            return (self.Phi @ W).reshape(S, m, rows, G, d).permute(2, 4, 0, 1, 3).contiguous()
-        F = self.jet(W)  # the value rows, then with noise the derivative rows, on the extended grid
-        P = F.shape[0] // rows
-        F = F.reshape(P, 1, G, d) if rows == 1 else torch.cat([F[:P].reshape(P, 1, G, d), F[P:].reshape(P, d, G, d)], 1)
-        return F.permute(1, 3, 0, 2).index_select(2, self.windows).reshape(rows, d, S, m, G)
+        """The model Phi @ W on the extended grid for W (K, G d), laid out (row, component, *shape, goal):
+        row 0 p and with noise rows 1 + j its derivatives d_j."""
+        rows, d, G = self.rows, self.d, self.goals
+        F = self.jet(W) if self.jet is not None else self.Phi @ W
+        n = F.shape[0] // rows
+        F = F.reshape(n, 1, G, d) if rows == 1 else torch.cat([F[:n].reshape(n, 1, G, d), F[n:].reshape(n, d, G, d)], 1)
+        return F.permute(1, 3, 0, 2).reshape(rows, d, *self.shape, G).contiguous()
+
+    def at_points(self, t: Tensor) -> Tensor:
+        """A field t (d, *shape, G) on the extended grid, at X as columns (m, G d): column g d + i is goal g's
+        component i."""
+        return self._columns(grid_window(t, 1, self.d))
+
+    def _columns(self, t: Tensor) -> Tensor:  # (d, n_1, .., n_d, G) -> (m, G d)
+        return t.reshape(self.d, self.m, self.goals).permute(1, 2, 0).reshape(self.m, -1)
 
     def _ghosts(self, P: Tensor) -> None:
-        """Set, in place, the stencil points outside the box of P (rows, d, S, m, G), the rows at the stencils
-        (p, and J_p with noise; stencil 0 at X), to boundary values: where the flow f_j(x) enters the box at x
-        (the upwind side is inside), the field extrapolated linearly, p(x -+ delta e_j) = 2 p(x) - p(x +- delta
-        e_j), exact on a linear field; where it leaves, p(x) itself, since no information comes from outside:
-        the one-sided upwind scheme of transport, stable under the CFL bound, where linear extrapolation would
-        be downwind and grow. Only the outside (stencil, point) pairs are computed."""
-        d, s, i = self.d, self.ghost_stencil, self.ghost_point
-        if len(s) == 0:
-            return
-        axis = (s - 1) % d  # the stencil's axis and side
-        side = torch.where(s <= d, 1.0, -1.0).to(P.dtype)
-        opposite = torch.where(s <= d, s + d, s - d)
-        centre = P[:, :, 0, i]  # (rows, d, k, G)
-        f0 = self.a[:, 0, i] + self.M[:, 0, 0, i] * centre[0, 0]  # the flow at x: (d, k, G)
-        for j in range(1, d):
-            f0 = f0 + self.M[:, j, 0, i] * centre[0, j]
-        leaves = side[:, None] * f0[axis, torch.arange(len(s), device=P.device)] > 0  # (k, G)
-        P[:, :, s, i] = torch.where(leaves, centre, 2 * centre - P[:, :, opposite, i])
+        """Set, in place, the points of P (rows, d, *shape, G), the model rows on the extended grid, outside
+        X's box to boundary values. Such a point y = x + s delta_j e_j (s = +-1, x on X's face) is read by x's
+        stencil alone. Where the flow f_j(x) enters the box at x (the upwind side is inside), the field is
+        extrapolated linearly, p(y) = 2 p(x) - p(x - s delta_j e_j), exact on a linear field; where it leaves,
+        p(y) = p(x), since no information comes from outside: the one-sided upwind scheme of transport, stable
+        under the CFL bound, where linear extrapolation would be downwind and grow."""
+        d = self.d
+        for j in range(d):
+            for side, ghost, edge, inner in ((1.0, -1, -2, -3), (-1.0, 0, 1, 2)):
+                x, M = _face(P, 2, d, j, edge), _face(self.M, 2, d, j, edge)[j]  # (rows, d, *face, G), (d, *face, 1)
+                flow = _face(self.a, 1, d, j, edge)[j] + M[0] * x[0, 0]  # f_j(x) = a_j + sum_k M_jk p_k
+                for k in range(1, d):
+                    flow = flow + M[k] * x[0, k]
+                leaves = side * flow > 0
+                _face(P, 2, d, j, ghost).copy_(torch.where(leaves, x, 2 * x - _face(P, 2, d, j, inner)))
 
     def evaluate(self, W: Tensor, fields: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
         """For the fields p = Phi @ W of G goals (W: (K, G d), column g d + i goal g's component i): p at X
         (m, G d), the Rusanov grad h there (m, G d) and each goal's largest CFL rate over X,
-        max sum_j alpha_j / delta_j (G,). The tensors are laid out (component, stencil, point, goal), so
-        that the goals share the problem's terms and every operation runs over contiguous points and goals.
-        ``fields``: W's ``fields``, where the caller has them; its ghost points are set in place."""
-        S, m, d, G = 2 * self.d + 1, self.m, self.d, self.goals
+        max sum_j alpha_j / delta_j (G,). The tensors are laid out (component, *grid, goal), so that the goals
+        share the problem's terms and every operation runs over contiguous points and goals. ``fields``: W's
+        ``fields``, where the caller has them; its ghost points are set in place."""
+        d = self.d
         P = self.fields(W) if fields is None else fields
         self._ghosts(P)
-        p = P[0]  # (d, S, m, G)
+        p = P[0]  # (d, *shape, G)
         Mp = self.M[:, 0] * p[0]
         for j in range(1, d):
             Mp = Mp + self.M[:, j] * p[j]
-        h = (p * torch.add(self.a, Mp, alpha=0.5)).sum(0)  # p' (M p / 2 + a): (S, m, G)
+        h = (p * torch.add(self.a, Mp, alpha=0.5)).sum(0)  # p' (M p / 2 + a): (*shape, G)
         if self.stochastic:  # + 1/2 Tr[D J_p], J_p[a, b] = d_b p_a = P[1 + b, a]
             h = h + 0.5 * (self.D * P[1:].transpose(0, 1)).sum((0, 1))
-        f = self.a + Mp
-        # rusanov_gradient is pointwise: the (point, goal) pairs are its points
-        grad_h, rate = rusanov_gradient(p.reshape(d, S, -1), h.reshape(S, -1), f.reshape(d, S, -1), self.spacing)
-
-        def columns(t: Tensor) -> Tensor:  # (d, m, G) -> (m, G d)
-            return t.reshape(d, m, G).permute(1, 2, 0).reshape(m, G * d)
-
-        return columns(p[:, 0]), columns(grad_h), rate.reshape(m, G).amax(0)
+        grad_h, rate = rusanov_gradient(p, h, self.a + Mp, self.spacing)
+        return self.at_points(p), self._columns(grad_h), rate.reshape(self.m, self.goals).amax(0)
