@@ -41,6 +41,13 @@ def test_time_dependence_must_be_declared(lq):
     with pytest.raises(ProblemShapeError, match="reward_depends_on_time"):
         solve(moving, basis)
     solve(dataclasses.replace(moving, reward_depends_on_time=True), basis)
+    # a change at the rounding of the reward's scale, where the reward is near 0 (a multi-threaded sum may
+    # round differently between calls), is not a time dependence; one a million times larger is
+    rounding = dataclasses.replace(problem, state_reward=lambda t, x: -(x**2).sum(-1) + 1e-15 * t)
+    rounding.check(basis.centres)
+    drifting = dataclasses.replace(problem, state_reward=lambda t, x: -(x**2).sum(-1) + 1e-9 * t)
+    with pytest.raises(ProblemShapeError, match="reward_depends_on_time"):
+        drifting.check(basis.centres)
 
 
 def test_reward_gradients_closed_form_or_reverse_mode():

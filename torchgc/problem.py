@@ -235,8 +235,12 @@ class Problem:
         self._check_gradients(torch.full_like(t0, 0.5 * self.horizon), x)  # mid-horizon: moving terms count
         if not self.reward_depends_on_time:
             tT = torch.full_like(t0, self.horizon)
+            reference = outputs["state_reward"][0]
+            # relative to the reward's scale: the same sums may round differently between calls (BLAS kernels
+            # chosen by memory alignment), which matters where a term underflows to subnormal numbers
+            scale = 1e-12 * float(reference.abs().max())
             for t in (tT, 0.5 * tT):
-                if not torch.allclose(self.state_reward(t, x), outputs["state_reward"][0], rtol=1e-12, atol=0.0):
+                if not torch.allclose(self.state_reward(t, x), reference, rtol=1e-12, atol=scale):
                     raise ProblemShapeError(
                         f"{self.name}: state_reward changes with t but reward_depends_on_time is False; "
                         "set reward_depends_on_time=True"
