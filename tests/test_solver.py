@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from torchgc import clamp_hessian, smoothed
-from torchgc._collocation import HJBTerms
+from torchgc._collocation import Design, HJBTerms
 from torchgc.baselines.riccati import RiccatiPolicy, linear_riccati_policy
 from torchgc.rewards import gaussian_quadrature
 from torchgc.rollout import evaluate
@@ -123,6 +123,23 @@ def test_eigendecomposition_solves_where_cholesky_fails(monkeypatch):
     monkeypatch.setattr(torch.linalg, "cholesky_ex", lambda A: (A, torch.ones((), dtype=torch.int32)))
     fallback = solve(problem, basis)
     torch.testing.assert_close(fallback.policy.weights, factored.policy.weights, rtol=1e-9, atol=1e-11)
+
+
+def test_ridge_zero_on_a_singular_design_is_the_minimum_norm_fit():
+    # Below the rounding of A'A the ridge regularises nothing: the solve is the pseudo-inverse over the
+    # effective rank (its null directions dropped, as lstsq does), not 1 / e of rounding-level eigenvalues.
+    g = torch.Generator().manual_seed(0)
+    R, K, rank = 60, 30, 24
+    U = torch.linalg.qr(torch.randn(R, K, generator=g, dtype=torch.float64))[0]
+    V = torch.linalg.qr(torch.randn(K, K, generator=g, dtype=torch.float64))[0]
+    singular_values = torch.cat(
+        [torch.linspace(10.0, 1.0, rank, dtype=torch.float64), torch.zeros(K - rank, dtype=torch.float64)]
+    )
+    A = (U * singular_values) @ V.mT
+    Y = torch.randn(R, 3, generator=g, dtype=torch.float64)
+    design = Design([A], R, SolverSettings(ridge=0.0))
+    assert design.effective_rank == rank
+    torch.testing.assert_close(design.solve(Y), torch.linalg.pinv(A, rtol=1e-10) @ Y, rtol=1e-12, atol=1e-12)
 
 
 def test_divergence_is_detected_with_its_step():

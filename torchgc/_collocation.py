@@ -227,18 +227,24 @@ class Design:
         # The conditioning of what is solved: the ridge-regularised normal equations. The design itself is
         # often rank-deficient (wide kernels), where its own condition number is infinite.
         self.condition_number = float(torch.sqrt((top + rho) / (evals[0].clamp_min(0.0) + rho)))
-        self.effective_rank = int((evals > max(float(rho), float(top) * torch.finfo(top.dtype).eps)).sum())
+        rounding = float(top) * torch.finfo(top.dtype).eps  # eigenvalues below it are A'A's rounding
+        self.effective_rank = int((evals > max(float(rho), rounding)).sum())
         if self.factorization == "cached":
             A_target = self.A[:n_target_rows]
-            # (A'A + rho I)^-1 A_target' by Cholesky; where the ridge is too small for it to factor in this
-            # precision (ridge 0 on a singular design), by the eigendecomposition with the same 1 / (e + rho).
-            regularised = normal + rho * torch.eye(normal.shape[0], dtype=normal.dtype, device=normal.device)
-            factor, failed = torch.linalg.cholesky_ex(regularised)
+            # (A'A + rho I)^-1 A_target' by Cholesky. Where the ridge is below the rounding of A'A (ridge 0, or a
+            # ridge under float32's rounding), or the factorisation fails, by the eigendecomposition: 1 / (e + rho)
+            # on the directions above that rounding and 0 on the rest, the minimum-norm fit that lstsq gives,
+            # where on a singular design 1 / e would amplify rounding noise without bound.
+            failed = True
+            if float(rho) > rounding:
+                regularised = normal + rho * torch.eye(normal.shape[0], dtype=normal.dtype, device=normal.device)
+                factor, failed = torch.linalg.cholesky_ex(regularised)
             if not failed:
                 solve_matrix = torch.cholesky_solve(A_target.mT, factor)
             else:
                 evals, evecs = torch.linalg.eigh(normal)
-                solve_matrix = (evecs / (evals + rho)) @ (evecs.mT @ A_target.mT)
+                inverse = torch.where(evals > rounding, 1.0 / (evals + rho), torch.zeros_like(evals))
+                solve_matrix = (evecs * inverse) @ (evecs.mT @ A_target.mT)
             self.solve_matrix = FixedMatrix(solve_matrix, columns)  # (K, n_target_rows)
         else:
             eye = torch.eye(self.A.shape[1], dtype=self.A.dtype, device=self.A.device)
