@@ -26,6 +26,7 @@ from typing import NamedTuple, Protocol
 import torch
 from torch import Tensor
 
+from ._rounding import drop_negligible
 from .derivatives import jet
 from .linear_solvers import LINEAR_SOLVERS, SparseRidgeSolver
 from .problem import Problem, ProblemShapeError
@@ -177,6 +178,8 @@ class FixedMatrix:
 
     def __init__(self, M: Tensor, columns: int = 1):
         self.sparse = M.layout != torch.strided  # COO or CSR
+        if not self.sparse:  # each row is one sum of the product (_rounding.py)
+            M = drop_negligible(M, M.abs().amax(1, keepdim=True))
         self.transposed = not self.sparse and columns < FEW_COLUMNS
         self.matrix = M.mT.contiguous() if self.transposed else M
 
@@ -221,6 +224,8 @@ class Design:
         with quiet_csr():
             shares = [(B.mT @ B).to_dense() if B.is_sparse else B.mT @ B for B in blocks if gram is None or B.is_sparse]
             normal = sum(shares, gram if gram is not None else 0.0)
+        root = normal.diagonal().clamp_min(0.0).sqrt()  # the Gram matrix's scale, sqrt(N_ii N_jj) (_rounding.py)
+        normal = drop_negligible(normal, root[:, None] * root)
         evals = torch.linalg.eigvalsh(normal)
         top = evals[-1]
         rho = settings.ridge * top
@@ -231,6 +236,7 @@ class Design:
         self.effective_rank = int((evals > max(float(rho), rounding)).sum())
         if self.factorization == "cached":
             A_target = self.A[:n_target_rows]
+            A_target = drop_negligible(A_target, A_target.abs().amax(1, keepdim=True))
             # (A'A + rho I)^-1 A_target' by Cholesky. Where the ridge is below the rounding of A'A (ridge 0, or a
             # ridge under float32's rounding), or the factorisation fails, by the eigendecomposition: 1 / (e + rho)
             # on the directions above that rounding and 0 on the rest, the minimum-norm fit that lstsq gives,
@@ -353,9 +359,15 @@ class RewardJets:
         P, d = X.shape
 
         def jets(times: Tensor) -> list[Tensor]:
-            """g and its derivatives at (s, X) for each s in times: (T, P), (T, P, d), (T, P, d, d)."""
-            ts = times.repeat_interleave(P)
-            out = jet(lambda x: problem.state_reward(ts, x), X.repeat(times.shape[0], 1), order)
+            """g and its derivatives at (s, X) for each s in times: (T, P), (T, P, d), (T, P, d, d). Where the
+            problem gives the gradient in closed form (checked against reverse mode by Problem.check), the
+            derivatives are its own, one order of forward mode fewer."""
+            ts, Xs = times.repeat_interleave(P), X.repeat(times.shape[0], 1)
+            if problem.state_reward_gradient is None or order == 0:
+                out = jet(lambda x: problem.state_reward(ts, x), Xs, order)
+            else:
+                gradient = jet(lambda x: problem.state_reward_gradient(ts, x), Xs, order - 1)
+                out = [problem.state_reward(ts, Xs), *gradient]
             return [g.reshape(-1, P, *[d] * k) for k, g in enumerate(out)]
 
         if self.moving:

@@ -34,6 +34,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from ._rounding import drop_negligible
 from .basis import MixtureBasis, axes_product
 from .derivatives import distinct_derivatives
 from .problem import Problem, ProblemShapeError
@@ -159,7 +160,8 @@ class StencilHamiltonian:
         self.jet, self.Phi = SeparableJet.build(basis, E, order, flats), None
         if self.jet is None:
             Phi = basis.features_jet(E, order)
-            self.Phi = torch.cat([Phi[0], Phi[1].reshape(-1, basis.n_features)]) if self.stochastic else Phi[0]
+            Phi = torch.cat([Phi[0], Phi[1].reshape(-1, basis.n_features)]) if self.stochastic else Phi[0]
+            self.Phi = drop_negligible(Phi, Phi.abs().amax(1, keepdim=True))  # per row of the product (_rounding.py)
 
     def fields(self, W: Tensor) -> Tensor:
         """The model Phi @ W on the extended grid for W (K, G d), laid out (row, component, *shape, goal):
