@@ -71,7 +71,8 @@ class Problem:
             evaluates g once; ``check`` verifies the claim.
         state_reward_gradient, terminal_reward_gradient: optional closed forms of grad_x g_t(x) and
             grad_x g_T(x), ``(B,),(B, d) -> (B, d)`` and ``(B, d) -> (B, d)``, for controllers that need them
-            at every step (``reward_gradients``); reverse mode when None. ``check`` compares them with it.
+            at every step (``reward_gradients``) and for the solvers' reward derivatives at the collocation
+            points; reverse (or forward) mode when None. ``check`` compares them with reverse mode.
         name: for messages and logs.
         n_goals: G > 1 when ``terminal_reward`` returns (B, G): G problems that differ only in their terminal
             reward (goals), solved in one backward pass that shares the design and its factorisation
