@@ -142,6 +142,19 @@ def test_ridge_zero_on_a_singular_design_is_the_minimum_norm_fit():
     torch.testing.assert_close(design.solve(Y), torch.linalg.pinv(A, rtol=1e-10) @ Y, rtol=1e-12, atol=1e-12)
 
 
+def test_float32_takes_cholesky_where_no_eigenvalue_is_at_rounding(monkeypatch):
+    # float32's default ridge is below its rounding of A'A; on a design with no eigenvalue there the
+    # pseudo-inverse would drop nothing, and Cholesky solves the same system more accurately than eigh.
+    g = torch.Generator().manual_seed(0)
+    A = torch.randn(80, 20, generator=g, dtype=torch.float64)
+    Y = torch.randn(80, 3, generator=g, dtype=torch.float64)
+    monkeypatch.setattr(torch.linalg, "eigh", lambda *a, **k: pytest.fail("eigh on a well-conditioned design"))
+    design = Design([A.float()], 80, SolverSettings())
+    assert design.effective_rank == 20
+    exact = torch.linalg.lstsq(A, Y).solution
+    torch.testing.assert_close(design.solve(Y.float()).double(), exact, rtol=1e-5, atol=1e-5)
+
+
 def test_divergence_is_detected_with_its_step():
     # A convex terminal reward (value Hessian +5 I) makes the Riccati equation escape in finite time.
     _, problem, basis, _ = problems.lqr(Qf=[[-5.0, 0.0], [0.0, -5.0]], horizon=1.0)

@@ -237,12 +237,13 @@ class Design:
         if self.factorization == "cached":
             A_target = self.A[:n_target_rows]
             A_target = drop_negligible(A_target, A_target.abs().amax(1, keepdim=True))
-            # (A'A + rho I)^-1 A_target' by Cholesky. Where the ridge is below the rounding of A'A (ridge 0, or a
-            # ridge under float32's rounding), or the factorisation fails, by the eigendecomposition: 1 / (e + rho)
-            # on the directions above that rounding and 0 on the rest, the minimum-norm fit that lstsq gives,
-            # where on a singular design 1 / e would amplify rounding noise without bound.
+            # (A'A + rho I)^-1 A_target' by Cholesky. Where A'A + rho I has eigenvalues at the rounding of A'A
+            # (ridge 0, or a ridge under float32's rounding, on a singular design), or the factorisation fails, by
+            # the eigendecomposition: 1 / (e + rho) on the directions above that rounding and 0 on the rest, the
+            # minimum-norm fit that lstsq gives, where 1 / e would amplify rounding noise without bound. Where no
+            # eigenvalue is that small, the two are the same solve, and Cholesky's is the more accurate.
             failed = True
-            if float(rho) > rounding:
+            if max(float(rho), float(evals[0])) > rounding:
                 regularised = normal + rho * torch.eye(normal.shape[0], dtype=normal.dtype, device=normal.device)
                 factor, failed = torch.linalg.cholesky_ex(regularised)
             if not failed:
