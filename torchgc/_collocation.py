@@ -220,7 +220,8 @@ class Design:
             return
         if gram is not None and self.factorization != "cached":
             raise ValueError("Design: a gram in place of the dense rows needs factorization 'cached'")
-        self.A = torch.cat([B.to_dense() if B.is_sparse else B for B in blocks])
+        A = torch.cat([B.to_dense() if B.is_sparse else B for B in blocks])
+        self.A = drop_negligible(A, A.abs().amax(1, keepdim=True))  # each product of A sums its rows (_rounding.py)
         with quiet_csr():
             shares = [(B.mT @ B).to_dense() if B.is_sparse else B.mT @ B for B in blocks if gram is None or B.is_sparse]
             normal = sum(shares, gram if gram is not None else 0.0)
@@ -236,7 +237,6 @@ class Design:
         self.effective_rank = int((evals > max(float(rho), rounding)).sum())
         if self.factorization == "cached":
             A_target = self.A[:n_target_rows]
-            A_target = drop_negligible(A_target, A_target.abs().amax(1, keepdim=True))
             # (A'A + rho I)^-1 A_target' by Cholesky. Where A'A + rho I has eigenvalues at the rounding of A'A
             # (ridge 0, or a ridge under float32's rounding, on a singular design), or the factorisation fails, by
             # the eigendecomposition: 1 / (e + rho) on the directions above that rounding and 0 on the rest, the

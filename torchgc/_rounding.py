@@ -1,11 +1,11 @@
 """Entries of fixed matrices too small to change any sum they enter, set to exactly zero.
 
 The kernels' softmax factors and the Gram matrices of distant kernels hold entries down to exp(-700) and
-below, and a factorisation or product of them makes subnormal numbers, whose arithmetic is 10-100 times
-slower on x86 CPUs than that of normal numbers. An entry smaller than eps^2 times the scale of the sum it
-enters changes that sum by less than eps times its rounding error for any sum of fewer than 1 / eps terms,
-so dropping it leaves the results to rounding, and the products and factorisations of the matrix run at
-full speed.
+below, and a factorisation or product of them makes subnormal numbers, whose arithmetic is several times
+slower on x86 CPUs than that of normal numbers (docs/stack.md). An entry smaller than eps^2 times the scale
+of the sum it enters changes that sum by less than eps times its rounding error for any sum of fewer than
+1 / eps terms, so dropping it leaves the results to rounding, and the products and factorisations of the
+matrix run at full speed.
 """
 
 from __future__ import annotations

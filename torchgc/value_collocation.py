@@ -31,6 +31,7 @@ import torch
 from torch import Tensor
 
 from ._collocation import Design, HJBTerms, SolverSettings, clamp_hessian
+from ._rounding import drop_negligible
 from .basis import MixtureBasis
 from .derivatives import jet
 from .policy import ValuePolicy
@@ -87,7 +88,9 @@ class ValueCollocation:
         # The target needs v_s, grad v_s and (noise) Hess v_s; its derivatives one and two orders more.
         self.need = (2 if problem.stochastic else 1) + (2 if self.derivatives else 0)
         curvature = settings.curvature_weight > 0
-        self.Phi = basis.features_jet(X, max(self.need, 3 if curvature else 2))
+        # each step's products Phi @ w sum the rows over the features (_rounding.py)
+        Phi = basis.features_jet(X, max(self.need, 3 if curvature else 2))
+        self.Phi = [drop_negligible(T, T.abs().amax(-1, keepdim=True)) for T in Phi]
         self.pairs = torch.triu_indices(d, d, device=X.device)
         blocks = [self.Phi[0]]
         if self.derivatives:
