@@ -7,7 +7,7 @@ import math
 import torch
 
 from torchgc._collocation import Design, RewardJets
-from torchgc._rounding import drop_negligible
+from torchgc._rounding import drop_negligible, drop_negligible_gram
 from torchgc.basis import MixtureBasis, grid
 from torchgc.derivatives import distinct_derivatives, jet
 from torchgc.separable import SeparableJet
@@ -28,7 +28,20 @@ def test_drop_negligible_keeps_every_entry_above_eps_squared_of_its_scale():
     # relative to each row's own scale: a row of small numbers keeps them
     T = torch.tensor([[1.0, 0.5 * eps2, 2.0 * eps2, -0.5 * eps2], [1e-200, 1e-240, -1e-220, 0.0]], **F64)
     kept = torch.tensor([[1.0, 0.0, 2.0 * eps2, 0.0], [1e-200, 0.0, -1e-220, 0.0]], **F64)
-    assert torch.equal(drop_negligible(T, T.abs().amax(1, keepdim=True)), kept)
+    assert torch.equal(drop_negligible(T), kept)
+
+
+def test_a_gram_matrix_is_judged_by_its_own_diagonals():
+    # rows 2 and 3 have diagonals 1e-200: their coupling 1e-240 is negligible against sqrt(N_22 N_33) = 1e-200,
+    # their entries 1e-120 in row 1 are not against sqrt(N_11 N_22) = 1e-100 (though far below eps^2 of the
+    # largest entry); a zero diagonal drops nothing
+    N = torch.zeros(4, 4, **F64)
+    N[0, 0], N[1, 1], N[2, 2] = 1.0, 1e-200, 1e-200
+    N[0, 1] = N[1, 0] = N[0, 2] = N[2, 0] = 1e-120
+    N[1, 2] = N[2, 1] = 1e-240
+    kept = N.clone()
+    kept[1, 2] = kept[2, 1] = 0.0
+    assert torch.equal(drop_negligible_gram(N), kept)
 
 
 def arm_like_basis() -> tuple[MixtureBasis, torch.Tensor]:

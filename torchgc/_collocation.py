@@ -26,7 +26,7 @@ from typing import NamedTuple, Protocol
 import torch
 from torch import Tensor
 
-from ._rounding import drop_negligible
+from ._rounding import drop_negligible, drop_negligible_gram
 from .derivatives import jet
 from .linear_solvers import LINEAR_SOLVERS, SparseRidgeSolver
 from .problem import Problem, ProblemShapeError
@@ -179,7 +179,7 @@ class FixedMatrix:
     def __init__(self, M: Tensor, columns: int = 1):
         self.sparse = M.layout != torch.strided  # COO or CSR
         if not self.sparse:  # each row is one sum of the product (_rounding.py)
-            M = drop_negligible(M, M.abs().amax(1, keepdim=True))
+            M = drop_negligible(M)
         self.transposed = not self.sparse and columns < FEW_COLUMNS
         self.matrix = M.mT.contiguous() if self.transposed else M
 
@@ -221,12 +221,11 @@ class Design:
         if gram is not None and self.factorization != "cached":
             raise ValueError("Design: a gram in place of the dense rows needs factorization 'cached'")
         A = torch.cat([B.to_dense() if B.is_sparse else B for B in blocks])
-        self.A = drop_negligible(A, A.abs().amax(1, keepdim=True))  # each product of A sums its rows (_rounding.py)
+        self.A = drop_negligible(A)  # each product of A sums its rows (_rounding.py)
         with quiet_csr():
             shares = [(B.mT @ B).to_dense() if B.is_sparse else B.mT @ B for B in blocks if gram is None or B.is_sparse]
             normal = sum(shares, gram if gram is not None else 0.0)
-        root = normal.diagonal().clamp_min(0.0).sqrt()  # the Gram matrix's scale, sqrt(N_ii N_jj) (_rounding.py)
-        normal = drop_negligible(normal, root[:, None] * root)
+        normal = drop_negligible_gram(normal)
         evals = torch.linalg.eigvalsh(normal)
         top = evals[-1]
         rho = settings.ridge * top

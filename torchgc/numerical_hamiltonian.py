@@ -66,21 +66,22 @@ def refined_grid(X: Tensor, refinement: int) -> tuple[Tensor, Tensor]:
     return axes_product(fine), spacing
 
 
-def grid_window(t: Tensor, lead: int, d: int, axis: int | None = None, shift: int = 0) -> Tensor:
+def _inside(t: Tensor, lead: int, d: int, axis: int | None = None, at: slice | int | None = None) -> Tensor:
     """The view of t (*lead, n_1 + 2, .., n_d + 2, *rest), a field on a grid extended by one point each side,
-    at the grid's own points shifted by ``shift`` (-1, 0 or 1) points along ``axis``: (*lead, n_1, .., n_d,
-    *rest). ``lead``: the number of leading axes."""
+    at the grid's own points along every axis but ``axis``, which is indexed by ``at``. ``lead``: the number
+    of leading axes."""
     index = [slice(None)] * lead + [slice(1, -1)] * d
-    if axis is not None and shift:
-        index[lead + axis] = slice(1 + shift, t.shape[lead + axis] - 1 + shift)
+    if axis is not None:
+        index[lead + axis] = at
     return t[tuple(index)]
 
 
-def _face(t: Tensor, lead: int, d: int, axis: int, k: int) -> Tensor:
-    """The view of t (*lead, n_1 + 2, .., n_d + 2, *rest) at index k of ``axis``, inside along the others."""
-    index = [slice(None)] * lead + [slice(1, -1)] * d
-    index[lead + axis] = k
-    return t[tuple(index)]
+def grid_window(t: Tensor, lead: int, d: int, axis: int | None = None, shift: int = 0) -> Tensor:
+    """``_inside``'s view of t at the grid's own points shifted by ``shift`` (-1, 0 or 1) points along
+    ``axis``: (*lead, n_1, .., n_d, *rest)."""
+    if axis is None or not shift:
+        return _inside(t, lead, d)
+    return _inside(t, lead, d, axis, slice(1 + shift, t.shape[lead + axis] - 1 + shift))
 
 
 def rusanov_gradient(p: Tensor, h: Tensor, f: Tensor, spacing: Tensor) -> tuple[Tensor, Tensor]:
@@ -161,7 +162,7 @@ class StencilHamiltonian:
         if self.jet is None:
             Phi = basis.features_jet(E, order)
             Phi = torch.cat([Phi[0], Phi[1].reshape(-1, basis.n_features)]) if self.stochastic else Phi[0]
-            self.Phi = drop_negligible(Phi, Phi.abs().amax(1, keepdim=True))  # per row of the product (_rounding.py)
+            self.Phi = drop_negligible(Phi)  # each row of the product over the features (_rounding.py)
 
     def fields(self, W: Tensor) -> Tensor:
         """The model Phi @ W on the extended grid for W (K, G d), laid out (row, component, *shape, goal):
@@ -190,12 +191,13 @@ class StencilHamiltonian:
         d = self.d
         for j in range(d):
             for side, ghost, edge, inner in ((1.0, -1, -2, -3), (-1.0, 0, 1, 2)):
-                x, M = _face(P, 2, d, j, edge), _face(self.M, 2, d, j, edge)[j]  # (rows, d, *face, G), (d, *face, 1)
-                flow = _face(self.a, 1, d, j, edge)[j] + M[0] * x[0, 0]  # f_j(x) = a_j + sum_k M_jk p_k
+                # the face of X at index ``edge`` of axis j: (rows, d, *face, G) and its M (d, *face, 1)
+                x, M = _inside(P, 2, d, j, edge), _inside(self.M, 2, d, j, edge)[j]
+                flow = _inside(self.a, 1, d, j, edge)[j] + M[0] * x[0, 0]  # f_j(x) = a_j + sum_k M_jk p_k
                 for k in range(1, d):
                     flow = flow + M[k] * x[0, k]
                 leaves = side * flow > 0
-                _face(P, 2, d, j, ghost).copy_(torch.where(leaves, x, 2 * x - _face(P, 2, d, j, inner)))
+                _inside(P, 2, d, j, ghost).copy_(torch.where(leaves, x, 2 * x - _inside(P, 2, d, j, inner)))
 
     def evaluate(self, W: Tensor, fields: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
         """For the fields p = Phi @ W of G goals (W: (K, G d), column g d + i goal g's component i): p at X

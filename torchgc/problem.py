@@ -237,8 +237,8 @@ class Problem:
         if not self.reward_depends_on_time:
             tT = torch.full_like(t0, self.horizon)
             reference = outputs["state_reward"][0]
-            # relative to the reward's scale: the same sums may round differently between calls (BLAS kernels
-            # chosen by memory alignment), which matters where a term underflows to subnormal numbers
+            # relative to the reward's scale: with several threads the same call may round differently from one
+            # call to the next, which atol 0 would take for a time dependence where the reward is near 0
             scale = 1e-12 * float(reference.abs().max())
             for t in (tT, 0.5 * tT):
                 if not torch.allclose(self.state_reward(t, x), reference, rtol=1e-12, atol=scale):
