@@ -7,7 +7,7 @@ import math
 import torch
 
 from torchgc._collocation import Design, RewardJets
-from torchgc._rounding import drop_negligible, drop_negligible_gram
+from torchgc._rounding import drop_negligible_, drop_negligible_gram_
 from torchgc.basis import MixtureBasis, grid
 from torchgc.derivatives import distinct_derivatives, jet
 from torchgc.separable import SeparableJet
@@ -28,7 +28,7 @@ def test_drop_negligible_keeps_every_entry_above_eps_squared_of_its_scale():
     # relative to each row's own scale: a row of small numbers keeps them
     T = torch.tensor([[1.0, 0.5 * eps2, 2.0 * eps2, -0.5 * eps2], [1e-200, 1e-240, -1e-220, 0.0]], **F64)
     kept = torch.tensor([[1.0, 0.0, 2.0 * eps2, 0.0], [1e-200, 0.0, -1e-220, 0.0]], **F64)
-    assert torch.equal(drop_negligible(T), kept)
+    assert torch.equal(drop_negligible_(T), kept)
 
 
 def test_a_gram_matrix_is_judged_by_its_own_diagonals():
@@ -41,7 +41,20 @@ def test_a_gram_matrix_is_judged_by_its_own_diagonals():
     N[1, 2] = N[2, 1] = 1e-240
     kept = N.clone()
     kept[1, 2] = kept[2, 1] = 0.0
-    assert torch.equal(drop_negligible_gram(N), kept)
+    assert torch.equal(drop_negligible_gram_(N), kept)
+
+
+def test_dropping_in_chunks_of_rows_equals_dropping_at_once(monkeypatch):
+    from torchgc import _rounding
+
+    g = torch.Generator().manual_seed(2)
+    T = torch.exp(-300 * torch.rand(7, 5, 9, generator=g, **F64))  # entries from 1 down to about 1e-130
+    N = T.reshape(35, 9) @ T.reshape(35, 9).mT
+    whole = [drop_negligible_(T.clone()), drop_negligible_gram_(N.clone())]
+    monkeypatch.setattr(_rounding, "CHUNK", 20)  # chunks of two or three leading rows
+    assert torch.equal(drop_negligible_(T.clone()), whole[0])
+    assert torch.equal(drop_negligible_gram_(N.clone()), whole[1])
+    assert (whole[0] == 0).any() and (whole[0] != T).any()  # something was dropped
 
 
 def arm_like_basis() -> tuple[MixtureBasis, torch.Tensor]:

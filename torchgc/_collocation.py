@@ -26,7 +26,7 @@ from typing import NamedTuple, Protocol
 import torch
 from torch import Tensor
 
-from ._rounding import drop_negligible, drop_negligible_gram
+from ._rounding import drop_negligible_, drop_negligible_gram_
 from .derivatives import jet
 from .linear_solvers import LINEAR_SOLVERS, SparseRidgeSolver
 from .problem import Problem, ProblemShapeError
@@ -178,8 +178,8 @@ class FixedMatrix:
 
     def __init__(self, M: Tensor, columns: int = 1):
         self.sparse = M.layout != torch.strided  # COO or CSR
-        if not self.sparse:  # each row is one sum of the product (_rounding.py)
-            M = drop_negligible(M)
+        if not self.sparse:  # each row is one sum of the product (_rounding.py); M is taken over
+            M = drop_negligible_(M)
         self.transposed = not self.sparse and columns < FEW_COLUMNS
         self.matrix = M.mT.contiguous() if self.transposed else M
 
@@ -197,8 +197,8 @@ class Design:
     effective_rank None). Otherwise the design is dense, and a sparse block among several (the agreement
     rows, MixtureBasis.neighbour_agreement(sparse=True)) adds its share of the normal matrix A'A at the cost
     of its nonzeros. ``gram``, where the caller forms the dense rows' share of A'A without them
-    (separable.py, for the cached factorization only): the blocks then need hold only the target rows and the
-    sparse rows. ``columns``: the right-hand sides' columns (FixedMatrix).
+    (separable.py, for the cached factorization only; the Design takes it over): the blocks then need hold only
+    the target rows and the sparse rows. ``columns``: the right-hand sides' columns (FixedMatrix).
     """
 
     def __init__(
@@ -221,11 +221,11 @@ class Design:
         if gram is not None and self.factorization != "cached":
             raise ValueError("Design: a gram in place of the dense rows needs factorization 'cached'")
         A = torch.cat([B.to_dense() if B.is_sparse else B for B in blocks])
-        self.A = drop_negligible(A)  # each product of A sums its rows (_rounding.py)
+        self.A = drop_negligible_(A)  # each product of A sums its rows (_rounding.py)
         with quiet_csr():
             shares = [(B.mT @ B).to_dense() if B.is_sparse else B.mT @ B for B in blocks if gram is None or B.is_sparse]
             normal = sum(shares, gram if gram is not None else 0.0)
-        normal = drop_negligible_gram(normal)
+        normal = drop_negligible_gram_(normal)  # the blocks' shares and the gram are the Design's own
         evals = torch.linalg.eigvalsh(normal)
         top = evals[-1]
         rho = settings.ridge * top

@@ -13,22 +13,37 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["drop_negligible", "drop_negligible_gram"]
+__all__ = ["drop_negligible_", "drop_negligible_gram_"]
+
+# Elements of the temporary magnitudes at a time: the matrices are dropped in chunks of leading rows, so that
+# no temporary of the matrix's size is formed (a dense design can be a large share of memory).
+CHUNK = 2**22
 
 
-def drop_negligible(T: Tensor) -> Tensor:
-    """T with the entries below eps^2 times the largest magnitude of their row (the last axis: the one each
-    product with T sums over) set to zero, in T's dtype."""
+def _chunks(T: Tensor) -> tuple[Tensor, ...]:
+    """Views of T in chunks of its leading axis of about CHUNK elements each."""
+    per_row = max(1, T[:1].numel())
+    return T.split(max(1, CHUNK // per_row)) if T.shape[0] else ()
+
+
+def drop_negligible_(T: Tensor) -> Tensor:
+    """Set, in place, the entries of T below eps^2 times the largest magnitude of their row (the last axis:
+    the one each product with T sums over) to zero, and return T."""
     eps = torch.finfo(T.dtype).eps
-    magnitude = T.abs()
-    return T.masked_fill(magnitude < eps * eps * magnitude.amax(-1, keepdim=True), 0.0)
+    for chunk in _chunks(T):
+        magnitude = chunk.abs()
+        chunk.masked_fill_(magnitude < eps * eps * magnitude.amax(-1, keepdim=True), 0.0)
+    return T
 
 
-def drop_negligible_gram(N: Tensor) -> Tensor:
-    """``drop_negligible`` for a Gram matrix N, where the scale of N_ij is sqrt(N_ii N_jj) (Cauchy-Schwarz),
-    so that a row of small entries against a large diagonal elsewhere is judged by its own diagonal. The
-    (K, K) scale is never formed: |N_ij| / sqrt(N_ii) / sqrt(N_jj) in place of one temporary."""
+def drop_negligible_gram_(N: Tensor) -> Tensor:
+    """``drop_negligible_`` for a Gram matrix N, where the scale of N_ij is sqrt(N_ii N_jj) (Cauchy-Schwarz),
+    so that a row of small entries against a large diagonal elsewhere is judged by its own diagonal."""
     eps = torch.finfo(N.dtype).eps
-    root = N.diagonal().clamp_min(0.0).sqrt()
-    ratio = N.abs().div_(root[:, None]).div_(root)  # 0 / 0 where a diagonal is 0: NaN, so nothing is dropped
-    return N.masked_fill(ratio < eps * eps, 0.0)
+    root = N.diagonal().clamp_min(0.0).sqrt()  # a copy, taken before any entry changes
+    start = 0
+    for rows in _chunks(N):
+        ratio = rows.abs().div_(root[start : start + len(rows), None]).div_(root)  # 0 / 0 (zero diagonal): NaN, kept
+        rows.masked_fill_(ratio < eps * eps, 0.0)
+        start += len(rows)
+    return N

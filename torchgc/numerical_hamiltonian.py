@@ -34,7 +34,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ._rounding import drop_negligible
+from ._rounding import drop_negligible_
 from .basis import MixtureBasis, axes_product
 from .derivatives import distinct_derivatives
 from .problem import Problem, ProblemShapeError
@@ -162,7 +162,7 @@ class StencilHamiltonian:
         if self.jet is None:
             Phi = basis.features_jet(E, order)
             Phi = torch.cat([Phi[0], Phi[1].reshape(-1, basis.n_features)]) if self.stochastic else Phi[0]
-            self.Phi = drop_negligible(Phi)  # each row of the product over the features (_rounding.py)
+            self.Phi = drop_negligible_(Phi)  # each row of the product over the features (_rounding.py)
 
     def fields(self, W: Tensor) -> Tensor:
         """The model Phi @ W on the extended grid for W (K, G d), laid out (row, component, *shape, goal):

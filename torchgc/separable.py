@@ -29,7 +29,7 @@ import math
 import torch
 from torch import Tensor
 
-from ._rounding import drop_negligible
+from ._rounding import drop_negligible_
 from .basis import MixtureBasis, axes_product
 
 __all__ = ["SeparableJet", "tensor_axes"]
@@ -79,7 +79,7 @@ class SeparableJet:
         axes = []
         for j, (y, c) in enumerate(zip(x_axes, mu_axes)):
             E = _axis_factors(y, c, S[j, j], basis.degree, order)  # (R, degree + 1, n_j, c_j)
-            E = drop_negligible(E)  # each row of the axis's product over its centres (_rounding.py)
+            E = drop_negligible_(E)  # each row of the axis's product over its centres (_rounding.py)
             axes.append(torch.stack([E[:, int(s[j])] for s in powers]))  # (L, R, n_j, c_j)
         n = [len(y) for y in x_axes]
         # ``__call__`` leaves the products in the layout (R n_d, n_out, R n_1, .., R n_{d-1}); a row (point i,

@@ -31,7 +31,7 @@ import torch
 from torch import Tensor
 
 from ._collocation import Design, HJBTerms, SolverSettings, clamp_hessian
-from ._rounding import drop_negligible
+from ._rounding import drop_negligible_
 from .basis import MixtureBasis
 from .derivatives import jet
 from .policy import ValuePolicy
@@ -90,7 +90,7 @@ class ValueCollocation:
         curvature = settings.curvature_weight > 0
         # each step's products Phi @ w sum the rows over the features (_rounding.py)
         Phi = basis.features_jet(X, max(self.need, 3 if curvature else 2))
-        self.Phi = [drop_negligible(T) for T in Phi]
+        self.Phi = [drop_negligible_(T) for T in Phi]
         self.pairs = torch.triu_indices(d, d, device=X.device)
         blocks = [self.Phi[0]]
         if self.derivatives:
