@@ -339,7 +339,7 @@ def test_stiffness_beyond_the_substep_limit_is_an_error():
 
 def test_flow_jacobian_is_the_closed_loop_flows_derivative():
     # The cart-pole has drift and a state-dependent b: J_f of f(x) = a(x) + b q^-1 b'(x) p(x), for a smooth field
-    # p, against forward-mode derivatives of f itself; the same as HJBTerms.flow's.
+    # p, against forward-mode derivatives of f itself.
     from torchgc.derivatives import jet
 
     problem = build_problem("cartpole", {})
@@ -358,4 +358,3 @@ def test_flow_jacobian_is_the_closed_loop_flows_derivative():
     terms = HJBTerms(problem, X)
     Jf = terms.gradient(p0, p1, p2, None, 0).flow_jacobian
     torch.testing.assert_close(Jf, jet(flow, X, 1)[1], rtol=1e-12, atol=1e-12)
-    torch.testing.assert_close(Jf, terms.flow(p0, p1)[1], rtol=0, atol=0)

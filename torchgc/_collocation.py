@@ -440,19 +440,9 @@ class HJBTerms:
         f = (self.M0 @ p0[:, :, None]).squeeze(-1)
         return f + self.a0 if self.has_drift else f
 
-    def flow(self, p0: Tensor, p1: Tensor) -> tuple[Tensor, Tensor]:
-        """The optimal flow f = a + M p at X (P, d) and its Jacobian (P, d, d)."""
-        pM1 = torch.einsum("Pi,Pilj->Plj", p0, self.M1) if self.varying_b else None
-        return self.velocity(p0), self._flow_jacobian(self.M0 @ p1, pM1)
-
-    def _flow_jacobian(self, Mp1: Tensor, pM1: Tensor | None) -> Tensor:
-        """J_f = M J_p + sum_i p_i dM_i + J_a from M J_p (P, d, d) and, where b varies, p' dM (P, d, d)."""
-        Jf = Mp1 if pM1 is None else Mp1 + pM1
-        return Jf + self.a1 if self.has_drift else Jf
-
     def gradient(self, p0: Tensor, p1: Tensor, p2: Tensor, p3: Tensor | None, n: int) -> HamiltonianGradient:
-        """grad_x h (P, d), its Jacobian, the Hessian of h (P, d, d), and the optimal flow's Jacobian J_f (the
-        flow's, ``flow``, from the same products) for the fit of step n; p3 is needed only with noise."""
+        """grad_x h (P, d), its Jacobian, the Hessian of h (P, d, d), and the Jacobian J_f of the optimal flow
+        f = a + M p (``velocity``), from the same products, for the fit of step n; p3 is needed only with noise."""
         _, g1, g2 = self.reward(n)
         a0, a1, a2, M0, M1, M2 = self.a0, self.a1, self.a2, self.M0, self.M1, self.M2
         P, d = p0.shape
@@ -478,7 +468,8 @@ class HJBTerms:
             H = H + 0.5 * (
                 torch.einsum("Pirjl,Pir->Pjl", D2, p1) + D1p2 + D1p2.mT + torch.einsum("Pir,Pirjl->Pjl", D0, p3)
             )
-        return HamiltonianGradient(grad_h, H, self._flow_jacobian(Mp1, pM1))
+        Jf = Mp1 if pM1 is None else Mp1 + pM1  # J_f = M J_p + sum_i p_i dM_i + J_a
+        return HamiltonianGradient(grad_h, H, Jf + a1 if self.has_drift else Jf)
 
 
 class Scheme(Protocol):
