@@ -11,6 +11,7 @@ from torchgc.basis import MixtureBasis, grid
 from torchgc.experiment.build import basis_and_points
 from torchgc.experiment.config import ConfigError
 from torchgc.export import export_policy, load_exported
+from torchgc.linear_solvers import CHOLESPY_CUDA_COLUMNS, SparseRidgeSolver
 from torchgc.policy import load_policy
 from torchgc.rewards import with_goals
 from torchgc.solver import SolverSettings, solve
@@ -112,6 +113,19 @@ def test_goals_share_the_sparse_factor():
     assert len(sparse.policies) == 2
     for a, b in zip(sparse.policies, dense.policies):
         assert (a.weights - b.weights).abs().max() < 1e-8 * b.weights.abs().max()
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_sparse_ridge_solve_in_blocks_of_columns_equals_the_dense_one(dtype):
+    # more right-hand sides than cholespy's CUDA solve takes at once: they are solved in blocks of columns
+    g = torch.Generator().manual_seed(0)
+    A = torch.randn(300, 40, generator=g, **F64) * (torch.rand(300, 40, generator=g, **F64) < 0.2)
+    Y = torch.randn(300, CHOLESPY_CUDA_COLUMNS + 3, generator=g, **F64)
+    solver = SparseRidgeSolver(A.to(dtype).to_sparse(), 1e-6)
+    expected = torch.linalg.solve(A.T @ A + solver.rho * torch.eye(40, **F64), A.T @ Y)
+    W = solver.solve(Y.to(dtype))
+    assert W.dtype == dtype
+    assert (W.double() - expected).abs().max() < 1e3 * torch.finfo(dtype).eps * expected.abs().max()
 
 
 @pytest.mark.parametrize("method", ["value_collocation", "value_collocation_derivatives"])

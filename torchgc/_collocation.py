@@ -77,7 +77,8 @@ class SolverSettings:
             first two fits.
         max_residual: a failed fit when the relative residual of the target rows exceeds it.
         factorization: "cached" factors the design once; "lstsq" solves each step with
-            ``torch.linalg.lstsq`` (driver gelsd), the reference the cached solve is tested against.
+            ``torch.linalg.lstsq`` (driver gelsd; on CUDA gels, which needs ridge > 0), the reference the cached
+            solve is tested against.
         targets: "eulerian" differentiates the advection term J_p' f at the points; "semi_lagrangian"
             evaluates p_s and J_ps at x + dt f(x) instead, which needs the basis at moved points each step but
             no second derivatives of the fitted field in the advection.
@@ -253,6 +254,12 @@ class Design:
                 solve_matrix = (evecs * inverse) @ (evecs.mT @ A_target.mT)
             self.solve_matrix = FixedMatrix(solve_matrix, columns)  # (K, n_target_rows)
         else:
+            if self.A.device.type != "cpu" and not float(rho) > 0:
+                raise ValueError(
+                    f"Design: factorization 'lstsq' on {self.A.device.type} needs solver.ridge > 0: torch.linalg.lstsq "
+                    "has only the 'gels' driver there, which assumes a full-rank matrix (the ridge rows make it one); "
+                    "use a ridge > 0 or factorization 'cached'"
+                )
             eye = torch.eye(self.A.shape[1], dtype=self.A.dtype, device=self.A.device)
             self.A_ridge = torch.cat([self.A, torch.sqrt(rho) * eye])
 

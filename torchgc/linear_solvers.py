@@ -25,9 +25,18 @@ from torch import Tensor
 
 from .sparse import quiet_csr
 
-__all__ = ["SparseRidgeSolver", "largest_eigenvalue", "use_sparse", "LINEAR_SOLVERS", "SPARSE_MIN_FEATURES"]
+__all__ = [
+    "SparseRidgeSolver",
+    "largest_eigenvalue",
+    "use_sparse",
+    "LINEAR_SOLVERS",
+    "SPARSE_MIN_FEATURES",
+    "CHOLESPY_CUDA_COLUMNS",
+]
 
 LINEAR_SOLVERS = ("auto", "dense", "sparse", "cg")
+# cholespy's CUDA back-substitution takes at most this many right-hand sides at once (its solve's docstring).
+CHOLESPY_CUDA_COLUMNS = 128
 # "auto" goes sparse from this basis size on, for a truncated basis: it lies between the sizes where
 # benchmarks/speed.py measured the dense solve faster and where it measured the sparse one faster (results there).
 SPARSE_MIN_FEATURES = 1000
@@ -102,7 +111,8 @@ class SparseRidgeSolver:
             self.nnz_normal = normal.values().numel()
             factor = CholeskySolverD if A.dtype == torch.float64 else CholeskySolverF
             rows, cols = normal.indices().to(torch.int32)
-            self._factor = factor(K, rows.contiguous(), cols.contiguous(), normal.values().contiguous(), MatrixType.COO)
+            values = normal.values().to(torch.float64).contiguous()  # either solver factors float64 entries
+            self._factor = factor(K, rows.contiguous(), cols.contiguous(), values, MatrixType.COO)
         else:
             with quiet_csr():
                 diagonal = (A.coalesce() ** 2).sum(0).to_dense()
@@ -134,10 +144,16 @@ class SparseRidgeSolver:
         with quiet_csr():
             rhs = self.At_target @ Y[: self.target_rows]
         if self.method == "sparse":
-            W = torch.empty_like(rhs)
-            self._factor.solve(rhs.contiguous(), W)
-            return W
+            # cholespy takes C-contiguous (K, n) right-hand sides and solutions, on CUDA n <= CHOLESPY_CUDA_COLUMNS
+            blocks = [self._back_substitution(b.contiguous()) for b in rhs.split(CHOLESPY_CUDA_COLUMNS, dim=1)]
+            return blocks[0] if len(blocks) == 1 else torch.cat(blocks, 1)
         return self._cg(rhs)
+
+    def _back_substitution(self, rhs: Tensor) -> Tensor:
+        """The factor's solve of C-contiguous right-hand sides rhs (K, n), into a new C-contiguous tensor."""
+        W = torch.empty_like(rhs)
+        self._factor.solve(rhs, W)
+        return W
 
     def _cg(self, rhs: Tensor) -> Tensor:
         """Preconditioned CG, one system per column of rhs (K, n_out), warm-started from the last solve."""
