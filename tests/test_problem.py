@@ -5,6 +5,7 @@ import torch
 
 from torchgc.problem import ProblemShapeError
 from torchgc.solver import solve
+from torchgc.systems import build_problem
 
 from . import problems
 
@@ -65,6 +66,22 @@ def test_reward_gradients_closed_form_or_reverse_mode():
     wrong = dataclasses.replace(problem, terminal_reward_gradient=lambda y: 2 * problem.terminal_reward_gradient(y))
     with pytest.raises(ProblemShapeError, match="terminal_reward_gradient differs from the reverse-mode"):
         solve(wrong, basis)
+
+
+def test_reward_that_does_not_depend_on_x_has_gradient_zero():
+    # A point mass without obstacles: its state reward is a constant 0, which reverse mode cannot differentiate.
+    config = dict(goal=[1.0, 0.0], goal_weight=[[1.0, 0.0], [0.0, 1.0]], control_cost=[[1.0, 0.0], [0.0, 1.0]])
+    free = build_problem("point_mass", {**config, "obstacles": []})
+    x = torch.rand(20, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    t = torch.zeros(20, dtype=torch.float64)
+    free.check(x)  # compares the closed-form gradients against reverse mode
+    plain = dataclasses.replace(free, state_reward_gradient=None, terminal_reward_gradient=None)
+    grad_g, grad_g_T = plain.reward_gradients(t, x)
+    assert torch.equal(grad_g, torch.zeros_like(x))
+    torch.testing.assert_close(grad_g_T, free.terminal_reward_gradient(x), rtol=1e-12, atol=1e-12)
+    # ... and a reward that uses x only in a way without a gradient path: also 0
+    detached = dataclasses.replace(plain, state_reward=lambda t, y: y.detach().sum(-1))
+    assert torch.equal(detached.reward_gradients(t, x)[0], torch.zeros_like(x))
 
 
 def test_invalid_problem_parameters(lq):

@@ -184,7 +184,8 @@ class Problem:
 
     def reward_gradients(self, t: Tensor, x: Tensor) -> tuple[Tensor, Tensor]:
         """grad_x g_t(x) and grad_x g_T(x), each (B, d): the closed forms where given, else reverse mode
-        (the rewards are row-independent, so the gradient of their sum is the per-row gradient)."""
+        (the rewards are row-independent, so the gradient of their sum is the per-row gradient; a reward that
+        does not depend on x, such as a point mass's zero state reward without obstacles, has gradient 0)."""
         grads = [
             None if self.state_reward_gradient is None else self.state_reward_gradient(t, x),
             None if self.terminal_reward_gradient is None else self.terminal_reward_gradient(x),
@@ -193,7 +194,11 @@ class Problem:
         with torch.enable_grad():
             for i in (i for i, g in enumerate(grads) if g is None):
                 y = x.detach().requires_grad_(True)
-                grads[i] = torch.autograd.grad(rewards[i](y).sum(), y)[0]
+                total = rewards[i](y).sum()
+                if not total.requires_grad:  # a constant: autograd.grad would refuse it
+                    grads[i] = torch.zeros_like(x)
+                    continue
+                grads[i] = torch.autograd.grad(total, y, allow_unused=True, materialize_grads=True)[0]
         return grads[0], grads[1]
 
     def check(self, x: Tensor) -> None:
