@@ -99,3 +99,28 @@ def test_run_reports_both_methods_with_the_point_mass_figures(tmp_path, monkeypa
     # the search figure is the table of every pair's average reward
     image = figures["potential_field_search"].axes[0].images[0].get_array()
     assert image.shape == (4, 2) and float(-image.max()) == pytest.approx(float(table.min()), rel=1e-9)
+
+
+@pytest.mark.parametrize("d", [1, 3])
+def test_point_mass_in_another_dimension_runs_with_the_common_figures(tmp_path, monkeypatch, d):
+    # The point mass is defined in any dimension; its figures are maps of the plane and were drawn regardless,
+    # so a 3-D run failed after its solve and evaluation (exit 1, no policy file).
+    eye = [[float(i == j) for j in range(d)] for i in range(d)]
+    cfg = load_config(
+        ROOT / "configs" / "point_mass_u.yaml",
+        [
+            f"problem.goal={[1.0] * d}",
+            f"problem.goal_weight={eye}",
+            f"problem.control_cost={eye}",
+            f"problem.obstacles=[{{start: {[0.0] * d}, alpha: 10.0, covariance: {eye}}}]",
+            "problem.horizon=0.1",
+            f"solver.centres={{low: {[-1.0] * d}, high: {[2.0] * d}, grid: {[3] * d}}}",
+            f"solver.precision={eye}",
+            f"evaluation.starts={{low: {[-1.0] * d}, high: {[2.0] * d}, grid: {[2] * d}}}",
+            "methods={}",
+        ],
+    )
+    metrics, figures = run_capturing_figures(cfg, tmp_path / "run", monkeypatch)
+    assert metrics["status"] == "ok" and (tmp_path / "run" / "policy.pt2").is_file()
+    assert "reached_fraction" in metrics["methods"]["gradient_collocation"]
+    assert set(figures) == {"fit_diagnostics"}

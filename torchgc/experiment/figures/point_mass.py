@@ -196,6 +196,9 @@ def moving_gif(ctx: RunContext, results: dict[str, MethodResult], path) -> None:
 
 
 def figures(ctx: RunContext, results: dict[str, MethodResult]) -> dict[str, Figure]:
+    """The maps of the plane above; none for a point mass in another dimension (it gets the common figures)."""
+    if ctx.problem.state_dim != 2:
+        return {}
     x1, x2, pts = _window(ctx, RESOLUTION)
     g = _reward_at(ctx, 0.0, pts, RESOLUTION)
     goal = ctx.system_config.goal
