@@ -42,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--ray-address", metavar="ADDRESS", help="join this Ray cluster instead of a local instance")
     parser.add_argument("overrides", nargs="*", help="dotted config overrides, e.g. solver.ridge=1e-10")
-    args = parser.parse_args(argv)
+    args = parser.parse_intermixed_args(argv)  # overrides may come before and after the options
     if args.ray_address is not None:
         from torchgc.experiment.sweep import ray_available
 
