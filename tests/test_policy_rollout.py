@@ -63,6 +63,20 @@ def test_rollout_is_explicit_euler_with_left_point_rewards(lq_solution):
     assert torch.allclose(traj.states[-1], x) and torch.allclose(traj.returns, total)
 
 
+def test_outside_fraction_counts_the_states_with_a_coordinate_outside_the_box():
+    from torchgc.rollout import Evaluation, Trajectories
+
+    f64 = dict(dtype=torch.float64)
+    states = torch.zeros(3, 2, 2, **f64)  # (N + 1, B, d)
+    states[1, 0] = torch.tensor([1.5, 0.0])  # above the box in x1
+    states[2, 1] = torch.tensor([0.0, -1.0])  # on its lower face in x2: inside
+    states[2, 0] = torch.tensor([-2.0, 3.0])  # outside in both: counted once
+    ev = Evaluation(
+        0.0, 0.0, torch.zeros(1, 2, **f64), Trajectories(states, states[1:, :, :1], torch.zeros(2, **f64)), 0.0
+    )
+    assert ev.outside_fraction(torch.tensor([-1.0, -1.0], **f64), torch.tensor([1.0, 1.0], **f64)) == 2 / 6
+
+
 def test_noisy_evaluation_is_seeded_and_reports_its_standard_error():
     _, problem, _, starts = problems.lqr(horizon=0.2, C=[[0.5], [0.5]])
     zero = lambda t, x: x.new_zeros(x.shape[0], 1)

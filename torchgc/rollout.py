@@ -52,6 +52,13 @@ class Evaluation:
     def final_states(self) -> Tensor:
         return self.trajectories.states[-1]
 
+    def outside_fraction(self, low: Tensor, high: Tensor) -> float:
+        """The share of the trajectories' states (every step, draw and start) with a coordinate outside the box
+        [low, high] (each (d,)): where a policy fitted or gridded on that box is extrapolated."""
+        states = self.trajectories.states
+        low, high = low.to(states), high.to(states)
+        return float(((states < low) | (states > high)).any(-1).to(states.dtype).mean())
+
 
 def rollout(
     problem: Problem,

@@ -191,6 +191,8 @@ def run(cfg: DictConfig, run_dir: str | Path, progress: bool = True) -> dict[str
                 "effective_rank": solution.effective_rank,
                 "n_parameters": solution.n_parameters,
                 "max_residual": float(solution.diagnostics["residual"].max()),
+                # where the trajectories leave the fitted region, the policy is the model's extrapolation
+                "outside_fraction": ev.outside_fraction(*solution.collocation_points.aminmax(dim=0)),
             },
             ev,
             solution.policy,

@@ -79,9 +79,7 @@ def run(ctx: RunContext, config: Config) -> MethodResult:
     p = ctx.problem
     dp, (low, high, n) = solve(ctx, p, config)
     ev = evaluate(p, dp.policy, ctx.starts, ctx.samples, ctx.seed)
-    states = ev.trajectories.states
-    lo_t, hi_t = torch.tensor(low).to(states), torch.tensor(high).to(states)
-    outside = ((states < lo_t) | (states > hi_t)).any(-1).to(states.dtype).mean()
+    box = [torch.tensor(bound, dtype=torch.float64) for bound in (low, high)]
     metrics = {
         "avg_reward": ev.avg_reward,
         "stderr": ev.stderr,
@@ -89,7 +87,7 @@ def run(ctx: RunContext, config: Config) -> MethodResult:
         "eval_seconds": ev.seconds,
         "grid": {"low": low, "high": high, "n": n},
         # extrapolated states: the reference is only as good as its grid covers the trajectories
-        "outside_fraction": float(outside),
+        "outside_fraction": ev.outside_fraction(*box),
         "gap": {name: ev.avg_reward - r.metrics["avg_reward"] for name, r in ctx.results.items()},
     }
     return MethodResult(metrics, ev, dp.policy)
