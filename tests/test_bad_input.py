@@ -224,6 +224,9 @@ CONFIG_CASES = [
     ("pm.yaml", ["methods.grid_dp={}", "problem.diffusion=[[0.1],[0.1]]"], "methods.grid_dp"),
     ("pendulum.yaml", ["problem.inertia=0"], "problem.inertia"),
     ("pendulum.yaml", ["problem.friction=.nan"], "problem.friction"),
+    ("pendulum.yaml", ["problem.friction=-0.1"], "problem.friction"),
+    ("pendulum.yaml", ["problem.mass=0"], "problem.mass"),
+    ("pendulum.yaml", ["problem.length=-1"], "problem.length"),
     ("pendulum.yaml", ["problem.control_cost=-1"], "problem.control_cost"),
     ("pendulum.yaml", ["problem.angle_weight=-1"], "problem.angle_weight"),
 ]

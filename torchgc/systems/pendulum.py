@@ -43,10 +43,11 @@ class Config:
 
 
 def build(config: Config, dtype=torch.float64, device="cpu") -> Problem:
-    for key in ("mass", "length", "gravity", "friction", "goal_angle"):
-        scalar(f"problem.{key}", getattr(config, key))
-    scalar("problem.inertia", config.inertia, 0.0)
-    scalar("problem.control_cost", config.control_cost, 0.0)
+    scalar("problem.goal_angle", config.goal_angle)
+    for key in ("inertia", "mass", "length", "control_cost"):  # physical sizes
+        scalar(f"problem.{key}", getattr(config, key), 0.0)
+    for key in ("gravity", "friction"):  # magnitudes: negative friction would feed energy in
+        scalar(f"problem.{key}", getattr(config, key), 0.0, strict=False)
     for key in ("angle_weight", "speed_weight"):  # penalties
         scalar(f"problem.{key}", getattr(config, key), 0.0, strict=False)
     f = dict(dtype=dtype, device=device)
