@@ -254,8 +254,9 @@ CLI_CASES = [
     (["--config", "{ws}/problem.yaml"], "'problem'"),
     (["--config", "{ws}/lq.yaml", "--run-dir", "{ws}/afile"], "--run-dir"),
     (["--config", "{ws}/lq.yaml", "--run-dir", "{ws}/earlier"], "not empty"),
-    # overrides on both sides of an option are all read (the later one here is the mistake)
-    (["--config", "{ws}/lq.yaml", "problem.horizon=0.2", "--run-dir", "{ws}/x", "problem.dt=0.03"], "problem.dt"),
+    # overrides on both sides of an option are all read: the message quotes both (argparse's "unrecognized
+    # arguments: problem.dt=0.03" would name the key too)
+    (["--config", "{ws}/lq.yaml", "problem.horizon=0.2", "--run-dir", "{ws}/x", "problem.dt=0.03"], "0.2 / 0.03"),
     (["--evaluate", "{ws}/earlier", "--config", "{ws}/lq.yaml"], "--config"),
     (["--evaluate", "{ws}/earlier", "evaluation.samples=3"], "overrides"),
     (["--evaluate", "{ws}/earlier", "--run-dir", "{ws}/x"], "--run-dir"),

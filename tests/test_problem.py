@@ -79,9 +79,13 @@ def test_reward_that_does_not_depend_on_x_has_gradient_zero():
     grad_g, grad_g_T = plain.reward_gradients(t, x)
     assert torch.equal(grad_g, torch.zeros_like(x))
     torch.testing.assert_close(grad_g_T, free.terminal_reward_gradient(x), rtol=1e-12, atol=1e-12)
-    # ... and a reward that uses x only in a way without a gradient path: also 0
+    # ... a reward that uses x only in a way without a gradient path: also 0
     detached = dataclasses.replace(plain, state_reward=lambda t, y: y.detach().sum(-1))
     assert torch.equal(detached.reward_gradients(t, x)[0], torch.zeros_like(x))
+    # ... and one that has a gradient path, through a parameter, but none to x (autograd's unused input)
+    weight = torch.tensor(2.0, dtype=torch.float64, requires_grad=True)
+    unused = dataclasses.replace(plain, state_reward=lambda t, y: weight * y.new_ones(y.shape[0]))
+    assert torch.equal(unused.reward_gradients(t, x)[0], torch.zeros_like(x))
 
 
 def test_invalid_problem_parameters(lq):
