@@ -192,6 +192,7 @@ def run(cfg: DictConfig, run_dir: str | Path, progress: bool = True) -> dict[str
                 "n_parameters": solution.n_parameters,
                 "max_residual": float(solution.diagnostics["residual"].max()),
                 # where the trajectories leave the fitted region, the policy is the model's extrapolation
+                # (or, with solver.clamp_to_domain, its value on the box's boundary)
                 "outside_fraction": ev.outside_fraction(*solution.collocation_points.aminmax(dim=0)),
             },
             ev,
