@@ -30,7 +30,7 @@ PATHS = {
     "cg": ("point_mass_u", ["solver.truncation=1e-4", "solver.linear_solver=cg"]),
     "dense_stack": ("pendulum", ["solver.precision=[[4.5,0.5],[0.5,7.2]]"]),  # not diagonal: no separable products
     "semi_lagrangian": ("lqr", ["solver.targets=semi_lagrangian"]),
-    "value_collocation": ("lqr", ["solver.method=value_collocation_derivatives"]),
+    "value_collocation_derivatives": ("lqr", ["solver.method=value_collocation_derivatives"]),
     "lstsq": ("lqr", ["solver.factorization=lstsq"]),
 }
 
