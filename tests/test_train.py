@@ -40,6 +40,7 @@ def test_train_writes_a_complete_run(tmp_path):
     assert gc["solve_seconds"] > 0 and gc["eval_seconds"] > 0
     assert 0 < gc["outside_fraction"] < 1 / 7 and "of its trajectory states lie outside" in out.stdout
     assert [row["grid"] for row in metrics["sweep"]] == [[5, 5], [9, 9]]
+    assert all(0 < row["outside_fraction"] < 1 / 7 for row in metrics["sweep"])  # the sweep's boxes are the same
     for name in ("config.yaml", "policy.pt", "fit_diagnostics.png", "trajectories.png"):
         assert (run_dir / name).is_file(), name
     events = EventAccumulator(str(run_dir), size_guidance=STORE_EVERYTHING_SIZE_GUIDANCE)

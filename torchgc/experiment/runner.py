@@ -87,6 +87,7 @@ def _sweep(ctx: RunContext, dtype, dev) -> list[dict[str, Any]]:
                 solve_seconds=sol.solve_seconds,
                 eval_seconds=ev.seconds,
                 condition_number=sol.condition_number,
+                outside_fraction=ev.outside_fraction(*sol.collocation_points.aminmax(dim=0)),
                 diverged=False,
             )
             ctx.writer.add_scalar("sweep/avg_reward", ev.avg_reward, n)
