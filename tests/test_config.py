@@ -106,3 +106,23 @@ def test_an_empty_mapping_override_empties_the_mapping():
     with pytest.raises(ConfigError, match="inside a list"):
         load_config(ROOT / "configs" / "point_mass_u.yaml", ["problem.obstacles.0={}"])
     assert load_config(LQR, ["solver.ridge=${solver.truncation}"]).solver.ridge == 0.0  # interpolations still load
+
+
+def test_clamp_to_domain_holds_the_policy_at_the_collocation_box():
+    # solver.clamp_to_domain: outside the points' box (Solution.domain) the policy reads its model at the clamped
+    # state; inside it is the unclamped policy
+    from torchgc.experiment.build import solve_config
+    from torchgc.experiment.validate import validate
+
+    tiny = ["problem.horizon=0.05", "solver.centres.grid=[5,5]", "methods={}"]
+    solved = []
+    for clamp in ("false", "true"):
+        checked = validate(load_config(LQR, [*tiny, f"solver.clamp_to_domain={clamp}"]))
+        ctx = checked.context
+        solved.append(solve_config(ctx.cfg, ctx.problem, checked.basis, checked.points))
+    free, clamped = solved
+    low, high = clamped.domain
+    x = torch.tensor([[0.5, -0.3], [3.0, -0.3], [-4.0, 5.0]], dtype=torch.float64)
+    t = torch.zeros(3, dtype=torch.float64)
+    torch.testing.assert_close(clamped.policy(t, x), free.policy(t, torch.maximum(torch.minimum(x, high), low)))
+    assert not torch.allclose(clamped.policy(t, x)[1:], free.policy(t, x)[1:])

@@ -19,19 +19,15 @@ def train(*args, cwd=ROOT):
     )
 
 
+def train_lqr(run_dir, *overrides):
+    return train("--config", "configs/lqr.yaml", "--run-dir", str(run_dir), *overrides)
+
+
 def test_train_writes_a_complete_run(tmp_path):
     run_dir = tmp_path / "run"
     # the starts' first column lies beyond the centres' box (x1 = -2): GC's policy is extrapolated there (exactly on
     # LQ, whose field is linear), and the run reports the share of such states
-    out = train(
-        "--config",
-        "configs/lqr.yaml",
-        "--run-dir",
-        str(run_dir),
-        "problem.horizon=0.5",
-        "solver.sweep=[5,9]",
-        "evaluation.starts.low=[-2.5,-1.5]",
-    )
+    out = train_lqr(run_dir, "problem.horizon=0.5", "solver.sweep=[5,9]", "evaluation.starts.low=[-2.5,-1.5]")
     assert out.returncode == 0, out.stderr
     metrics = json.loads((run_dir / "metrics.json").read_text())
     gc, ric = metrics["methods"]["gradient_collocation"], metrics["methods"]["riccati"]
@@ -54,20 +50,14 @@ def test_train_writes_a_complete_run(tmp_path):
     again = train("--evaluate", str(run_dir))
     assert again.returncode == 0 and "matches" in again.stdout, again.stdout + again.stderr
     # never overwrite a run
-    again = train("--config", "configs/lqr.yaml", "--run-dir", str(run_dir))
+    again = train_lqr(run_dir)
     assert again.returncode == 2 and "not empty" in again.stderr
 
 
 def test_train_reports_divergence_and_writes_no_result(tmp_path):
     run_dir = tmp_path / "run"
-    out = train(
-        "--config",
-        "configs/lqr.yaml",
-        "--run-dir",
-        str(run_dir),
-        "problem.horizon=0.5",
-        "solver.max_residual=1e-300",  # no fit meets it: the pass fails at its first step
-    )
+    # no fit meets solver.max_residual=1e-300: the pass fails at its first step
+    out = train_lqr(run_dir, "problem.horizon=0.5", "solver.max_residual=1e-300")
     assert out.returncode == 3 and "failed at step" in out.stderr
     metrics = json.loads((run_dir / "metrics.json").read_text())
     assert metrics["status"] == "failed" and "avg_reward" not in json.dumps(metrics)
@@ -75,5 +65,5 @@ def test_train_reports_divergence_and_writes_no_result(tmp_path):
 
 
 def test_train_rejects_a_config_typo(tmp_path):
-    out = train("--config", "configs/lqr.yaml", "--run-dir", str(tmp_path / "r"), "evaluation.sampels=3")
+    out = train_lqr(tmp_path / "r", "evaluation.sampels=3")
     assert out.returncode == 2 and "evaluation.sampels" in out.stderr

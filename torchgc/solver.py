@@ -75,6 +75,12 @@ class Solution:
     method: str = "gradient_collocation"
     policies: list[MixturePolicy] = field(default_factory=list)
 
+    @property
+    def domain(self) -> tuple[Tensor, Tensor]:
+        """The box of the collocation points, (low, high) each (d,): the region the fit covers, outside which the
+        policy is the model's extrapolation."""
+        return self.collocation_points.amin(0), self.collocation_points.amax(0)
+
 
 def solve(
     problem: Problem,

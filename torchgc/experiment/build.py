@@ -75,5 +75,5 @@ def solve_config(
     solution = solve(solver_problem(cfg, problem), basis, points, solver_settings(s), callback, method=s.method)
     if s.clamp_to_domain:
         for policy in solution.policies:  # one per goal; solution.policy is the first
-            policy.clamp_to(points.amin(0), points.amax(0))
+            policy.clamp_to(*solution.domain)
     return solution

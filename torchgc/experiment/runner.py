@@ -87,7 +87,7 @@ def _sweep(ctx: RunContext, dtype, dev) -> list[dict[str, Any]]:
                 solve_seconds=sol.solve_seconds,
                 eval_seconds=ev.seconds,
                 condition_number=sol.condition_number,
-                outside_fraction=ev.outside_fraction(*sol.collocation_points.aminmax(dim=0)),
+                outside_fraction=ev.outside_fraction(*sol.domain),
                 diverged=False,
             )
             ctx.writer.add_scalar("sweep/avg_reward", ev.avg_reward, n)
@@ -194,7 +194,7 @@ def run(cfg: DictConfig, run_dir: str | Path, progress: bool = True) -> dict[str
                 "max_residual": float(solution.diagnostics["residual"].max()),
                 # where the trajectories leave the fitted region, the policy is the model's extrapolation
                 # (or, with solver.clamp_to_domain, its value on the box's boundary)
-                "outside_fraction": ev.outside_fraction(*solution.collocation_points.aminmax(dim=0)),
+                "outside_fraction": ev.outside_fraction(*solution.domain),
             },
             ev,
             solution.policy,
