@@ -183,23 +183,20 @@ class Problem:
         return self.state_reward(t, x) - 0.5 * ((u @ self.control_cost) * u).sum(-1)
 
     def reward_gradients(self, t: Tensor, x: Tensor) -> tuple[Tensor, Tensor]:
-        """grad_x g_t(x) and grad_x g_T(x), each (B, d): the closed forms where given, else reverse mode
-        (the rewards are row-independent, so the gradient of their sum is the per-row gradient; a reward that
-        does not depend on x, such as a point mass's zero state reward without obstacles, has gradient 0)."""
-        grads = [
-            None if self.state_reward_gradient is None else self.state_reward_gradient(t, x),
-            None if self.terminal_reward_gradient is None else self.terminal_reward_gradient(x),
-        ]
-        rewards = (lambda y: self.state_reward(t, y), self.terminal_reward)
-        with torch.enable_grad():
-            for i in (i for i, g in enumerate(grads) if g is None):
-                y = x.detach().requires_grad_(True)
-                total = rewards[i](y).sum()
-                if not total.requires_grad:  # a constant: autograd.grad would refuse it
-                    grads[i] = torch.zeros_like(x)
-                    continue
-                grads[i] = torch.autograd.grad(total, y, allow_unused=True, materialize_grads=True)[0]
-        return grads[0], grads[1]
+        """grad_x g_t(x) and grad_x g_T(x), each (B, d)."""
+        return self.state_reward_grad(t, x), self.terminal_reward_grad(x)
+
+    def state_reward_grad(self, t: Tensor, x: Tensor) -> Tensor:
+        """grad_x g_t(x), (B, d): the closed form where given, else reverse mode."""
+        if self.state_reward_gradient is not None:
+            return self.state_reward_gradient(t, x)
+        return _row_gradient(lambda y: self.state_reward(t, y), x)
+
+    def terminal_reward_grad(self, x: Tensor) -> Tensor:
+        """grad_x g_T(x), (B, d): the closed form where given, else reverse mode."""
+        if self.terminal_reward_gradient is not None:
+            return self.terminal_reward_gradient(x)
+        return _row_gradient(self.terminal_reward, x)
 
     def check(self, x: Tensor) -> None:
         """Evaluate every callable on the batch ``x`` and raise ProblemShapeError naming the first callable
@@ -282,3 +279,14 @@ class Problem:
 def time_grid(problem: Problem) -> Tensor:
     """t_n = n dt for n = 0..N, shape (N+1,)."""
     return torch.arange(problem.n_steps + 1, dtype=problem.dtype, device=problem.device) * problem.dt
+
+
+def _row_gradient(reward: Callable[[Tensor], Tensor], x: Tensor) -> Tensor:
+    """Per-row gradient of a row-independent reward (B,) by reverse mode: the gradient of the rows' sum. A reward
+    that does not depend on x (a point mass's zero state reward without obstacles) has gradient 0."""
+    with torch.enable_grad():
+        y = x.detach().requires_grad_(True)
+        total = reward(y).sum()
+        if not total.requires_grad:  # a constant: autograd.grad would refuse it
+            return torch.zeros_like(x)
+        return torch.autograd.grad(total, y, allow_unused=True, materialize_grads=True)[0]

@@ -36,7 +36,9 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -160,11 +162,43 @@ class ILQRResult:
         return TrackingController(self.problem, self.controls, self.states, self.gains)
 
 
-def _derivatives(problem: Problem, X: Tensor, U: Tensor) -> tuple[Tensor, ...]:
+class _Derivatives(NamedTuple):
+    """The expansion of dynamics and cost along B trajectories (the shapes of the module's notation)."""
+
+    fx: Tensor  # (N, B, d, d)
+    fu: Tensor  # (N, B, d, m)
+    lx: Tensor  # (N, B, d)
+    lxx: Tensor  # (N, B, d, d)
+    VxT: Tensor  # (B, d)
+    VxxT: Tensor  # (B, d, d)
+    w: Tensor  # (N, B, 1)
+
+    def take(self, idx: Tensor) -> _Derivatives:
+        """The expansion of the trajectories ``idx`` only."""
+        return _Derivatives(*(v[:, idx] for v in self[:4]), self.VxT[idx], self.VxxT[idx], self.w[:, idx])
+
+
+def hessian_of(gradient: Callable[[Tensor], Tensor], x: Tensor) -> Tensor:
+    """Per-row Hessians (B, d, d) of a function whose per-row gradient is ``gradient``: (B, d) -> (B, d), by
+    central differences of that gradient, all 2d shifted copies of x in one call, stacked copy-major (rows
+    k B .. (k+1) B - 1 are copy k), so a gradient whose rows carry a time can tile its times. The step
+    eps^(1/3) (1 + |x_j|) balances truncation against rounding; on a quadratic the difference is exact up to
+    rounding. Nested automatic differentiation is several times slower and cannot run through a gradient that
+    is itself computed by reverse mode."""
+    B, d = x.shape
+    h = torch.finfo(x.dtype).eps ** (1 / 3) * (1 + x.abs())  # (B, d)
+    shift = torch.diag_embed(h).movedim(1, 0)  # (d, B, d): copy j shifts coordinate j
+    g = gradient(torch.cat([x + shift, x - shift]).reshape(2 * d * B, d)).reshape(2, d, B, d)
+    H = ((g[0] - g[1]) / (2 * h.T[..., None])).permute(1, 2, 0)  # H[b, :, j] = d gradient / d x_j
+    return 0.5 * (H + H.mT)
+
+
+def _derivatives(problem: Problem, X: Tensor, U: Tensor) -> _Derivatives:
     """fx, fu, lx, lxx along the trajectory and the terminal cost's gradient and Hessian.
 
     All N steps are one batch of N*B rows: the problem's callables are row-independent, so ``jet`` gives every
-    per-row derivative at once.
+    per-row derivative at once. The rewards' Hessians are central differences of their gradients
+    (``hessian_of``; the gradients are closed forms where the problem has them).
     """
     N, B, d = X.shape[0] - 1, X.shape[1], X.shape[2]
     m = U.shape[-1]
@@ -177,27 +211,64 @@ def _derivatives(problem: Problem, X: Tensor, U: Tensor) -> tuple[Tensor, ...]:
     def step(y: Tensor) -> Tensor:
         return y + dt * (problem.drift(y) + (problem.control_matrix(y) @ u.unsqueeze(-1)).squeeze(-1))
 
+    def state_gradient(y: Tensor) -> Tensor:
+        return problem.state_reward_grad(t.repeat(y.shape[0] // t.shape[0]), y)
+
     fx = jet(step, x, 1)[1]
     fu = dt * problem.control_matrix(x)
-    _, g1, g2 = jet(lambda y: problem.state_reward(t, y), x, 2)
-    lx = -w * dt * g1
-    lxx = -(w * dt)[..., None] * g2
+    lx = -w * dt * state_gradient(x)
+    lxx = -(w * dt)[..., None] * hessian_of(state_gradient, x)
     wT = problem.discount_factor(X.new_full((B,), problem.horizon))[:, None]
-    _, gT1, gT2 = jet(problem.terminal_reward, X[-1], 2)
-    shape = (N, B)
-    return (
-        fx.reshape(*shape, d, d),
-        fu.reshape(*shape, d, m),
-        lx.reshape(*shape, d),
-        lxx.reshape(*shape, d, d),
-        -wT * gT1,
-        -wT[..., None] * gT2,
+    return _Derivatives(
+        fx.reshape(N, B, d, d),
+        fu.reshape(N, B, d, m),
+        lx.reshape(N, B, d),
+        lxx.reshape(N, B, d, d),
+        -wT * problem.terminal_reward_grad(X[-1]),
+        -wT[..., None] * hessian_of(problem.terminal_reward_grad, X[-1]),
         w.reshape(N, B, 1),
     )
 
 
+# Up to this many controls the backward pass factors Quu by hand (a few whole-batch operations per entry);
+# LAPACK's batched Cholesky and solve cost far more than that on a batch of tiny matrices.
+_SMALL = 4
+
+
+def _cholesky(A: Tensor) -> tuple[Tensor, Tensor]:
+    """Cholesky factors L (B, m, m) of a batch of symmetric matrices, and a (B,) flag: not positive definite
+    (the factor of such a row is meaningless, but finite)."""
+    m = A.shape[-1]
+    if m > _SMALL:
+        L, info = torch.linalg.cholesky_ex(A)
+        return L, info != 0
+    L = torch.zeros_like(A)
+    failed = torch.zeros(A.shape[0], dtype=torch.bool, device=A.device)
+    for j in range(m):
+        s = A[:, j, j] - (L[:, j, :j] ** 2).sum(-1)
+        failed |= ~(s > 0)  # NaN included
+        L[:, j, j] = torch.where(s > 0, s, torch.ones_like(s)).sqrt()
+        for i in range(j + 1, m):
+            L[:, i, j] = (A[:, i, j] - (L[:, i, :j] * L[:, j, :j]).sum(-1)) / L[:, j, j]
+    return L, failed
+
+
+def _cholesky_solve(R: Tensor, L: Tensor) -> Tensor:
+    """X with L L' X = R for R (B, m, c), by forward and back substitution."""
+    m = L.shape[-1]
+    if m > _SMALL:
+        return torch.cholesky_solve(R, L)
+    Y = torch.empty_like(R)
+    for i in range(m):
+        Y[:, i] = (R[:, i] - (L[:, i, :i, None] * Y[:, :i]).sum(1)) / L[:, i, i, None]
+    X = torch.empty_like(R)
+    for i in range(m - 1, -1, -1):
+        X[:, i] = (Y[:, i] - (L[:, i + 1 :, i, None] * X[:, i + 1 :]).sum(1)) / L[:, i, i, None]
+    return X
+
+
 def _backward(
-    problem: Problem, U: Tensor, derivs: tuple[Tensor, ...], mu: Tensor
+    problem: Problem, U: Tensor, derivs: _Derivatives, mu: Tensor
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """k (N, B, m), K (N, B, m, d), dV1 (B,), dV2 (B,) and a (B,) flag: Quu + mu s I was not positive definite
     at some step (those starts' k, K are meaningless).
@@ -228,12 +299,9 @@ def _backward(
         Qzz = lzz[n] + fzT[n] @ Vxx @ fz[n]  # (B, d+m, d+m)
         Qx, Qu = Qz[:, :d], Qz[:, d:]
         Qxx, Qux, Quu = Qzz[:, :d, :d], Qzz[:, d:, :d], Qzz[:, d:, d:]
-        L, info = torch.linalg.cholesky_ex(Quu + reg)
-        bad = info != 0
+        L, bad = _cholesky(Quu + reg)
         failed |= bad
-        # Solve with identity in place of the failed factors, so one bad start cannot poison the batch.
-        L = torch.where(bad[:, None, None], eye, L)
-        S = -torch.cholesky_solve(torch.cat([Qu, Qux], dim=-1), L)  # (B, m, 1+d) = [k | K]
+        S = -_cholesky_solve(torch.cat([Qu, Qux], dim=-1), L)  # (B, m, 1+d) = [k | K]
         sol[n] = S
         KT = S[..., 1:].mT
         QuuS = Quu @ S
@@ -260,52 +328,112 @@ class _Step:
     stalled: Tensor  # mu went past mu_max
 
 
+def _regularised_backward(
+    problem: Problem, U: Tensor, derivs: _Derivatives, mu: Tensor, settings: ILQRSettings
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """k, K, dV1, dV2 as ``_backward``, with mu raised per start until Quu + mu s I is positive definite at every
+    step; returns them, the final mu and a (b,) flag: the start gave up at mu_max. Only the starts that failed
+    are passed again."""
+    b = U.shape[1]
+    k, K, dV1, dV2, failed = _backward(problem, U, derivs, mu)
+    mu = mu.clone()
+    stalled = torch.zeros(b, dtype=torch.bool, device=U.device)
+    todo = torch.nonzero(failed).squeeze(1)
+    while todo.numel():
+        mu[todo] = torch.clamp_min(mu[todo] * settings.mu_factor, settings.mu_min)
+        stalled[todo] = mu[todo] > settings.mu_max
+        todo = todo[~stalled[todo]]
+        if not todo.numel():
+            break
+        k[:, todo], K[:, todo], dV1[todo], dV2[todo], failed = _backward(
+            problem, U[:, todo], derivs.take(todo), mu[todo]
+        )
+        todo = todo[failed]
+    return k, K, dV1, dV2, mu, stalled
+
+
+def _line_search(
+    problem: Problem,
+    starts: Tensor,
+    X: Tensor,
+    U: Tensor,
+    k: Tensor,
+    K: Tensor,
+    J: Tensor,
+    dV1: Tensor,
+    dV2: Tensor,
+    settings: ILQRSettings,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Per start the largest alpha in 1, 1/2, ... whose actual decrease is at least ``armijo`` times the predicted
+    alpha dV1 + alpha^2 dV2: (accepted (b,), states, controls, cost) of the accepted trials (the inputs where
+    none was). alpha = 1 is tried first for every start; only the starts it fails try the smaller steps, all of
+    them in one batch of rollouts (row a*b' + i is start i with step alphas[a])."""
+    N, b, m = U.shape
+    all_alphas = 0.5 ** torch.arange(settings.line_search_steps, dtype=U.dtype, device=U.device)
+    accepted = torch.zeros(b, dtype=torch.bool, device=U.device)
+    X, U, J = X.clone(), U.clone(), J.clone()
+    todo = torch.arange(b, device=U.device)
+    for alphas in (all_alphas[:1], all_alphas[1:]):
+        A, c = alphas.shape[0], todo.numel()
+        if A == 0 or c == 0:
+            break
+        U_try = U[:, todo].unsqueeze(0) + alphas[:, None, None, None] * k[:, todo].unsqueeze(0)
+        U_try = U_try.transpose(0, 1).reshape(N, A * c, m)
+        controller = TrackingController(problem, U_try, X[:, todo].repeat(1, A, 1), K[:, todo].repeat(1, A, 1, 1))
+        trial = rollout(problem, controller, starts[todo].repeat(A, 1))
+        J_try = -trial.returns.reshape(A, c)
+        predicted = -(alphas[:, None] * dV1[todo] + alphas[:, None] ** 2 * dV2[todo])  # (A, c), positive
+        accept = ((J[todo] - J_try) >= settings.armijo * predicted) & torch.isfinite(J_try)
+        ok = accept.any(dim=0)
+        first = torch.argmax(accept.to(torch.int8), dim=0)  # the largest accepted alpha per start
+        rows = (first * c + torch.arange(c, device=U.device))[ok]
+        hit = todo[ok]
+        X[:, hit], U[:, hit], J[hit] = trial.states[:, rows], trial.controls[:, rows], J_try[first[ok], ok]
+        accepted[hit] = True
+        todo = todo[~ok]
+    return accepted, X, U, J
+
+
 def _iterate(
     problem: Problem, starts: Tensor, X: Tensor, U: Tensor, K: Tensor, J: Tensor, mu: Tensor, settings: ILQRSettings
 ) -> _Step:
     """One backward pass and line search for the starts (b,) still running."""
-    N, b, m = U.shape
-    zeros = torch.zeros(b, dtype=torch.bool, device=U.device)
     threshold = settings.tolerance * (1.0 + J.abs())
     derivs = _derivatives(problem, X, U)
-    # Raise mu until Quu is positive definite for every start, or the start gives up at mu_max.
-    stalled = zeros
-    while True:
-        k, K_new, dV1, dV2, failed = _backward(problem, U, derivs, mu)
-        failed &= ~stalled
-        if not failed.any():
-            break
-        mu = torch.where(failed, torch.clamp_min(mu * settings.mu_factor, settings.mu_min), mu)
-        stalled = stalled | (failed & (mu > settings.mu_max))
+    k, K_new, dV1, dV2, mu, stalled = _regularised_backward(problem, U, derivs, mu, settings)
     K = torch.where(stalled[None, :, None, None], K, K_new)
     # dV1 = sum k'Qu < 0 is the model's first-order decrease: nothing left to gain means converged.
     converged = ~stalled & (-(dV1 + dV2) < threshold)
-    searching = ~(stalled | converged)
-
-    # Every line-search step in one batch of A*b rows: row a*b + i is start i with step alphas[a].
-    alphas = 0.5 ** torch.arange(settings.line_search_steps, dtype=U.dtype, device=U.device)  # (A,)
-    A = alphas.shape[0]
-    U_try = (U.unsqueeze(0) + alphas[:, None, None, None] * k.unsqueeze(0)).transpose(0, 1).reshape(N, A * b, m)
-    controller = TrackingController(problem, U_try, X.repeat(1, A, 1), K_new.repeat(1, A, 1, 1))
-    trial = rollout(problem, controller, starts.repeat(A, 1))
-    J_try = -trial.returns.reshape(A, b)
-    predicted = -(alphas[:, None] * dV1 + alphas[:, None] ** 2 * dV2)  # (A, b), positive
-    accept = ((J - J_try) >= settings.armijo * predicted) & torch.isfinite(J_try)
-    accepted = accept.any(dim=0) & searching
-    first = torch.argmax(accept.to(torch.int8), dim=0)  # the largest accepted alpha per start
-    cols = torch.arange(b, device=U.device)
-    rows = first * b + cols
-    J_new = torch.where(accepted, J_try[first, cols], J)
+    searching = torch.nonzero(~(stalled | converged)).squeeze(1)
+    accepted = torch.zeros_like(converged)
+    X_new, U_new, J_new = X.clone(), U.clone(), J.clone()
+    if searching.numel():
+        ok, Xs, Us, Js = _line_search(
+            problem,
+            starts[searching],
+            X[:, searching],
+            U[:, searching],
+            k[:, searching],
+            K_new[:, searching],
+            J[searching],
+            dV1[searching],
+            dV2[searching],
+            settings,
+        )
+        accepted[searching] = ok
+        X_new[:, searching], U_new[:, searching], J_new[searching] = Xs, Us, Js
     converged |= accepted & (J - J_new < threshold)
     # Success relaxes the regularisation towards Gauss-Newton; failure stiffens it.
     relaxed = mu / settings.mu_factor
     relaxed = torch.where(relaxed < settings.mu_min, torch.zeros_like(relaxed), relaxed)
     stiffened = torch.clamp_min(mu * settings.mu_factor, settings.mu_min)
-    mu = torch.where(accepted, relaxed, torch.where(searching, stiffened, mu))
-    stalled |= searching & ~accepted & (mu > settings.mu_max)
+    is_searching = torch.zeros_like(converged)
+    is_searching[searching] = True
+    mu = torch.where(accepted, relaxed, torch.where(is_searching, stiffened, mu))
+    stalled |= is_searching & ~accepted & (mu > settings.mu_max)
     return _Step(
-        states=torch.where(accepted[None, :, None], trial.states[:, rows], X),
-        controls=torch.where(accepted[None, :, None], trial.controls[:, rows], U),
+        states=X_new,
+        controls=U_new,
         gains=K,
         cost=J_new,
         mu=mu,

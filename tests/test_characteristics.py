@@ -1,0 +1,132 @@
+"""Refinement by optimal characteristics: costates against finite differences of the return, the gradient refit
+against the discrete-time Riccati solution, the exchange placing a moving decision boundary (closed form), the
+trajectory-library policy against its export, and data starts apart from the evaluation starts."""
+
+import math
+
+import pytest
+import torch
+
+from torchgc import MixtureBasis, grid
+from torchgc.baselines.ilqr import ILQRSettings, TrackingController, ilqr
+from torchgc.characteristics import CharacteristicsSettings, costates, data_starts, optimal_characteristics
+from torchgc.export import export_policy, load_exported
+from torchgc.refine import RefineSettings, refine, refit_gradient_policy
+from torchgc.rollout import rollout
+from torchgc.trajectory_library import TrajectoryLibraryPolicy, load_library_policy
+
+from . import problems
+from .test_ilqr import discrete_lqr
+
+F64 = dict(dtype=torch.float64)
+
+
+def _returns(problem, controls, starts):
+    return rollout(problem, TrackingController(problem, controls), starts).returns
+
+
+@pytest.mark.parametrize("case", ["pendulum", "point_mass"])
+def test_costates_match_finite_differences_of_the_return(case):
+    c = problems.pendulum(horizon=0.5) if case == "pendulum" else problems.point_mass(horizon=0.5)
+    problem = c.problem
+    starts = c.starts[::7]
+    controls = 0.5 * torch.randn(problem.n_steps, starts.shape[0], problem.control_dim, **F64)
+    X = rollout(problem, TrackingController(problem, controls), starts).states
+    lam = costates(problem, X, controls)[0]
+    h = 1e-5
+    for j in range(problem.state_dim):
+        e = torch.zeros_like(starts)
+        e[:, j] = h
+        fd = (_returns(problem, controls, starts + e) - _returns(problem, controls, starts - e)) / (2 * h)
+        torch.testing.assert_close(lam[:, j], fd, rtol=1e-6, atol=1e-6 * float(fd.abs().max()))
+
+
+@pytest.mark.parametrize("discount", [None, 0.7])
+def test_gradient_refit_equals_discrete_riccati_on_lq(discount):
+    config = dict(
+        A=[[0.0, 1.0], [-2.0, -0.3]], B=[[0.0], [1.0]], Q=[[1.0, 0.2], [0.2, 0.5]], R=[[0.5]],
+        Qf=[[4.0, 0.5], [0.5, 2.0]], horizon=1.0, dt=0.01, discount=discount,
+    )  # fmt: skip
+    from torchgc.systems import build_problem
+
+    problem = build_problem("linear", config)
+    basis = MixtureBasis(grid([-2.0, -2.0], [2.0, 2.0], [3, 3], **F64), 0.5 * torch.eye(2, **F64))
+    starts, spacing = data_starts(*basis.centres.aminmax(dim=0), [3, 3], basis.n_features, 1.5)
+    r = ilqr(problem, starts, ILQRSettings(max_iterations=1))  # exact on LQ in one iteration
+    chars = optimal_characteristics(problem, starts, spacing, [r.controls], CharacteristicsSettings(max_sweeps=0))
+    policy = refit_gradient_policy(problem, basis, chars, ridge=0.0)
+    P, K = discrete_lqr(config)
+    N, dt = problem.n_steps, problem.dt
+    F = torch.eye(2, **F64) + dt * torch.tensor(config["A"], **F64)
+    G = dt * torch.tensor(config["B"], **F64)
+    w = [1.0 if discount is None else math.exp(-n * dt / discount) for n in range(N + 1)]
+    x = grid([-1.7, -1.3], [1.6, 1.9], [4, 5], **F64)
+    for n in range(0, N + 1, 7):
+        # p_n(x) = gamma_n grad V_{n+1}(x_{n+1}), V_n = -x'P_n x / (2 w_n) in the current-value convention
+        exact = -x @ (P[N] / w[N]).mT if n == N else -x @ (P[n + 1] @ (F + G @ K[n]) / w[n]).mT
+        p = policy.value_gradient(torch.full((x.shape[0],), n * dt, **F64), x)
+        torch.testing.assert_close(p, exact, rtol=1e-6, atol=1e-6 * float(exact.abs().max()))
+
+
+def _kink_problem(dt=0.01):
+    """The 1-D closed form: dx = u, reward -u^2/2, T = 1, g_T = max(-(x-1)^2, -(x+1)^2 + 0.5). Its decision
+    point, where both families return the same, moves from 0.125 at t = T to 0.375 at t = 0."""
+    return problems.integrator(
+        lambda x: torch.maximum(-((x[:, 0] - 1) ** 2), -((x[:, 0] + 1) ** 2) + 0.5), horizon=1.0, dt=dt
+    )
+
+
+@pytest.mark.parametrize("n_centres", [9, 17])
+def test_exchange_places_the_moving_decision_point(n_centres):
+    problem = _kink_problem()
+    low, high = torch.tensor([-2.0], **F64), torch.tensor([2.0], **F64)
+    h = 4.0 / (n_centres - 1)
+    basis = MixtureBasis(grid([-2.0], [2.0], [n_centres], **F64), torch.eye(1, **F64) / h**2)
+    evaluation = grid([-2.0], [2.0], [n_centres], **F64)
+    # From zero controls every start keeps the branch it starts on: the boundary sits at 0.125, the terminal
+    # one; only the exchange can move it to 0.375.
+    result = refine(problem, None, basis, (low, high), [n_centres], evaluation, RefineSettings())
+    x0 = torch.linspace(0.0, 0.75, 301, **F64)[:, None]
+    final = rollout(problem, result.policy, x0).states[-1, :, 0]
+    to_minus = final < 0
+    assert to_minus[0] and not to_minus[-1]
+    switch = x0[int(torch.nonzero(~to_minus)[0]), 0]
+    assert abs(float(switch) - 0.375) < 2 * h, (float(switch), h)
+    assert result.rounds[0]["round"] == "initialisation" and any(r["improved"] for r in result.rounds[1:])
+
+
+def test_data_starts_fill_the_box_and_never_hit_evaluation_starts():
+    low, high = torch.tensor([0.0, -1.0], **F64), torch.tensor([1.0, 1.0], **F64)
+    evaluation = grid([0.0, -1.0], [1.0, 1.0], [5, 9], **F64)  # holds every cell centre of 2 x 4
+    starts, spacing = data_starts(low, high, [2, 4], n_features=4, per_feature=2.0)
+    assert starts.shape[0] >= 8 and ((starts > low) & (starts < high)).all()
+    kept, _ = data_starts(low, high, [2, 4], n_features=4, per_feature=2.0, exclude=evaluation)
+    assert kept.shape == starts.shape and ((kept > low) & (kept < high)).all()
+    assert torch.cdist(kept, evaluation).min() > 0.1
+    torch.testing.assert_close(spacing, torch.tensor([0.5, 0.5], **F64))
+
+
+def test_library_policy_export_and_file_equal_the_live_one(tmp_path):
+    c = problems.pendulum(horizon=0.3)
+    problem = c.problem
+    starts = c.starts[::5]
+    r = ilqr(problem, starts, ILQRSettings(max_iterations=3))
+    spacing = torch.tensor([0.5, 0.5], **F64)
+    policy = TrajectoryLibraryPolicy(
+        r.states, r.controls, r.gains, spacing, problem.control_matrix, problem.control_cost, problem.dt
+    )
+    x = starts[:4] + 0.3 * torch.randn(4, 2, **F64)
+    x = torch.cat([x, x + 1.0, r.states[10, :3]])
+    t = torch.rand(x.shape[0], **F64) * problem.horizon
+    u = policy(t, x)
+    # the per-step path (rollout's) agrees with the per-row one
+    for n in (0, 7, problem.n_steps):
+        tn = torch.full((x.shape[0],), n * problem.dt, **F64)
+        torch.testing.assert_close(policy.control_at_step(n, x), policy(tn, x), rtol=0, atol=1e-12)
+    exported = load_exported(export_policy(policy, tmp_path / "policy.pt2", problem.state_dim))
+    torch.testing.assert_close(exported(t, x), u, rtol=0, atol=1e-12)
+    policy.save(tmp_path / "policy.pt")
+    loaded = load_library_policy(tmp_path / "policy.pt", problem.control_matrix)
+    torch.testing.assert_close(loaded(t, x), u, rtol=0, atol=0)
+    # on its own trajectory, at its own states, the library replays the planned controls
+    torch.testing.assert_close(policy.control_at_step(5, r.states[5]), r.controls[5], rtol=0, atol=1e-12)

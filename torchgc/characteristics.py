@@ -1,0 +1,273 @@
+"""Optimal characteristics: open-loop optimal trajectories from data starts over the collocation box, compared
+by return.
+
+A backward scheme that transports the value gradient p alone cannot place a decision boundary (where two
+families of trajectories have equal value), because it never compares values. Trajectories do: from each data
+start, batched iLQR (torchgc.baselines.ilqr) finds a locally optimal trajectory from several initialisations,
+and the *neighbour exchange* re-runs it from the kept trajectories of the start's grid neighbours, tracked
+with their gains u = U_j + K_j (x - X_j), keeping whichever returns most, until no start improves. A start
+on the wrong side of a boundary is thereby pulled to its neighbours' better family.
+
+Notation (torchgc.baselines.ilqr's): B data starts, N steps of length dt, states X (N+1, B, d), controls
+U (N, B, m), gains K (N, B, m, d), w_n the discount e^{-t_n/tau} and gamma_n = w_{n+1} / w_n.
+
+Costates (``costates``) are the gradients of each trajectory's return with respect to its states, the
+controls held fixed, in the current-value convention (the value at step n counted from t_n):
+
+    lambda_N = grad g_T(x_N),     lambda_n = dt grad g(t_n, x_n) + gamma_n f_x(x_n, u_n)' lambda_{n+1}.
+
+At an optimal trajectory u_n = q^-1 b(x_n)' gamma_n lambda_{n+1} (stationarity of the Euler step), so a
+policy whose p_n(x_n) equals gamma_n lambda_{n+1} reproduces the discrete optimal control there
+(``gradient_targets``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+
+import torch
+from torch import Tensor
+
+from .baselines.ilqr import ILQRSettings, TrackingController, ilqr
+from .derivatives import jet
+from .problem import Problem
+from .rollout import rollout
+
+__all__ = ["CharacteristicsSettings", "Characteristics", "data_starts", "optimal_characteristics", "costates"]
+
+
+@dataclass(frozen=True)
+class CharacteristicsSettings:
+    """Settings of ``optimal_characteristics``.
+
+    Args:
+        data_per_feature: data starts per basis feature, at least (below one the per-step fits are
+            underdetermined).
+        neighbours: the exchange's neighbours of a data start: its this many nearest data starts (in units of
+            the data grid's spacing); None: 3^d - 1, the adjacent cells of a full grid. Counted, not by radius,
+            so that a start beside a hole (a dropped evaluation start) still meets the starts across it.
+        max_sweeps: the most exchange sweeps; the exchange stops earlier when no start improves.
+        improvement: an exchange counts when it raises a start's return by more than this times 1 + |return|.
+        max_rows: the most trajectories simulated at once by the exchange's candidate rollouts.
+        ilqr: the iLQR settings of every optimisation (its tolerance is relative to 1 + |J|).
+    """
+
+    data_per_feature: float = 1.5
+    neighbours: int | None = None
+    max_sweeps: int = 30
+    improvement: float = 1e-6
+    max_rows: int = 8192
+    ilqr: ILQRSettings = field(default_factory=lambda: ILQRSettings(max_iterations=200, tolerance=1e-7))
+
+    def __post_init__(self) -> None:
+        if not self.data_per_feature > 0:
+            raise ValueError(f"data_per_feature must be > 0, got {self.data_per_feature}")
+        if self.neighbours is not None and self.neighbours < 1:
+            raise ValueError(f"neighbours must be >= 1 or None (3^d - 1), got {self.neighbours}")
+        if self.max_sweeps < 0 or self.max_rows < 1:
+            raise ValueError(f"max_sweeps must be >= 0 and max_rows >= 1, got {self.max_sweeps}, {self.max_rows}")
+        if not self.improvement >= 0:
+            raise ValueError(f"improvement must be >= 0, got {self.improvement}")
+
+
+@dataclass
+class Characteristics:
+    """Kept trajectories from B data starts: states (N+1, B, d), controls (N, B, m), TV-LQR gains (N, B, m, d)
+    and returns (B,); ``spacing`` (d,) is the data grid's spacing (the unit of nearness); ``rounds`` one record
+    per initialisation and exchange sweep (mean return, starts improved, seconds)."""
+
+    states: Tensor
+    controls: Tensor
+    gains: Tensor
+    returns: Tensor
+    spacing: Tensor
+    rounds: list[dict[str, float]] = field(default_factory=list)
+
+    @property
+    def starts(self) -> Tensor:
+        return self.states[0]
+
+    def take(self, idx: Tensor) -> Characteristics:
+        return Characteristics(
+            self.states[:, idx], self.controls[:, idx], self.gains[:, idx], self.returns[idx], self.spacing
+        )
+
+
+def data_starts(
+    low: Tensor, high: Tensor, counts: list[int], n_features: int, per_feature: float, exclude: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
+    """Cell-centred grid over the box [low, high] with per-axis counts proportional to ``counts`` (the basis's
+    centres per axis) and at least ``per_feature * n_features`` points; points that coincide with a row of
+    ``exclude`` (the evaluation starts) move a quarter cell. Returns the points (B, d) and the spacing (d,)."""
+    if low.shape != high.shape or low.ndim != 1 or len(counts) != low.shape[0]:
+        raise ValueError(f"data_starts: low, high must be (d,) and counts d long, got {low.shape}, {high.shape}")
+    if not bool((high > low).all()):
+        raise ValueError(f"data_starts: the box needs high > low on every axis, got {low.tolist()}, {high.tolist()}")
+    need = per_feature * n_features
+    scale = (need / math.prod(counts)) ** (1 / len(counts))
+    n = [max(1, math.ceil(c * scale)) for c in counts]
+    while math.prod(n) < need:  # rounding up per axis can still fall short by one cell on some axis
+        n[n.index(min(n))] += 1
+    spacing = (high - low) / torch.tensor(n, dtype=low.dtype, device=low.device)
+    axes = [low[i] + spacing[i] * (torch.arange(k, dtype=low.dtype, device=low.device) + 0.5) for i, k in enumerate(n)]
+    points = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, low.shape[0])
+    if exclude is not None and exclude.numel():
+        # A start on an evaluation start moves a quarter cell diagonally (it stays in its cell); one that lands
+        # on another evaluation start is dropped.
+        def near(p: Tensor) -> Tensor:
+            return (torch.cdist(p / spacing, exclude / spacing) < 1e-6).any(1)
+
+        hit = near(points)
+        points[hit] += 0.25 * spacing
+        points = points[~near(points)]
+    return points, spacing
+
+
+def costates(problem: Problem, states: Tensor, controls: Tensor) -> Tensor:
+    """lambda (N+1, B, d): the gradient of each trajectory's return-to-go at every step with respect to its state,
+    controls held fixed, in the current-value convention (the module's docstring)."""
+    N, B, d = states.shape[0] - 1, states.shape[1], states.shape[2]
+    m, dt = controls.shape[-1], problem.dt
+    x = states[:-1].reshape(N * B, d)
+    u = controls.reshape(N * B, m)
+    t = (torch.arange(N, dtype=states.dtype, device=states.device) * dt).repeat_interleave(B)
+
+    def step(y: Tensor) -> Tensor:
+        return y + dt * (problem.drift(y) + (problem.control_matrix(y) @ u.unsqueeze(-1)).squeeze(-1))
+
+    fx = jet(step, x, 1)[1].reshape(N, B, d, d)
+    gx = (dt * problem.state_reward_grad(t, x)).reshape(N, B, d)
+    w = problem.discount_factor(torch.arange(N + 1, dtype=states.dtype, device=states.device) * dt)
+    gamma = w[1:] / w[:-1]
+    lam = states.new_empty(N + 1, B, d)
+    lam[N] = problem.terminal_reward_grad(states[N])
+    for n in range(N - 1, -1, -1):
+        lam[n] = gx[n] + gamma[n] * (fx[n].mT @ lam[n + 1].unsqueeze(-1)).squeeze(-1)
+    return lam
+
+
+def gradient_targets(problem: Problem, chars: Characteristics) -> Tensor:
+    """(N+1, B, d): what p_n should be at x_n so that u = q^-1 b' p reproduces the trajectory's optimal control:
+    gamma_n lambda_{n+1} for n < N, lambda_N at the end (the module's docstring)."""
+    lam = costates(problem, chars.states, chars.controls)
+    N = lam.shape[0] - 1
+    w = problem.discount_factor(torch.arange(N + 1, dtype=lam.dtype, device=lam.device) * problem.dt)
+    target = torch.empty_like(lam)
+    target[:N] = (w[1:] / w[:-1])[:, None, None] * lam[1:]
+    target[N] = lam[N]
+    return target
+
+
+def _optimise(
+    problem: Problem, starts: Tensor, initial: Tensor, spacing: Tensor, settings: ILQRSettings
+) -> Characteristics:
+    r = ilqr(problem, starts, settings, initial)
+    # The gains of the last backward pass belong to the trajectory before the last step: a final derivative
+    # pass would cost as much as an iteration, and the difference is below the convergence tolerance.
+    return Characteristics(r.states, r.controls, r.gains, -r.cost, spacing)
+
+
+def _keep_better(chars: Characteristics, other: Characteristics, idx: Tensor, margin: Tensor) -> Tensor:
+    """Replace trajectories ``idx`` by ``other``'s where it returns more by ``margin``; returns the replaced
+    indices."""
+    better = other.returns > chars.returns[idx] + margin[idx]
+    hit, src = idx[better], torch.nonzero(better).squeeze(1)
+    chars.states[:, hit] = other.states[:, src]
+    chars.controls[:, hit] = other.controls[:, src]
+    chars.gains[:, hit] = other.gains[:, src]
+    chars.returns[hit] = other.returns[src]
+    return hit
+
+
+def _neighbours(starts: Tensor, spacing: Tensor, k: int) -> tuple[Tensor, Tensor]:
+    """(i, j) pairs: j is one of the k starts nearest to start i (in spacing units), j != i."""
+    scaled = starts / spacing
+    k = min(k, starts.shape[0] - 1)
+    pairs = []
+    for chunk in torch.arange(starts.shape[0], device=starts.device).split(4096):
+        dist = torch.cdist(scaled[chunk], scaled)
+        dist[torch.arange(chunk.numel(), device=starts.device), chunk] = torch.inf
+        j = dist.topk(k, dim=1, largest=False).indices
+        pairs.append(torch.stack([chunk[:, None].expand_as(j), j]).reshape(2, -1))
+    ij = torch.cat(pairs, 1)
+    return ij[0], ij[1]
+
+
+def optimal_characteristics(
+    problem: Problem,
+    starts: Tensor,
+    spacing: Tensor,
+    initial_controls: list[Tensor],
+    settings: CharacteristicsSettings | None = None,
+    callback: Callable[[dict[str, float]], None] | None = None,
+) -> Characteristics:
+    """Locally optimal trajectories from ``starts`` (B, d): iLQR from each of ``initial_controls`` (each
+    (N, B, m)), the best return kept per start, then the neighbour exchange until no start improves (or
+    ``settings.max_sweeps``). ``callback`` gets each round's record as it is made."""
+    settings = settings or CharacteristicsSettings()
+    if problem.stochastic:  # trajectories are planned on the noise-free dynamics
+        problem = replace(problem, diffusion=None)
+    if not initial_controls:
+        raise ValueError("optimal_characteristics: give at least one initialisation (zeros, say)")
+    rounds: list[dict[str, float]] = []
+
+    def record(kind: str, improved: int, begin: float, chars: Characteristics) -> None:
+        rounds.append(
+            {
+                "round": kind,
+                "data_avg_reward": float(chars.returns.mean()),
+                "improved": improved,
+                "seconds": time.perf_counter() - begin,
+            }
+        )
+        if callback is not None:
+            callback(rounds[-1])
+
+    chars = None
+    for init in initial_controls:
+        begin = time.perf_counter()
+        found = _optimise(problem, starts, init, spacing, settings.ilqr)
+        if chars is None:
+            chars, improved = found, starts.shape[0]
+        else:
+            margin = settings.improvement * (1 + chars.returns.abs())
+            improved = _keep_better(chars, found, torch.arange(starts.shape[0], device=starts.device), margin).numel()
+        record("initialisation", improved, begin, chars)
+
+    k = 3 ** starts.shape[1] - 1 if settings.neighbours is None else settings.neighbours
+    i, j = _neighbours(starts, spacing, k)
+    changed = torch.ones(starts.shape[0], dtype=torch.bool, device=starts.device)
+    for _ in range(settings.max_sweeps):
+        begin = time.perf_counter()
+        # Only pairs whose source changed in the last round can offer something new.
+        live = changed[j]
+        ci, cj = i[live], j[live]
+        best = chars.returns.clone()
+        best_src = torch.full_like(changed, -1, dtype=torch.long)
+        for rows in torch.arange(ci.numel(), device=starts.device).split(settings.max_rows):
+            a, b = ci[rows], cj[rows]
+            tracking = TrackingController(problem, chars.controls[:, b], chars.states[:, b], chars.gains[:, b])
+            ret = rollout(problem, tracking, chars.states[0, a]).returns
+            # the best candidate per start: scatter_reduce keeps the max, then find which pair reached it
+            top = best.scatter_reduce(0, a, ret, "amax")
+            winner = (ret == top[a]) & (ret > best[a])
+            best_src[a[winner]] = rows[winner]
+            best = top
+        margin = settings.improvement * (1 + chars.returns.abs())
+        candidates = torch.nonzero(best > chars.returns + margin).squeeze(1)
+        changed = torch.zeros_like(changed)
+        if candidates.numel():
+            pairs = best_src[candidates]
+            a, b = ci[pairs], cj[pairs]
+            tracking = TrackingController(problem, chars.controls[:, b], chars.states[:, b], chars.gains[:, b])
+            initial = rollout(problem, tracking, chars.states[0, a]).controls
+            found = _optimise(problem, chars.states[0, a], initial, spacing, settings.ilqr)
+            changed[_keep_better(chars, found, candidates, margin)] = True
+        record("exchange", int(changed.sum()), begin, chars)
+        if not changed.any():
+            break
+    chars.rounds = rounds
+    return chars
