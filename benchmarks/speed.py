@@ -7,8 +7,8 @@ scenario A's solve, and gradient collocation against the grid DP on A, B and C (
    collocation points on [-3, 9]^d with S h^2 fixed, 20 steps of dt = 0.01, for d = 2 at n = 13 .. 100
    (K = 507 .. 30,000) and d = 4 at n = 9 (K = 32,805). Each point runs in its own process, so that its peak
    memory (resident set on the CPU, allocated memory on CUDA) is its own: setup (basis derivatives, design,
-   factor) and per-step seconds, for the dense solve and the sparse Cholesky (truncated basis), and CG where
-   asked. The dense solve is skipped where its K x K matrices would not fit in --dense-max-gb.
+   factor) and per-step seconds, for the dense solve and the sparse Cholesky (truncated basis). The dense solve
+   is skipped where its K x K matrices would not fit in --dense-max-gb.
 2. truncation: scenario A (configs/point_mass_u.yaml) with the truncation tolerance from 0 to 1e-2: the
    policy's largest relative error against the dense basis's at the starts, the average reward, the solve
    seconds with the dense and the sparse solve.
@@ -112,7 +112,7 @@ def scaling(args) -> list[dict]:
     for d, n in points:
         K = 3 * n**2 if d == 2 else 5 * n**4
         sh2, tol = (0.4, 1e-6) if d == 2 else (args.sh2_4d, args.tol_4d)
-        solvers = ["sparse"] + (["cg"] if K <= args.cg_max_features else [])
+        solvers = ["sparse"]
         # the dense path holds the normal matrix, its eigenvectors and the (K, R) solve matrix
         if 8 * 3 * K * K * (1 + d) / 2**30 <= args.dense_max_gb:
             solvers.insert(0, "dense")
@@ -329,7 +329,6 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--quick", action="store_true", help="scaling up to K = 5043 only")
     parser.add_argument("--dense-max-gb", type=float, default=4.0)
-    parser.add_argument("--cg-max-features", type=int, default=2000)
     parser.add_argument("--sh2-4d", type=float, default=3.0, help="S h^2 of the 4-D point")
     parser.add_argument("--tol-4d", type=float, default=1e-2, help="truncation of the 4-D point")
     parser.add_argument("--dp-nodes", type=int, nargs="+", default=list(DP_NODES), help="the grid DP's ladder")

@@ -31,8 +31,8 @@ solver:
   precision: [[324.2277, 0.0], [0.0, 324.2277]]
   # The Rusanov backward step (docs/scheme.md) with the library's defaults, in place of the clamped
   # scheme's five tuned keys: the arm's flow is slow (q = 2 I), so its dissipation alpha delta / 2 stays
-  # small beside the obstacles, and it keeps the kinks the Hessian clamp flattens (README, "Solver keys the
-  # configs still set"; benchmarks/results/config_keys.md and scheme_prototypes.md have the measured rows).
+  # small beside the obstacles, and it keeps the kinks the Hessian clamp flattens (docs/history.md has the
+  # measured rows).
   scheme: lax_friedrichs
 evaluation:
   starts: {low: [0.0, 0.0], high: [3.141592653589793, 3.141592653589793], grid: [15, 15]}

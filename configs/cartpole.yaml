@@ -55,5 +55,5 @@ methods:
   ilqr: {}   # one iLQR per start, zero initial forces; headline: the open-loop forces replayed
   # A receding-horizon MPPI over every start in one batch, each update planning to the horizon; samples and
   # temperature (which also sets the control noise) chosen by the measured search of
-  # benchmarks/mppi_settings.py (benchmarks/results/mppi_settings.md).
+  # a measured search (docs/history.md, settings searches).
   mppi: {samples: 1024, temperature: 0.0003}

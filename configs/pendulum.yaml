@@ -19,11 +19,11 @@ solver:
   # 21x21 centres = collocation points = start states over theta in [-pi, 3 pi], thetadot in [-5, 5].
   centres: {low: [-3.141592653589793, -5.0], high: [9.42477796076938, 5.0], grid: [21, 21]}
   # S is not given by the paper for this experiment: S = c diag(1/h_theta^2, 1/h_thetadot^2), h = (pi/5, 0.5)
-  # the centre spacings, c = 1.8 chosen by measured average reward (benchmarks/pendulum_settings.py).
+  # the centre spacings, c = 1.8 chosen by measured average reward (docs/history.md, settings searches).
   precision: [[4.5594532639052, 0.0], [0.0, 7.2]]
   # This value has positive curvature of its own (the swing-up's decision boundaries), which the default
-  # clamp would remove: a higher clamp, lighter curvature and Jacobian rows (benchmarks/pendulum_settings.py
-  # --settings measures them; the README's table "Solver keys the configs still set" gives each its reason).
+  # clamp would remove: a higher clamp, lighter curvature and Jacobian rows (docs/history.md has what each
+  # buys).
   hessian_clamp: 30.0
   curvature_weight: 0.1
   jacobian_weight: 0.3

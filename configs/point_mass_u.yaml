@@ -19,7 +19,7 @@ problem:
 solver:
   centres: {low: [-3.0, -3.0], high: [9.0, 9.0], grid: [13, 13]}   # = collocation points (the paper's)
   precision: [[0.4, 0.0], [0.0, 0.4]]                              # S = I / 2.5
-  # Stabilisation: the library defaults (benchmarks/results/point_mass_settings.md has the measured grid).
+  # Stabilisation: the library defaults (docs/history.md, settings searches).
 evaluation:
   starts: {low: [-3.0, -3.0], high: [9.0, 9.0], grid: [13, 13]}
 methods:

@@ -1,6 +1,6 @@
-"""Everything on CUDA against the CPU (issue 16): each quick config's solve, with the paths no shipped config takes
-(sparse Cholesky, CG, the dense stack without separable products, semi-Lagrangian targets, value collocation,
-lstsq), its rollout and its export; the runner with ``device: cuda`` and the baselines. Skipped without CUDA."""
+"""Everything on CUDA against the CPU: each quick config's solve, with the paths no shipped config takes
+(sparse Cholesky, the dense stack without separable products, value collocation), its rollout and its export;
+the runner with ``device: cuda`` and the baselines. Skipped without CUDA."""
 
 import importlib.util
 import math
@@ -27,11 +27,8 @@ SLOW = ("_fine", "_sweep", "_search", "_reference", "cartpole")
 CONFIGS = sorted(p.stem for p in (ROOT / "configs").glob("*.yaml") if not any(s in p.stem for s in SLOW))
 PATHS = {
     "sparse": ("point_mass_u", ["solver.truncation=1e-4", "solver.linear_solver=sparse"]),
-    "cg": ("point_mass_u", ["solver.truncation=1e-4", "solver.linear_solver=cg"]),
     "dense_stack": ("pendulum", ["solver.precision=[[4.5,0.5],[0.5,7.2]]"]),  # not diagonal: no separable products
-    "semi_lagrangian": ("lqr", ["solver.targets=semi_lagrangian"]),
     "value_collocation_derivatives": ("lqr", ["solver.method=value_collocation_derivatives"]),
-    "lstsq": ("lqr", ["solver.factorization=lstsq"]),
 }
 
 
@@ -72,14 +69,6 @@ def test_solve_rollout_and_export_agree_with_the_cpu(case, tmp_path):
     t = torch.linspace(0.0, ctx.problem.horizon, starts.shape[0], dtype=starts.dtype, device=starts.device)
     exported = load_exported(export_policy(policy, tmp_path / "policy.pt2", ctx.problem.state_dim))
     assert torch.allclose(exported(t, starts), policy(t, starts), rtol=1e-12, atol=1e-12)
-
-
-def test_lstsq_without_a_ridge_is_refused_on_cuda():
-    # CUDA's only lstsq driver assumes a full-rank matrix, which the design is not without the ridge rows
-    checked = tiny("lqr", ["solver.factorization=lstsq", "solver.ridge=0"], CUDA)
-    ctx = checked.context
-    with pytest.raises(ValueError, match="needs solver.ridge > 0"):
-        solve_config(ctx.cfg, ctx.problem, checked.basis, checked.points)
 
 
 def test_runner_with_device_cuda_and_the_baselines(tmp_path):

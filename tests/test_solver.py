@@ -11,6 +11,7 @@ from torchgc._collocation import Design, HJBTerms
 from torchgc.baselines.riccati import RiccatiPolicy, linear_riccati_policy
 from torchgc.rewards import gaussian_quadrature
 from torchgc.rollout import evaluate
+from torchgc.separable import SeparableJet
 from torchgc.solver import DivergenceError, SolverSettings, solve
 from torchgc.systems import build_problem
 
@@ -108,11 +109,25 @@ def test_stiff_lq_is_sub_stepped_to_the_riccati_recursion_of_its_sub_steps():
     assert max_relative_gradient_error(solution.policy, plain, problem, starts) > 1e-2
 
 
-def test_lstsq_path_matches_cached_factorisation():
+def lstsq_solve(design, Y, ridge):
+    """The reference solve of a dense design: ``torch.linalg.lstsq`` (driver gelsd) of [A; sqrt(rho) I] against
+    [Y; 0], rho = ridge * lambda_max(A'A)."""
+    A = design.A
+    rho = ridge * torch.linalg.eigvalsh(A.mT @ A)[-1]
+    ridge_rows = torch.cat([A, rho.sqrt() * torch.eye(A.shape[1], dtype=A.dtype)])
+    rhs = torch.cat([Y, Y.new_zeros(ridge_rows.shape[0] - Y.shape[0], Y.shape[1])])
+    return torch.linalg.lstsq(ridge_rows, rhs, driver="gelsd").solution
+
+
+def test_factored_solve_matches_the_lstsq_reference(monkeypatch):
+    # every row of the design formed (no separable normal matrix), each fit solved by lstsq
     _, problem, basis, starts = problems.lqr(horizon=0.1)
-    cached = solve(problem, basis)
-    direct = solve(problem, basis, settings=SolverSettings(factorization="lstsq"))
-    assert torch.allclose(cached.policy.weights, direct.policy.weights, rtol=1e-8, atol=1e-9)
+    factored = solve(problem, basis)
+    monkeypatch.setattr(SeparableJet, "build", staticmethod(lambda *args: None))
+    ridge = SolverSettings().ridge
+    monkeypatch.setattr(Design, "solve", lambda design, Y: lstsq_solve(design, Y, ridge))
+    direct = solve(problem, basis)
+    assert torch.allclose(factored.policy.weights, direct.policy.weights, rtol=1e-8, atol=1e-9)
 
 
 def test_eigendecomposition_solves_where_cholesky_fails(monkeypatch):

@@ -91,11 +91,10 @@ def test_truncation_needs_grid_centres():
         MixtureBasis(centres, torch.eye(2, **F64), truncation=1e-6)
 
 
-@pytest.mark.parametrize("linear_solver, horizon", [("sparse", 0.2), ("cg", 0.05)])  # CG: many iterations a step
-def test_sparse_solve_equals_dense_solve_on_scenario_a(linear_solver, horizon):
-    problem, basis = scenario_a_problem(horizon=horizon), scenario_a_basis()
+def test_sparse_solve_equals_dense_solve_on_scenario_a():
+    problem, basis = scenario_a_problem(horizon=0.2), scenario_a_basis()
     dense = solve(problem, basis, settings=SolverSettings(linear_solver="dense"))
-    sparse = solve(problem, basis, settings=SolverSettings(linear_solver=linear_solver))
+    sparse = solve(problem, basis, settings=SolverSettings(linear_solver="sparse"))
     assert math.isnan(sparse.condition_number) and sparse.effective_rank is None
     x = random_points(100, 2, -3.0, 9.0, seed=5)
     for n in range(problem.n_steps + 1):
@@ -131,16 +130,13 @@ def test_sparse_ridge_solve_in_blocks_of_columns_equals_the_dense_one(dtype):
 @pytest.mark.parametrize("method", ["value_collocation", "value_collocation_derivatives"])
 def test_value_collocation_refuses_the_sparse_solvers(method):
     problem, basis = scenario_a_problem(horizon=0.05), scenario_a_basis(1e-6)
-    for linear_solver in ("sparse", "cg"):
-        with pytest.raises(ValueError, match=f"dense design only, got solver.linear_solver='{linear_solver}'"):
-            solve(problem, basis, settings=SolverSettings(linear_solver=linear_solver), method=method)
+    with pytest.raises(ValueError, match="dense design only, got solver.linear_solver='sparse'"):
+        solve(problem, basis, settings=SolverSettings(linear_solver="sparse"), method=method)
 
 
 def test_linear_solver_and_truncation_are_checked():
-    with pytest.raises(ValueError, match="linear_solver must be one of auto, dense, sparse, cg, got 'qr'"):
+    with pytest.raises(ValueError, match="linear_solver must be one of auto, dense, sparse, got 'qr'"):
         SolverSettings(linear_solver="qr")
-    with pytest.raises(ValueError, match="linear_solver 'cg' needs factorization 'cached'"):
-        SolverSettings(linear_solver="cg", factorization="lstsq")
     with pytest.raises(ValueError, match="linear_solver 'sparse' needs scheme 'clamped_jacobian'"):
         SolverSettings(linear_solver="sparse", scheme="lax_friedrichs")
     block = dict(centres=dict(low=[0.0, 0.0], high=[1.0, 1.0], grid=[3, 3]), precision=[[1.0, 0.0], [0.0, 1.0]])

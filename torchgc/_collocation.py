@@ -13,7 +13,7 @@ and ``backward_pass`` runs W_N = fit(terminal()), W_n = fit(step(n, evaluate(W_{
 checking each fit and watching the weights for divergence. The design is the same at every step, so it is factored
 once (Sec. V) and each fit is one matrix product. A design given as one sparse matrix (a compact-support basis,
 sparse.py) is solved by linear_solvers.SparseRidgeSolver instead: its normal matrix factored once by a sparse
-Cholesky, or warm-started conjugate gradients (SolverSettings.linear_solver).
+Cholesky (SolverSettings.linear_solver).
 """
 
 from __future__ import annotations
@@ -76,12 +76,6 @@ class SolverSettings:
         max_growth: divergence when the weight norm exceeds this multiple of the largest norm of the
             first two fits.
         max_residual: a failed fit when the relative residual of the target rows exceeds it.
-        factorization: "cached" factors the design once; "lstsq" solves each step with
-            ``torch.linalg.lstsq`` (driver gelsd; on CUDA gels, which needs ridge > 0), the reference the cached
-            solve is tested against.
-        targets: "eulerian" differentiates the advection term J_p' f at the points; "semi_lagrangian"
-            evaluates p_s and J_ps at x + dt f(x) instead, which needs the basis at moved points each step but
-            no second derivatives of the fitted field in the advection.
         scheme: "clamped_jacobian" fits p and its Jacobian to the pointwise targets, kept finite by the
             Hessian clamp; "lax_friedrichs" fits p alone, by value rows on the collocation grid refined
             ``refinement`` times per axis, to Rusanov targets on stencils of the fitted field
@@ -95,12 +89,10 @@ class SolverSettings:
             "clamped_jacobian": the stiffness number dt max_x rho(J_f), J_f the Jacobian of the optimal flow
             f = a + M p, at which the explicit step's amplification 1 + dt (lambda_i + lambda_j) of the value
             Hessian reaches -1, the stability bound (cheap control makes it large: M = b q^-1 b').
-        linear_solver: how the cached design is solved: "dense" (the regularised normal matrix factored by
+        linear_solver: how the design is solved: "dense" (the regularised normal matrix factored by
             Cholesky, its eigenvalues for the diagnostics), "sparse" (the design as a sparse matrix, its normal
-            matrix factored once by a sparse Cholesky), "cg" (sparse, warm-started conjugate gradients, no
-            factor), or "auto": sparse for a truncated basis above the size where it is faster
-            (linear_solvers.use_sparse). The sparse paths need factorization "cached" and the
-            "clamped_jacobian" scheme.
+            matrix factored once by a sparse Cholesky), or "auto": sparse for a truncated basis above the size
+            where it is faster (linear_solvers.use_sparse). The sparse path needs the "clamped_jacobian" scheme.
     """
 
     ridge: float = 1e-12
@@ -110,8 +102,6 @@ class SolverSettings:
     hessian_clamp: float | None = 5.0
     max_growth: float = 1e6
     max_residual: float = 0.9
-    factorization: str = "cached"
-    targets: str = "eulerian"
     scheme: str = "clamped_jacobian"
     refinement: int = 2
     cfl: float = 1.0
@@ -136,10 +126,6 @@ class SolverSettings:
                 )
         if self.hessian_clamp is not None and not math.isfinite(self.hessian_clamp):
             raise ValueError(f"SolverSettings: hessian_clamp must be a finite number or None, got {self.hessian_clamp}")
-        if self.factorization not in ("cached", "lstsq"):
-            raise ValueError(f"SolverSettings: factorization must be 'cached' or 'lstsq', got {self.factorization!r}")
-        if self.targets not in ("eulerian", "semi_lagrangian"):
-            raise ValueError(f"SolverSettings: targets must be 'eulerian' or 'semi_lagrangian', got {self.targets!r}")
         if self.scheme not in ("clamped_jacobian", "lax_friedrichs"):
             raise ValueError(
                 f"SolverSettings: scheme must be 'clamped_jacobian' or 'lax_friedrichs', got {self.scheme!r}"
@@ -153,12 +139,7 @@ class SolverSettings:
             raise ValueError(
                 f"SolverSettings: linear_solver must be one of {', '.join(LINEAR_SOLVERS)}, got {self.linear_solver!r}"
             )
-        if self.linear_solver in ("sparse", "cg") and self.factorization != "cached":
-            raise ValueError(
-                f"SolverSettings: linear_solver {self.linear_solver!r} needs factorization 'cached', "
-                f"got {self.factorization!r}"
-            )
-        if self.linear_solver in ("sparse", "cg") and self.scheme != "clamped_jacobian":
+        if self.linear_solver == "sparse" and self.scheme != "clamped_jacobian":
             raise ValueError(
                 f"SolverSettings: linear_solver {self.linear_solver!r} needs scheme 'clamped_jacobian' (the "
                 f"{self.scheme} scheme has a dense design only), got scheme {self.scheme!r}; use dense or auto"
@@ -192,14 +173,14 @@ class Design:
     """The stacked design matrix A (R, K) at fixed collocation points and its ridge-regularised solve.
 
     The first ``n_target_rows`` rows carry the fit's targets; the rest (curvature, agreement) are
-    regularising rows with target 0, so the cached solve keeps only the target rows' columns of its (K, R)
+    regularising rows with target 0, so the solve keeps only the target rows' columns of its (K, R)
     solve matrix: less to form and to multiply each step. ``blocks`` may be one sparse (R, K) matrix
     (sparse.py): it is then solved by a SparseRidgeSolver, which reports no spectrum (condition_number nan,
     effective_rank None). Otherwise the design is dense, and a sparse block among several (the agreement
     rows, MixtureBasis.neighbour_agreement(sparse=True)) adds its share of the normal matrix A'A at the cost
     of its nonzeros. ``gram``, where the caller forms the dense rows' share of A'A without them
-    (separable.py, for the cached factorization only; the Design takes it over): the blocks then need hold only
-    the target rows and the sparse rows. ``columns``: the right-hand sides' columns (FixedMatrix).
+    (separable.py; the Design takes it over): the blocks then need hold only the target rows and the sparse
+    rows. ``columns``: the right-hand sides' columns (FixedMatrix).
     """
 
     def __init__(
@@ -211,16 +192,12 @@ class Design:
         columns: int = 1,
     ):
         self.n_target_rows = n_target_rows
-        self.factorization = settings.factorization
         self.sparse_solver = None
         if len(blocks) == 1 and blocks[0].is_sparse:
             self.A = blocks[0]
-            method = "cg" if settings.linear_solver == "cg" else "sparse"
-            self.sparse_solver = SparseRidgeSolver(self.A, settings.ridge, method, n_target_rows)
+            self.sparse_solver = SparseRidgeSolver(self.A, settings.ridge, n_target_rows)
             self.condition_number, self.effective_rank = float("nan"), None
             return
-        if gram is not None and self.factorization != "cached":
-            raise ValueError("Design: a gram in place of the dense rows needs factorization 'cached'")
         A = torch.cat([B.to_dense() if B.is_sparse else B for B in blocks])
         self.A = drop_negligible_(A)  # each product of A sums its rows (_rounding.py)
         with quiet_csr():
@@ -235,37 +212,23 @@ class Design:
         self.condition_number = float(torch.sqrt((top + rho) / (evals[0].clamp_min(0.0) + rho)))
         rounding = float(top) * torch.finfo(top.dtype).eps  # eigenvalues below it are A'A's rounding
         self.effective_rank = int((evals > max(float(rho), rounding)).sum())
-        if self.factorization == "cached":
-            A_target = self.A[:n_target_rows]
-            # (A'A + rho I)^-1 A_target' by Cholesky. Where A'A + rho I has eigenvalues at the rounding of A'A
-            # (ridge 0, or a ridge under float32's rounding, on a singular design), or the factorisation fails, by
-            # the eigendecomposition: 1 / (e + rho) on the directions above that rounding and 0 on the rest, the
-            # minimum-norm fit that lstsq gives, where 1 / e would amplify rounding noise without bound. Where no
-            # eigenvalue is that small, the two are the same solve, and Cholesky's is the more accurate.
-            failed = True
-            if max(float(rho), float(evals[0])) > rounding:
-                regularised = normal + rho * torch.eye(normal.shape[0], dtype=normal.dtype, device=normal.device)
-                factor, failed = torch.linalg.cholesky_ex(regularised)
-            if not failed:
-                solve_matrix = torch.cholesky_solve(A_target.mT, factor)
-            else:
-                evals, evecs = torch.linalg.eigh(normal)
-                inverse = torch.where(evals > rounding, 1.0 / (evals + rho), torch.zeros_like(evals))
-                solve_matrix = (evecs * inverse) @ (evecs.mT @ A_target.mT)
-            self.solve_matrix = FixedMatrix(solve_matrix, columns)  # (K, n_target_rows)
+        A_target = self.A[:n_target_rows]
+        # (A'A + rho I)^-1 A_target' by Cholesky. Where A'A + rho I has eigenvalues at the rounding of A'A
+        # (ridge 0, or a ridge under float32's rounding, on a singular design), or the factorisation fails, by
+        # the eigendecomposition: 1 / (e + rho) on the directions above that rounding and 0 on the rest, the
+        # minimum-norm fit that lstsq gives, where 1 / e would amplify rounding noise without bound. Where no
+        # eigenvalue is that small, the two are the same solve, and Cholesky's is the more accurate.
+        failed = True
+        if max(float(rho), float(evals[0])) > rounding:
+            regularised = normal + rho * torch.eye(normal.shape[0], dtype=normal.dtype, device=normal.device)
+            factor, failed = torch.linalg.cholesky_ex(regularised)
+        if not failed:
+            solve_matrix = torch.cholesky_solve(A_target.mT, factor)
         else:
-            if self.A.device.type != "cpu" and not float(rho) > 0:
-                raise ValueError(
-                    f"Design: factorization 'lstsq' on {self.A.device.type} needs solver.ridge > 0: torch.linalg.lstsq "
-                    "has only the 'gels' driver there, which assumes a full-rank matrix (the ridge rows make it one); "
-                    "use a ridge > 0 or factorization 'cached'"
-                )
-            eye = torch.eye(self.A.shape[1], dtype=self.A.dtype, device=self.A.device)
-            self.A_ridge = torch.cat([self.A, torch.sqrt(rho) * eye])
-
-    @property
-    def n_rows(self) -> int:
-        return self.A.shape[0]
+            evals, evecs = torch.linalg.eigh(normal)
+            inverse = torch.where(evals > rounding, 1.0 / (evals + rho), torch.zeros_like(evals))
+            solve_matrix = (evecs * inverse) @ (evecs.mT @ A_target.mT)
+        self.solve_matrix = FixedMatrix(solve_matrix, columns)  # (K, n_target_rows)
 
     def targets(self, *target_rows: Tensor) -> Tensor:
         """The right-hand side's target rows stacked, (n_target_rows, n_out); the regularising rows' targets
@@ -279,10 +242,7 @@ class Design:
         """W (K, n_out) minimising |A W - [Y; 0]|^2 + ridge |W|^2 for the target rows Y (``targets``)."""
         if self.sparse_solver is not None:
             return self.sparse_solver.solve(Y)
-        if self.factorization == "cached":
-            return self.solve_matrix(Y)
-        Y_ridge = torch.cat([Y, Y.new_zeros(self.n_rows - Y.shape[0] + self.A.shape[1], Y.shape[1])])
-        return torch.linalg.lstsq(self.A_ridge, Y_ridge, driver="gelsd" if Y.device.type == "cpu" else None).solution
+        return self.solve_matrix(Y)
 
     def fitted(self, W: Tensor) -> Tensor:
         """The target rows of A W, (n_target_rows, n_out)."""
@@ -442,14 +402,9 @@ class HJBTerms:
             h = h + 0.5 * torch.einsum("Pij,Pij->P", self.D0, p1)
         return h
 
-    def velocity(self, p0: Tensor) -> Tensor:
-        """The optimal flow f = a + M p at X: (P, d)."""
-        f = (self.M0 @ p0[:, :, None]).squeeze(-1)
-        return f + self.a0 if self.has_drift else f
-
     def gradient(self, p0: Tensor, p1: Tensor, p2: Tensor, p3: Tensor | None, n: int) -> HamiltonianGradient:
         """grad_x h (P, d), its Jacobian, the Hessian of h (P, d, d), and the Jacobian J_f of the optimal flow
-        f = a + M p (``velocity``), from the same products, for the fit of step n; p3 is needed only with noise."""
+        f = a + M p, from the same products, for the fit of step n; p3 is needed only with noise."""
         _, g1, g2 = self.reward(n)
         a0, a1, a2, M0, M1, M2 = self.a0, self.a1, self.a2, self.M0, self.M1, self.M2
         P, d = p0.shape

@@ -4,7 +4,6 @@ Notation: problem.py. With s = t + dt and p_s known, the targets at the collocat
 
     F(x)   = (1 - dt/tau) p_s(x) + dt grad_x h(x)                                   (HJBTerms: h, grad h)
     grad h = J_ps' f + src,   f = a + M p_s the optimal flow,   src = g1 + 1/2 p_s' dM p_s + J_a' p_s + noise
-    semi-Lagrangian targets:  F(x) = p_s(x + dt f) - dt/tau p_s(x) + dt src(x)
 
 and the fit of step n matches, for every component i of p at every point,
 
@@ -95,8 +94,6 @@ class GradientCollocation:
         self.problem, self.basis, self.X, self.settings = problem, basis, X, settings
         P, d = X.shape
         self.goals = G = problem.n_goals
-        if G > 1 and settings.targets != "eulerian":
-            raise ValueError("solve: several goals are solved with solver.targets: eulerian only")
         self.weight_shape = (basis.n_features, G * d)
         stochastic = problem.stochastic
         order = 3 if stochastic else 2
@@ -120,7 +117,7 @@ class GradientCollocation:
             # time without forming it, and the normal matrix of the value, Jacobian and curvature rows comes from
             # the axes' Gram matrices, so that only the target rows are formed (separable.py).
             separable = SeparableJet.build(basis, X, order, [f for f, _ in self.distinct])
-            if separable is not None and settings.factorization == "cached":
+            if separable is not None:
                 gram = separable.gram([1.0, settings.jacobian_weight, settings.curvature_weight])
             # The basis derivatives formed: the dense stack's (all orders) without the separable products, else the
             # design's rows: the target rows (order 1), and the curvature rows (order 2) unless the gram has them.
@@ -174,14 +171,14 @@ class GradientCollocation:
         Y, info = self._targets(g1, g2)
         return Y, info | {"clamp_removed": info["clamp_removed"].sum(0)}
 
-    def evaluate(self, W: Tensor) -> tuple[Tensor, tuple[Tensor, Tensor]]:
-        """The fitted target rows A W (for the residual) and, for ``step``, W with the field's values and
-        derivatives at X, Phi_stack @ W: one product gives both."""
+    def evaluate(self, W: Tensor) -> tuple[Tensor, Tensor]:
+        """The fitted target rows A W (for the residual) and, for ``step``, the field's values and derivatives
+        at X, Phi_stack @ W: one product gives both."""
         fields = self.Phi_stack(W)
-        return self.row_weights * fields[: self.design.n_target_rows], (W, fields)
+        return self.row_weights * fields[: self.design.n_target_rows], fields
 
-    def step(self, n: int, evaluated: tuple[Tensor, Tensor]) -> tuple[Tensor, dict]:
-        """The targets of step n from the weights W of step n + 1 (``evaluate``), in equal sub-steps where the
+    def step(self, n: int, fields: Tensor) -> tuple[Tensor, dict]:
+        """The targets of step n from the field of step n + 1 at the points (``evaluate``), in equal sub-steps where the
         stiffness number dt max_x rho(J_f(x)) exceeds ``settings.cfl`` (each sub-step one fit of the same
         factored design). J_f is the Jacobian of the optimal flow f = a + M p at the points: linearised, the
         explicit step amplifies the value Hessian by 1 + k (lambda_i + lambda_j) for the eigenvalues lambda of
@@ -190,7 +187,6 @@ class GradientCollocation:
         every goal at once, and a goal's field stops changing after its own count. The clamp's
         max_hessian_eigenvalue and clamped_fraction describe the last sub-step, clamp_removed sums them all."""
         dt, P = self.problem.dt, self.X.shape[0]
-        W, fields = evaluated
         p = self._field(fields)
         grad = self.terms.gradient(*p, n)
         sub = substep_counts(
@@ -205,7 +201,7 @@ class GradientCollocation:
         k = dt / sub.counts
         removed = 0.0
         for j in range(1, sub.most):  # the intermediate sub-steps; backward_pass fits the last
-            Y, info = self._sub_step(n, W, p, grad, k)
+            Y, info = self._sub_step(n, p, grad, k)
             going = sub.counts > j  # (G,): the goals still sub-stepping
             removed = removed + info["clamp_removed"] * going[:, None]
             W_next = self.design.solve(Y)
@@ -222,9 +218,8 @@ class GradientCollocation:
                 None if old is None else torch.where(rows.reshape(-1, *[1] * (old.ndim - 1)), new, old)
                 for new, old in zip(self._field(self.Phi_stack(W_next)), p)
             )
-            W = torch.where(going.repeat_interleave(self.X.shape[1]), W_next, W)
             grad = self.terms.gradient(*p, n)
-        Y, info = self._sub_step(n, W, p, grad, k)
+        Y, info = self._sub_step(n, p, grad, k)
         if sub.most > 1:
             info["clamp_removed"] = info["clamp_removed"] + removed
         info["clamp_removed"] = info["clamp_removed"].sum(0)
@@ -243,36 +238,23 @@ class GradientCollocation:
         return p0, p1, p2, p3[0] if p3 else None
 
     def _sub_step(
-        self, n: int, W: Tensor, p: tuple[Tensor, ...], grad: HamiltonianGradient, lengths: Tensor
+        self, n: int, p: tuple[Tensor, ...], grad: HamiltonianGradient, lengths: Tensor
     ) -> tuple[Tensor, dict]:
-        """The targets of one sub-step from the field p (``_field``) of the weights W and the Hamiltonian's
-        gradient there (``HJBTerms.gradient``), each goal's of its own length (``lengths``, (G,))."""
-        p0, p1, p2, p3 = p
+        """The targets of one sub-step from the field p (``_field``) and the Hamiltonian's gradient there
+        (``HJBTerms.gradient``), each goal's of its own length (``lengths``, (G,))."""
+        p0, p1 = p[0], p[1]
         tau = self.problem.discount
         grad_h, H, _ = grad
-        if self.goals > 1:  # a length per goal-major row; several goals have Eulerian targets (__init__)
+        if self.goals > 1:  # a length per goal-major row
             k = lengths.repeat_interleave(self.X.shape[0])[:, None]
             decay = torch.ones_like(k) if tau is None else 1.0 - k / tau
             F, JF = decay * p0 + k * grad_h, decay[..., None] * p1 + k[..., None] * H
             return self._clamped_targets(n, F, JF)
         k = float(lengths[0])
-        decay = 1.0 if tau is None else 1.0 - k / tau
-        if self.settings.targets == "eulerian":
-            F, JF = p0.add(grad_h, alpha=k), p1.add(H, alpha=k)
-            if tau is not None:  # the discount's decay 1 - k / tau of the previous field
-                F.sub_(p0, alpha=k / tau)
-                JF.sub_(p1, alpha=k / tau)
-        else:
-            # Semi-Lagrangian: p_s is read at the foot of the characteristic y = x + k f(x) instead of advected,
-            # and the sources stay at x. The discount stays at x too, so that the step is the Riccati recursion
-            # exactly on linear-quadratic problems.
-            f, Jf = self.terms.velocity(p0), grad.flow_jacobian
-            src = grad_h - (p1.mT @ f[:, :, None]).squeeze(-1)
-            Jsrc = H - torch.einsum("Pijl,Pi->Pjl", p2, f) - p1.mT @ Jf
-            Py = self.basis.features_jet(self.X + k * f, 1)
-            py0, py1 = Py[0] @ W, torch.einsum("PjK,Ki->Pij", Py[1], W)
-            F = py0 - (1.0 - decay) * p0 + k * src
-            JF = py1 + k * py1 @ Jf - (1.0 - decay) * p1 + k * Jsrc
+        F, JF = p0.add(grad_h, alpha=k), p1.add(H, alpha=k)
+        if tau is not None:  # the discount's decay 1 - k / tau of the previous field
+            F.sub_(p0, alpha=k / tau)
+            JF.sub_(p1, alpha=k / tau)
         return self._clamped_targets(n, F, JF)
 
     def _clamped_targets(self, n: int, F: Tensor, JF: Tensor) -> tuple[Tensor, dict]:
@@ -324,7 +306,7 @@ class RusanovCollocation:
             blocks.append(settings.agreement_weight * basis.neighbour_agreement(sparse=True))
         gram = None  # the value rows' normal matrix from the axes' Gram matrices, where the basis factorises
         values = SeparableJet.build(basis, self.X, 0, [distinct_derivatives(d, 0, self.X.device)[0]])
-        if values is not None and settings.factorization == "cached":
+        if values is not None:
             gram = values.gram([1.0])
         self.design = Design(blocks, P, settings, gram, self.weight_shape[1])
         self.rewards = RewardJets(problem, self.X, order=1)  # the stencils hold the rest of the Hamiltonian

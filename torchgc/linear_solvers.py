@@ -7,15 +7,9 @@ Notation:
     rho    ridge * lambda_max(A'A), lambda_max by power iteration (the dense path takes it from eigvalsh)
     Y      targets: (R, n_out)           W = N^{-1} A'Y: (K, n_out)
 
-The design is the same at every step of the backward pass, so N is factored once:
-
-    "sparse"  a sparse Cholesky factor of N (cholespy, CPU and CUDA; several right-hand sides at once);
-              each step is one sparse product A'Y and two triangular solves.
-    "cg"      conjugate gradients on N with a Jacobi preconditioner, warm-started from the previous step's
-              solution (the next fit differs little): no factor, so no fill-in; each iteration is two
-              sparse products.
-
-Both work on the device of A. Products use torch's CSR kernels (beta; their warning is silenced).
+The design is the same at every step of the backward pass, so N is factored once, by a sparse Cholesky
+(cholespy, CPU and CUDA; several right-hand sides at once): each step is one sparse product A'Y and two
+triangular solves, on the device of A. Products use torch's CSR kernels (beta; their warning is silenced).
 """
 
 from __future__ import annotations
@@ -34,7 +28,7 @@ __all__ = [
     "CHOLESPY_CUDA_COLUMNS",
 ]
 
-LINEAR_SOLVERS = ("auto", "dense", "sparse", "cg")
+LINEAR_SOLVERS = ("auto", "dense", "sparse")
 # cholespy's CUDA back-substitution takes at most this many right-hand sides at once (its solve's docstring).
 CHOLESPY_CUDA_COLUMNS = 128
 # "auto" goes sparse from this basis size on, for a truncated basis: it lies between the sizes where
@@ -46,7 +40,7 @@ def use_sparse(basis, linear_solver: str) -> bool:
     """Whether the design of ``basis`` (a MixtureBasis) is built and solved sparse under ``linear_solver``."""
     if linear_solver == "auto":
         return basis.truncated and basis.n_features >= SPARSE_MIN_FEATURES
-    return linear_solver in ("sparse", "cg")
+    return linear_solver == "sparse"
 
 
 def largest_eigenvalue(matvec, size: int, like: Tensor, iterations: int = 50, rtol: float = 1e-4) -> float:
@@ -73,23 +67,12 @@ class SparseRidgeSolver:
     Args:
         A: (R, K) sparse COO design.
         ridge: rho relative to the largest eigenvalue of A'A.
-        method: "sparse" (Cholesky) or "cg".
         target_rows: targets beyond this row are always zero: A'Y is formed from the first target_rows only.
-        cg_tolerance: relative residual at which CG stops.
     """
 
-    def __init__(
-        self,
-        A: Tensor,
-        ridge: float,
-        method: str = "sparse",
-        target_rows: int | None = None,
-        cg_tolerance: float = 1e-12,
-    ):
-        if method not in ("sparse", "cg"):
-            raise ValueError(f"SparseRidgeSolver: method must be 'sparse' or 'cg', got {method!r}")
-        self.method = method
-        self.cg_tolerance = cg_tolerance
+    def __init__(self, A: Tensor, ridge: float, target_rows: int | None = None):
+        from cholespy import CholeskySolverD, CholeskySolverF, MatrixType
+
         K = A.shape[1]
         with quiet_csr():  # CSR: its products are an order of magnitude faster than COO's
             self.A = A.coalesce().to_sparse_csr()
@@ -97,28 +80,16 @@ class SparseRidgeSolver:
             self.target_rows = A.shape[0] if target_rows is None else target_rows
             self.At_target = self.At if target_rows is None else self._rows(target_rows).t().to_sparse_csr()
             top = largest_eigenvalue(self._normal_product, K, A)
-            if method == "sparse":
-                normal = (self.At @ self.A).to_sparse_coo().coalesce()
+            normal = (self.At @ self.A).to_sparse_coo().coalesce()
         self.rho = ridge * top
-        self.top_eigenvalue = top
-        if method == "sparse":
-            from cholespy import CholeskySolverD, CholeskySolverF, MatrixType
-
-            eye = torch.arange(K, device=A.device)
-            idx = torch.cat([normal.indices(), torch.stack([eye, eye])], 1)
-            vals = torch.cat([normal.values(), normal.values().new_full((K,), self.rho)])
-            normal = torch.sparse_coo_tensor(idx, vals, (K, K), check_invariants=False).coalesce()
-            self.nnz_normal = normal.values().numel()
-            factor = CholeskySolverD if A.dtype == torch.float64 else CholeskySolverF
-            rows, cols = normal.indices().to(torch.int32)
-            values = normal.values().to(torch.float64).contiguous()  # either solver factors float64 entries
-            self._factor = factor(K, rows.contiguous(), cols.contiguous(), values, MatrixType.COO)
-        else:
-            with quiet_csr():
-                diagonal = (A.coalesce() ** 2).sum(0).to_dense()
-            self._preconditioner = 1.0 / (diagonal + self.rho).clamp_min(torch.finfo(A.dtype).tiny)
-            self._previous: Tensor | None = None
-            self.iterations: list[int] = []
+        eye = torch.arange(K, device=A.device)
+        idx = torch.cat([normal.indices(), torch.stack([eye, eye])], 1)
+        vals = torch.cat([normal.values(), normal.values().new_full((K,), self.rho)])
+        normal = torch.sparse_coo_tensor(idx, vals, (K, K), check_invariants=False).coalesce()
+        factor = CholeskySolverD if A.dtype == torch.float64 else CholeskySolverF
+        rows, cols = normal.indices().to(torch.int32)
+        values = normal.values().to(torch.float64).contiguous()  # either solver factors float64 entries
+        self._factor = factor(K, rows.contiguous(), cols.contiguous(), values, MatrixType.COO)
 
     def _rows(self, rows: int) -> Tensor:
         """The first ``rows`` rows of A, a CSR slice."""
@@ -143,39 +114,12 @@ class SparseRidgeSolver:
         """W (K, n_out) for targets Y (R, n_out)."""
         with quiet_csr():
             rhs = self.At_target @ Y[: self.target_rows]
-        if self.method == "sparse":
-            # cholespy takes C-contiguous (K, n) right-hand sides and solutions, on CUDA n <= CHOLESPY_CUDA_COLUMNS
-            blocks = [self._back_substitution(b.contiguous()) for b in rhs.split(CHOLESPY_CUDA_COLUMNS, dim=1)]
-            return blocks[0] if len(blocks) == 1 else torch.cat(blocks, 1)
-        return self._cg(rhs)
+        # cholespy takes C-contiguous (K, n) right-hand sides and solutions, on CUDA n <= CHOLESPY_CUDA_COLUMNS
+        blocks = [self._back_substitution(b.contiguous()) for b in rhs.split(CHOLESPY_CUDA_COLUMNS, dim=1)]
+        return blocks[0] if len(blocks) == 1 else torch.cat(blocks, 1)
 
     def _back_substitution(self, rhs: Tensor) -> Tensor:
         """The factor's solve of C-contiguous right-hand sides rhs (K, n), into a new C-contiguous tensor."""
         W = torch.empty_like(rhs)
         self._factor.solve(rhs, W)
         return W
-
-    def _cg(self, rhs: Tensor) -> Tensor:
-        """Preconditioned CG, one system per column of rhs (K, n_out), warm-started from the last solve."""
-        x = rhs.new_zeros(rhs.shape) if self._previous is None or self._previous.shape != rhs.shape else self._previous
-        r = rhs - self._normal_product(x) - self.rho * x
-        z = self._preconditioner[:, None] * r
-        p, rz = z, (r * z).sum(0)
-        # a relative residual below a few ulps is out of reach (float32): stop there instead of at max_iter
-        tolerance = max(self.cg_tolerance, 10 * torch.finfo(rhs.dtype).eps)
-        target = tolerance * rhs.norm(dim=0).clamp_min(torch.finfo(rhs.dtype).tiny)
-        n_iter = 0
-        for n_iter in range(1, 10 * rhs.shape[0] + 1):  # noqa: B007 (reported below)
-            if bool((r.norm(dim=0) <= target).all()):
-                break
-            Np = self._normal_product(p) + self.rho * p
-            step = rz / (p * Np).sum(0).clamp_min(torch.finfo(rhs.dtype).tiny)
-            x = x + step * p
-            r = r - step * Np
-            z = self._preconditioner[:, None] * r
-            rz_new = (r * z).sum(0)
-            p = z + (rz_new / rz.clamp_min(torch.finfo(rhs.dtype).tiny)) * p
-            rz = rz_new
-        self.iterations.append(n_iter)
-        self._previous = x
-        return x

@@ -61,18 +61,13 @@ class ValueCollocation:
     ):
         if residual not in ("hjb", "derivatives"):
             raise ValueError(f"value collocation: residual must be 'hjb' or 'derivatives', got {residual!r}")
-        if settings.targets != "eulerian":
-            raise ValueError(
-                "value collocation implements the Eulerian targets of eq. 13 only, got solver.targets="
-                f"{settings.targets!r}; set solver.targets: eulerian"
-            )
         if settings.scheme != "clamped_jacobian":
             raise ValueError(
                 f"value collocation has the pointwise targets of eq. 13 only, got solver.scheme={settings.scheme!r}"
             )
         if problem.n_goals > 1:
             raise ValueError("value collocation solves one goal at a time; pass problem.for_goal(g)")
-        if settings.linear_solver in ("sparse", "cg"):
+        if settings.linear_solver == "sparse":
             raise ValueError(
                 f"value collocation has a dense design only, got solver.linear_solver={settings.linear_solver!r}; "
                 "set solver.linear_solver: dense (or auto)"

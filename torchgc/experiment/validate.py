@@ -116,7 +116,7 @@ def validate(cfg: DictConfig) -> Validated:
         problem.check(starts)
     except ProblemShapeError as e:
         raise ConfigError(f"config block 'problem': {e} (evaluated at evaluation.starts)") from None
-    if solver_settings(cfg.solver).linear_solver in ("sparse", "cg") and cfg.solver.method != "gradient_collocation":
+    if solver_settings(cfg.solver).linear_solver == "sparse" and cfg.solver.method != "gradient_collocation":
         raise ConfigError(
             f"config key 'solver.linear_solver': {cfg.solver.linear_solver!r} is gradient collocation's only; "
             f"solver.method {cfg.solver.method!r} has a dense design (use dense or auto)"
