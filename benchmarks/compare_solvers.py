@@ -3,8 +3,9 @@ time grows with the number of centres k and the state dimension d (issue 6; the 
 
     python benchmarks/compare_solvers.py [--configs lqr point_mass_u ...] [--dp-nodes 61 121] [--quick] [--ray]
 
-1. For each experiment config (default: those of EXPERIMENTS that exist in configs/), each
-   backward pass of ``torchgc.solver.SOLVERS`` at the config's centre grid n and at n - 4 (and n + 4 when n <= 9) per
+1. For each experiment config (default: those of EXPERIMENTS that exist in configs/), the config's own
+   gradient-collocation scheme and both value-collocation schemes of ``torchgc.solver.SCHEMES`` (each with the
+   config's values of the options it reads) at the config's centre grid n and at n - 4 (and n + 4 when n <= 9) per
    axis, the kernel width scaled to the spacing as the runner's sweep does, and eq. 13 with m >= K collocation
    points at the config's grid (where K <= DENSE_MAX_FEATURES): average reward over the config's starts,
    solve and evaluation seconds, divergence (step and cause) or trajectories that blow up.
@@ -25,6 +26,7 @@ this process, one at a time, so that their timings do not share cores.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import json
 import math
@@ -42,16 +44,16 @@ sys.path.insert(0, str(ROOT))
 
 from torch.utils.tensorboard import SummaryWriter  # noqa: E402
 
-from torchgc._collocation import Design  # noqa: E402
 from torchgc.basis import MixtureBasis, grid  # noqa: E402
 from torchgc.experiment.build import basis_and_points, solver_problem  # noqa: E402
-from torchgc.experiment.config import load_config, solver_settings  # noqa: E402
+from torchgc.experiment.config import load_config  # noqa: E402
 from torchgc.experiment.context import MethodResult, RunContext  # noqa: E402
 from torchgc.experiment.methods import grid_dp as grid_dp_method  # noqa: E402
 from torchgc.experiment.methods import run_method  # noqa: E402
 from torchgc.experiment.sweep import map_runs  # noqa: E402
+from torchgc.fit import Design, FitOptions  # noqa: E402
 from torchgc.rollout import evaluate  # noqa: E402
-from torchgc.solver import SOLVERS, DivergenceError, SolverSettings, solve  # noqa: E402
+from torchgc.solver import SCHEMES, DivergenceError, solve  # noqa: E402
 from torchgc.systems import build_problem, system_config  # noqa: E402
 
 F64 = torch.float64
@@ -66,7 +68,14 @@ SHORT = {
     "value_collocation_dense": "VC (eq. 13, m >= K)",
     "value_collocation_derivatives": "VC (Sec. V)",
 }
-# (label, torchgc.solver.SOLVERS entry, collocation points dense enough for eq. 13) of the per-experiment runs
+# The methods compared, by label: the scheme (torchgc.solver.SCHEMES) each runs in the scaling runs; the
+# per-experiment runs take the config's own gradient scheme for gradient_collocation.
+METHODS = {
+    "gradient_collocation": "clamped",
+    "value_collocation": "value_collocation",
+    "value_collocation_derivatives": "value_collocation_derivatives",
+}
+# (label, method label, collocation points dense enough for eq. 13) of the per-experiment runs
 VARIANTS = [
     ("gradient_collocation", "gradient_collocation", False),
     ("value_collocation", "value_collocation", False),
@@ -75,7 +84,13 @@ VARIANTS = [
 ]
 
 
-def run_solver(name, problem, basis, points, settings, starts, samples, seed, solved=None) -> dict:
+def config_options(cfg, scheme: str) -> dict:
+    """The values the config's solver block sets for the options of ``scheme``: every method is compared with
+    the config's stabilisation where it reads the same keys."""
+    return {f.name: cfg.solver[f.name] for f in dataclasses.fields(SCHEMES[scheme].Options) if f.name in cfg.solver}
+
+
+def run_solver(name, problem, basis, points, options, starts, samples, seed, solved=None) -> dict:
     """One solve (of ``solved``, the problem as the solver block transforms it; default ``problem``) and its
     evaluation on ``problem``; divergence and blown-up trajectories are results, not errors."""
     row: dict = {
@@ -84,7 +99,7 @@ def run_solver(name, problem, basis, points, settings, starts, samples, seed, so
         "n_points": basis.n_centres if points is None else len(points),
     }
     try:
-        sol = solve(solved or problem, basis, points, settings, method=name)
+        sol = solve(solved or problem, basis, points, name, options)
     except DivergenceError as e:
         return row | {"status": f"diverged at step {e.step}", "cause": e.cause}
     ev = evaluate(problem, sol.policy, starts, samples, seed)
@@ -109,7 +124,8 @@ def experiment(name: str, dp_nodes: list[int], writer) -> dict:
     problem = build_problem(cfg.problem.system, sys_cfg, dtype=F64)
     e = cfg.evaluation
     starts = grid(list(e.starts.low), list(e.starts.high), list(e.starts.grid), dtype=F64)
-    settings, solved = solver_settings(cfg.solver), solver_problem(cfg, problem)
+    solved = solver_problem(cfg, problem)
+    schemes = METHODS | {"gradient_collocation": cfg.solver.method}
     n0 = int(cfg.solver.centres.grid[0])
     out: dict = {"config": name, "system": cfg.problem.system, "grids": [], "methods": {}, "dp": []}
     print(f"== {name}: {problem.n_steps} steps, d = {problem.state_dim}", flush=True)
@@ -124,13 +140,14 @@ def experiment(name: str, dp_nodes: list[int], writer) -> dict:
         L = 1 + basis.dim + basis.dim * (basis.dim + 1) // 2
         per_axis = [n or int(g) for g in c.grid]
         dense = grid(list(c.low), list(c.high), [math.ceil(a * L ** (1 / basis.dim)) for a in per_axis], dtype=F64)
-        for label, solver, dense_points in VARIANTS:
+        for label, method, dense_points in VARIANTS:
             if dense_points and (n is not None or basis.n_centres * L > DENSE_MAX_FEATURES):
                 continue  # m >= K points cost the most: at the config's own grid only, and not for large K
             pts = dense if dense_points else points
-            row = run_solver(solver, problem, basis, pts, settings, starts, e.samples, e.seed, solved) | {
-                "solver": label
-            }
+            scheme = schemes[method]
+            options = config_options(cfg, scheme)
+            row = run_solver(scheme, problem, basis, pts, options, starts, e.samples, e.seed, solved)
+            row["solver"] = label
             row["grid"] = n0 if n is None else n
             sol, ev = row.pop("_solution", None), row.pop("_evaluation", None)
             out["grids"].append(row)
@@ -175,15 +192,15 @@ def fitted_exponent(xs: list[float], ys: list[float]) -> float:
     return float((lx * (ly - ly.mean())).sum() / (lx * lx).sum())
 
 
-def best_of(repeats: int, name: str, problem, basis) -> dict:
+def best_of(repeats: int, scheme: str, problem, basis) -> dict:
     """The solve with the smallest time among ``repeats`` (timings on a shared machine only get slower)."""
-    rows = [timed_solve(name, problem, basis) for _ in range(repeats)]
+    rows = [timed_solve(scheme, problem, basis) for _ in range(repeats)]
     return min(rows, key=lambda r: r.get("solve_seconds", math.inf))
 
 
-def timed_solve(name, problem, basis) -> dict:
+def timed_solve(scheme, problem, basis) -> dict:
     try:
-        sol = solve(problem, basis, method=name)
+        sol = solve(problem, basis, method=scheme)
     except DivergenceError as e:
         return {"status": f"diverged at step {e.step}"}
     return {"status": "ok", "solve_seconds": sol.solve_seconds, "setup_seconds": sol.setup_seconds}
@@ -195,8 +212,8 @@ def scaling_k(grids: list[int], repeats: int) -> list[dict]:
     rows = []
     for n in grids:
         basis, _ = basis_and_points(cfg, F64, torch.device("cpu"), n)
-        for name in SOLVERS:
-            row = best_of(repeats, name, problem, basis) | {"solver": name, "k": n * n}
+        for name, scheme in METHODS.items():
+            row = best_of(repeats, scheme, problem, basis) | {"solver": name, "k": n * n}
             rows.append(row)
             print(f"  k = {n * n:4d} {name:30s} {row}", flush=True)
     return rows
@@ -234,13 +251,13 @@ def scaling_regression(dims: list[int], k: int, repeats: int) -> list[dict]:
     m = k points, as the solver's cached factorisation does once per solve."""
     rows = []
     for d in dims:
-        for name in SOLVERS:
+        for name in METHODS:
             R, K = design_shape(name, k, k, d)
             A = torch.randn(R, K, dtype=F64, generator=torch.Generator().manual_seed(d))
             times = []
             for _ in range(repeats):
                 begin = time.perf_counter()
-                Design([A], R, SolverSettings())
+                Design([A], R, FitOptions().ridge)
                 times.append(time.perf_counter() - begin)
             rows.append(
                 {"solver": name, "d": d, "k": k, "rows": R, "columns": K, "seconds": min(times), "status": "ok"}
@@ -257,8 +274,8 @@ def scaling_d(dims: list[int], k: int, repeats: int) -> list[dict]:
         centres = torch.rand(k, d, dtype=F64, generator=generator) * 4 - 2
         spacing = 4.0 / k ** (1.0 / d)  # the spacing of a grid with k points on [-2, 2]^d
         basis = MixtureBasis(centres, torch.eye(d, dtype=F64) / spacing**2)
-        for name in SOLVERS:
-            row = best_of(repeats, name, problem, basis) | {"solver": name, "d": d, "k": k}
+        for name, scheme in METHODS.items():
+            row = best_of(repeats, scheme, problem, basis) | {"solver": name, "d": d, "k": k}
             rows.append(row)
             print(f"  d = {d} {name:30s} {row}", flush=True)
     return rows
@@ -266,7 +283,7 @@ def scaling_d(dims: list[int], k: int, repeats: int) -> list[dict]:
 
 def exponents(rows: list[dict], axis: str) -> dict:
     out = {}
-    for name in SOLVERS:
+    for name in METHODS:
         ok = [r for r in rows if r["solver"] == name and r["status"] == "ok"]
         if len(ok) >= 2:
             xs = [r[axis] for r in ok]
@@ -358,12 +375,12 @@ def plot(report: dict, path: Path) -> None:
     exps = report["experiments"]
     fig, axes = plt.subplots(2, max(2, len(exps)), figsize=(5 * max(2, len(exps)), 8), squeeze=False)
     for ax, axis, rows in ((axes[0, 0], "k", report["scaling_k"]), (axes[0, 1], "d", report["scaling_d"])):
-        for name in SOLVERS:
+        for name in METHODS:
             ok = [r for r in rows if r["solver"] == name and r["status"] == "ok"]
             ax.loglog([r[axis] for r in ok], [r["setup_seconds"] for r in ok], "o--", label=f"{SHORT[name]} setup")
             ax.loglog([r[axis] for r in ok], [r["solve_seconds"] for r in ok], "s-", label=f"{SHORT[name]} solve")
         if axis == "d":
-            for name in SOLVERS:
+            for name in METHODS:
                 rr = [r for r in report["scaling_regression"] if r["solver"] == name]
                 ax.loglog([r["d"] for r in rr], [r["seconds"] for r in rr], "^:", label=f"{SHORT[name]} regression")
         ax.set_xlabel(axis)
@@ -432,7 +449,7 @@ def main() -> None:
             name: fitted_exponent(
                 [r["d"] for r in rows_r if r["solver"] == name], [r["seconds"] for r in rows_r if r["solver"] == name]
             )
-            for name in SOLVERS
+            for name in METHODS
         },
     }
     report["seconds"] = time.perf_counter() - begin

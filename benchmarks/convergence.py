@@ -47,11 +47,11 @@ sys.path.insert(0, str(ROOT))
 from torchgc.baselines.grid_dp import project_onto_basis  # noqa: E402
 from torchgc.basis import grid  # noqa: E402
 from torchgc.experiment.build import basis_and_points, solve_config  # noqa: E402
-from torchgc.experiment.config import ConfigError, device, load_config, solver_settings, torch_dtype  # noqa: E402
+from torchgc.experiment.config import ConfigError, device, load_config, solver_options, torch_dtype  # noqa: E402
 from torchgc.experiment.context import MethodResult, RunContext  # noqa: E402
 from torchgc.experiment.methods import run_method  # noqa: E402
 from torchgc.rollout import evaluate  # noqa: E402
-from torchgc.solver import DivergenceError  # noqa: E402
+from torchgc.solver import SCHEMES, DivergenceError  # noqa: E402
 from torchgc.systems import build_problem, system_config, system_module  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
@@ -102,10 +102,10 @@ def grid_dp_runs(cfg, problem, sys_cfg, starts, nodes) -> list[MethodResult]:
 def scenario(label: str, spec: Scenario, overrides: list[str], dp_nodes: list[int], resolutions, max_solve) -> dict:
     path = ROOT / "configs" / f"{spec.config}.yaml"
     cfg = load_config(path, overrides)
-    if cfg.solver.method != "gradient_collocation" or cfg.solver.collocation_points is not None:
+    if not hasattr(SCHEMES[cfg.solver.method], "field_targets") or cfg.solver.collocation_points is not None:
         raise ConfigError(
             f"{path}: the convergence benchmark solves gradient collocation with the points at the centres "
-            "(solver.method: gradient_collocation, no solver.collocation_points)"
+            "(solver.method: clamped or rusanov, no solver.collocation_points)"
         )
     dtype, dev = torch_dtype(cfg), device(cfg)
     sys_cfg = system_config(cfg.problem.system, cfg.problem)
@@ -140,7 +140,7 @@ def scenario(label: str, spec: Scenario, overrides: list[str], dp_nodes: list[in
         if slow is not None:
             out["rows"].append(row | {"status": f"skipped: the {slow[0]}^2 solve took {slow[1]:.0f} s > {max_solve} s"})
             continue
-        settings = solver_settings(cfg.solver)
+        options = solver_options(cfg.solver)
         try:
             sol = solve_config(cfg, problem, basis, points)
         except DivergenceError as err:
@@ -154,7 +154,7 @@ def scenario(label: str, spec: Scenario, overrides: list[str], dp_nodes: list[in
             if sol.solve_seconds > max_solve:
                 slow = (n, sol.solve_seconds)
         try:
-            projection = project_onto_basis(dp, basis, points, settings)
+            projection = project_onto_basis(dp, basis, points, cfg.solver.method, options)
         except DivergenceError as err:
             row["ceiling"] = {"status": f"projection failed at step {err.step}", "cause": err.cause}
         else:

@@ -47,7 +47,7 @@ from torchgc.experiment.build import basis_and_points, solve_config  # noqa: E40
 from torchgc.experiment.config import load_config  # noqa: E402
 from torchgc.problem import Problem  # noqa: E402
 from torchgc.rollout import evaluate  # noqa: E402
-from torchgc.solver import SolverSettings, solve  # noqa: E402
+from torchgc.solver import solve  # noqa: E402
 from torchgc.systems import build_problem, system_config  # noqa: E402
 
 # C's reference config is pendulum.yaml with the DP's grid widened (methods.grid_dp), the same GC solve.
@@ -88,7 +88,7 @@ def one_point(spec: dict) -> dict:
     base_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     if dev.type == "cuda":
         torch.cuda.reset_peak_memory_stats(dev)
-    sol = solve(problem, basis, settings=SolverSettings(linear_solver=spec["solver"]))
+    sol = solve(problem, basis, options={"linear_solver": spec["solver"]})
     if dev.type == "cuda":
         torch.cuda.synchronize(dev)
         peak_gb = torch.cuda.max_memory_allocated(dev) / 2**30

@@ -29,11 +29,11 @@ solver:
   # from 0.5 to 32 with the clamped scheme, before this config moved to the Rusanov scheme (wider kernels blur
   # the obstacles, narrower ones give large controls from the local linear models' steep slopes)
   precision: [[324.2277, 0.0], [0.0, 324.2277]]
-  # The Rusanov backward step (docs/scheme.md) with the library's defaults, in place of the clamped
+  # The Rusanov backward step (docs/scheme.md) with its default options, in place of the clamped
   # scheme's five tuned keys: the arm's flow is slow (q = 2 I), so its dissipation alpha delta / 2 stays
   # small beside the obstacles, and it keeps the kinks the Hessian clamp flattens (docs/history.md has the
   # measured rows).
-  scheme: lax_friedrichs
+  method: rusanov
 evaluation:
   starts: {low: [0.0, 0.0], high: [3.141592653589793, 3.141592653589793], grid: [15, 15]}
 methods:

@@ -19,8 +19,10 @@ import torch
 import yaml
 
 import train
-from torchgc import GradientPolicy, MixtureBasis, Problem, ProblemShapeError, SolverSettings, grid, load_policy
+from torchgc import MixtureBasis, Problem, ProblemShapeError, grid, load_policy
 from torchgc.export import load_exported
+from torchgc.gradient_collocation import ClampedOptions
+from torchgc.policy import GradientPolicy
 
 from .helpers import ROOT
 
@@ -185,7 +187,9 @@ CONFIG_CASES = [
     ("lq.yaml", ["solver.ridge=.nan"], "solver.ridge"),
     ("lq.yaml", ["solver.linear_solver=qr"], "solver.linear_solver"),
     ("lq.yaml", ["solver.linear_solver=sparse", "solver.method=value_collocation"], "solver.linear_solver"),
-    ("lq.yaml", ["solver.linear_solver=sparse", "solver.scheme=lax_friedrichs"], "solver.linear_solver"),
+    ("lq.yaml", ["solver.hessian_clamp=1", "solver.method=rusanov"], "solver.hessian_clamp"),
+    ("lq.yaml", ["solver.refinement=3"], "solver.refinement"),
+    ("lq.yaml", ["solver.scheme=lax_friedrichs"], "solver.scheme"),
     ("lq.yaml", ["solver.truncation=1.5"], "solver.truncation"),
     ("lq.yaml", ["solver.reward_smoothing=[0.1,0.1,0.1]"], "solver.reward_smoothing"),
     ("lq.yaml", ["evaluation.samples=0"], "evaluation.samples"),
@@ -309,10 +313,10 @@ def test_failed_solve_leaves_a_failed_run_and_no_policy(workspace, tmp_path, ove
     rc, err = _train(["--config", str(workspace / "lq.yaml"), "--run-dir", str(run_dir), *overrides])
     assert rc == 3, err
     line = _one_error_line(err)
-    assert "gradient" in line and f"step {step}" in line and cause in line
+    assert "clamped failed" in line and f"step {step}" in line and cause in line
     metrics = _strict_json(run_dir / "metrics.json")
     assert metrics["status"] == "failed" and metrics["methods"] == {} and "exports" not in metrics
-    assert metrics["error"]["method"] == "gradient_collocation" and metrics["error"]["step"] == step
+    assert metrics["error"]["method"] == "clamped" and metrics["error"]["step"] == step
     assert cause in metrics["error"]["cause"]
     assert (run_dir / "config.yaml").is_file()
     assert not any((run_dir / name).exists() for name in ("policy.pt", "policy.pt2", "policy.onnx"))
@@ -380,8 +384,8 @@ LIBRARY_CASES = [
     (lambda: _problem(dt=0.3), "horizon / dt must be an integer"),
     (lambda: _problem(control_cost=[[1.0]]), "control_cost q must be a floating-point"),
     (lambda: _problem(discount=float("inf")), "discount"),
-    (lambda: SolverSettings(ridge=float("nan")), "ridge must be a finite number"),
-    (lambda: SolverSettings(hessian_clamp=float("inf")), "hessian_clamp"),
+    (lambda: ClampedOptions(ridge=float("nan")), "ridge must be a finite number"),
+    (lambda: ClampedOptions(hessian_clamp=float("inf")), "hessian_clamp"),
 ]
 
 

@@ -75,7 +75,7 @@ def _context(tmp_path):
             ("push", evaluate(problem, lambda t, x: torch.ones_like(x[:, :1]), starts)),
         )
     }
-    cfg = SimpleNamespace(solver=SimpleNamespace(method="gradient_collocation"))
+    cfg = SimpleNamespace(solver=SimpleNamespace(method="clamped"))
     return SimpleNamespace(cfg=cfg, problem=problem, system_config=sys_cfg, starts=starts, run_dir=tmp_path), results
 
 

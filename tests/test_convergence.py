@@ -11,7 +11,6 @@ from torchgc.baselines.grid_dp import CubicSpline2D, GridDP, project_onto_basis
 from torchgc.baselines.riccati import RiccatiPolicy, riccati_matrices
 from torchgc.basis import MixtureBasis, grid
 from torchgc.rollout import evaluate
-from torchgc.solver import SolverSettings
 from torchgc.systems import build_problem
 from torchgc.systems.linear import Config, matrices
 
@@ -33,7 +32,7 @@ def test_spline_hessian_matches_a_cubic():
     torch.testing.assert_close(spline.jet(patches, x, 2)[2], exact, rtol=0, atol=1e-9)
 
 
-@pytest.mark.parametrize("scheme", ["clamped_jacobian", "lax_friedrichs"])
+@pytest.mark.parametrize("scheme", ["clamped", "rusanov"])
 def test_ceiling_reproduces_a_linear_gradient_field_exactly(scheme):
     """The value -1/2 x'P_n x of Riccati on a DP grid: its gradient -P_n x is linear, so the projection onto the
     mixture (every local model the same affine map) with either scheme's rows is exact at every step and
@@ -46,7 +45,7 @@ def test_ceiling_reproduces_a_linear_gradient_field_exactly(scheme):
     values = torch.stack([-0.5 * ((X @ Pn) * X).sum(-1).reshape(13, 13) for Pn in P])
     dp = GridDP(problem, spline, torch.stack([spline.coefficients(v) for v in values]), None, 0.0)
     basis = MixtureBasis(grid([-2.0, -2.0], [2.0, 2.0], [7, 7], dtype=F64), torch.eye(2, dtype=F64) * 0.4 / 0.667**2)
-    projection = project_onto_basis(dp, basis, None, SolverSettings(scheme=scheme))
+    projection = project_onto_basis(dp, basis, None, scheme)
     assert projection.residual.max() < 1e-9
     x = torch.rand(300, 2, dtype=F64, generator=torch.Generator().manual_seed(4)) * 6 - 3
     riccati = RiccatiPolicy(problem, P)

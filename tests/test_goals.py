@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from torchgc import MixtureBasis, SolverSettings, grid, solve
+from torchgc import MixtureBasis, grid, solve
 from torchgc.rewards import with_goals
 from torchgc.systems import build_problem, planar_arm, system_config
 
@@ -57,12 +57,11 @@ def test_stiff_goals_equal_their_single_goal_solves():
 def test_rusanov_goals_equal_their_single_goal_solves():
     # Each goal is sub-stepped at its own CFL number: here the goals need different numbers of sub-steps.
     _, problem, basis, _ = problems.point_mass(grid_n=7, horizon=0.3)
-    settings = SolverSettings(scheme="lax_friedrichs")
-    solution = solve(with_goals(problem, GOALS, 10 * torch.eye(2, **F64)), basis, settings=settings)
+    solution = solve(with_goals(problem, GOALS, 10 * torch.eye(2, **F64)), basis, method="rusanov")
     substeps = set()
     for g, target in enumerate(GOALS):
         _, alone, _, _ = problems.point_mass(grid_n=7, horizon=0.3, goal=target)
-        single = solve(alone, basis, settings=settings)
+        single = solve(alone, basis, method="rusanov")
         substeps.add(float(single.diagnostics["substeps"].max()))
         assert_same_policy(solution.policies[g], single.policy, alone)
     assert len(substeps) > 1
@@ -100,8 +99,7 @@ def test_noisy_discounted_rusanov_goals_equal_their_single_goal_solves():
 
     _, problem, basis = inward_lq(C=[[0.3, 0.0], [0.1, 0.2]], discount=1.5)
     several = with_goals(problem, [[0.5, 0.0], [-0.5, 0.3], [0.0, -0.6]], torch.eye(2, **F64))
-    settings = SolverSettings(scheme="lax_friedrichs")
-    solution = solve(several, basis, settings=settings)
+    solution = solve(several, basis, method="rusanov")
     for g in range(several.n_goals):
         alone = several.for_goal(g)
-        assert_same_policy(solution.policies[g], solve(alone, basis, settings=settings).policy, alone)
+        assert_same_policy(solution.policies[g], solve(alone, basis, method="rusanov").policy, alone)

@@ -75,4 +75,4 @@ def test_import_graph_has_no_cycle():
 def test_the_graph_sees_the_solver_imports():
     """The check is not vacuous: the solver's known edges are found."""
     edges = graph()
-    assert {"torchgc._collocation", "torchgc.gradient_collocation", "torchgc.policy"} <= edges["torchgc.solver"]
+    assert {"torchgc.fit", "torchgc.gradient_collocation", "torchgc.policy"} <= edges["torchgc.solver"]

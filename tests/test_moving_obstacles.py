@@ -11,7 +11,7 @@ from PIL import Image
 
 from torchgc.baselines.potential_field import PotentialField
 from torchgc.basis import MixtureBasis, grid
-from torchgc.experiment.config import ConfigError, load_config, solver_settings
+from torchgc.experiment.config import ConfigError, load_config, solver_options
 from torchgc.experiment.context import MethodResult, RunContext
 from torchgc.experiment.figures import point_mass as figures
 from torchgc.experiment.runner import run
@@ -103,7 +103,7 @@ def test_figures_draw_moving_frames_and_noisy_draws(tmp_path, monkeypatch, name)
     basis = MixtureBasis(
         grid([-3.0, -3.0], [9.0, 9.0], [5, 5], dtype=f64), torch.tensor(cfg.solver.precision, dtype=f64)
     )
-    solution = solve(problem, basis, settings=solver_settings(cfg.solver))
+    solution = solve(problem, basis, options=solver_options(cfg.solver))
     ctx = RunContext(cfg, problem, sys_cfg, starts, 4, 0, solution, tmp_path, None)
     field = PotentialField(problem, 1.0, 0.1)
     results = {}

@@ -1,4 +1,4 @@
-"""The Rusanov scheme (torchgc.numerical_hamiltonian, solver.scheme="lax_friedrichs") against closed forms."""
+"""The Rusanov scheme (torchgc.numerical_hamiltonian, solver.method: rusanov) against closed forms."""
 
 import dataclasses
 import math
@@ -8,10 +8,11 @@ import torch
 
 from torchgc.baselines.riccati import linear_riccati_policy
 from torchgc.basis import MixtureBasis, grid
+from torchgc.gradient_collocation import RusanovOptions
 from torchgc.numerical_hamiltonian import StencilHamiltonian, refined_grid, rusanov_gradient
 from torchgc.problem import Problem, ProblemShapeError
 from torchgc.rollout import evaluate
-from torchgc.solver import DivergenceError, SolverSettings, solve
+from torchgc.solver import DivergenceError, solve
 from torchgc.systems import build_problem
 from torchgc.systems.linear import Config
 
@@ -19,7 +20,6 @@ from . import problems
 from .test_solver import max_relative_gradient_error
 
 F64 = dict(dtype=torch.float64)
-LAX_FRIEDRICHS = SolverSettings(scheme="lax_friedrichs")
 
 
 def extended_grid(low: list[float], spacing: torch.Tensor, counts: list[int]) -> torch.Tensor:
@@ -99,7 +99,7 @@ def test_lq_matches_riccati_at_every_step(overrides):
     # Additive noise adds a constant to v only; state-dependent noise adds sum_l G_l' P G_l to the Riccati
     # equation, through the trace term evaluated with J_p at every stencil point.
     config, problem, basis = inward_lq(**overrides)
-    solution = solve(problem, basis, settings=LAX_FRIEDRICHS)
+    solution = solve(problem, basis, method="rusanov")
     exact = linear_riccati_policy(problem, config)
     if "G" in overrides:  # the noise changes the answer
         noise_free = linear_riccati_policy(problem, dataclasses.replace(config, G=None))
@@ -117,7 +117,7 @@ def test_lq_matches_riccati_at_every_step(overrides):
 )
 def test_float32_follows_the_inputs_and_stays_near_riccati(device):
     config, problem, basis = inward_lq(dtype=torch.float32, device=device)
-    solution = solve(problem, basis, settings=LAX_FRIEDRICHS)
+    solution = solve(problem, basis, method="rusanov")
     assert solution.policy.weights.dtype == torch.float32 and solution.policy.weights.device.type == device
     exact = linear_riccati_policy(problem, config)
     inner = grid([-1.5, -1.5], [1.5, 1.5], [5, 5], dtype=torch.float32, device=device)
@@ -134,13 +134,13 @@ def kinked_problem(dt: float = 0.01) -> Problem:
     )
 
 
-def kink_error(n: int, settings: SolverSettings) -> float:
+def kink_error(n: int, method: str) -> float:
     """Mean |p - p_exact| at t = 0 over [-2, 2] for n centres at S h^2 = 0.4; the exact
     p(t, x) = -2 lam (x - sign x) / (1 + 2 lam (T - t))."""
     problem = kinked_problem()
     h = 2 * HALF_WIDTH / (n - 1)
     basis = MixtureBasis(grid([-HALF_WIDTH], [HALF_WIDTH], [n], **F64), torch.tensor([[0.4 / h**2]], **F64))
-    policy = solve(problem, basis, settings=settings).policy
+    policy = solve(problem, basis, method=method).policy
     x = torch.linspace(-2.0, 2.0, 401, **F64)[:, None]
     exact = -2 * LAM * (x - torch.sign(x)) / (1 + 2 * LAM * HORIZON)
     return float((policy.value_gradient_at_step(0, x) - exact).abs().mean())
@@ -149,11 +149,11 @@ def kink_error(n: int, settings: SolverSettings) -> float:
 def test_kinked_value_converges_at_first_order():
     # Measured: 0.130, 0.061, 0.029 at 17, 33, 65 centres (order 1.09); the clamped scheme stays at 0.47.
     ns = [17, 33, 65]
-    errors = [kink_error(n, LAX_FRIEDRICHS) for n in ns]
+    errors = [kink_error(n, "rusanov") for n in ns]
     order = -math.log(errors[-1] / errors[0]) / math.log((ns[-1] - 1) / (ns[0] - 1))
     assert errors[0] > errors[1] > errors[2]
     assert order >= 0.9
-    assert errors[-1] < 0.1 * kink_error(ns[-1], SolverSettings(scheme="clamped_jacobian"))
+    assert errors[-1] < 0.1 * kink_error(ns[-1], "clamped")
 
 
 def test_cfl_violation_beyond_the_substep_limit_is_an_error():
@@ -161,7 +161,7 @@ def test_cfl_violation_beyond_the_substep_limit_is_an_error():
     problem = problems.integrator(lambda x: -1e6 * x[:, 0] ** 2, horizon=0.1)
     basis = MixtureBasis(grid([-1.0], [1.0], [9], **F64), torch.tensor([[25.0]], **F64))
     with pytest.raises(DivergenceError, match="CFL number") as info:
-        solve(problem, basis, settings=LAX_FRIEDRICHS)
+        solve(problem, basis, method="rusanov")
     assert info.value.step == problem.n_steps - 1
 
 
@@ -172,10 +172,8 @@ def test_refined_grid_and_its_errors():
     assert torch.equal(fine, grid([0.0, -1.0], [2.0, 1.0], [5, 9], **F64))
     with pytest.raises(ProblemShapeError, match="tensor grid"):
         refined_grid(X[:-1], 2)
-    with pytest.raises(ValueError, match="scheme"):
-        SolverSettings(scheme="godunov")
     with pytest.raises(ValueError, match="cfl"):
-        SolverSettings(cfl=1.5)
+        RusanovOptions(cfl=1.5)
     _, problem, basis = inward_lq()
     with pytest.raises(ProblemShapeError, match="uniform tensor grid"):  # not row-major
         StencilHamiltonian(problem, basis, fine.flip(0), spacing)

@@ -6,12 +6,12 @@ import math
 
 import torch
 
-from torchgc._collocation import Design, RewardJets
 from torchgc._rounding import drop_negligible_, drop_negligible_gram_
 from torchgc.basis import MixtureBasis, grid
 from torchgc.derivatives import distinct_derivatives, jet
+from torchgc.fit import Design
+from torchgc.hjb import RewardJets
 from torchgc.separable import SeparableJet
-from torchgc.solver import SolverSettings
 
 from . import problems
 
@@ -73,11 +73,11 @@ def test_fixed_operands_hold_no_subnormal_numbers_and_keep_their_products():
     W = torch.randn(basis.n_features, 3, generator=torch.Generator().manual_seed(0), **F64)
     torch.testing.assert_close(jet_(W), Phi @ W, rtol=1e-12, atol=1e-12 * float((Phi @ W).abs().max()))
     # the design's solve (its normal matrix and target rows with the drop) fits as an lstsq of the same ridge
-    settings = SolverSettings()
-    design = Design([Phi], X.shape[0], settings)
+    ridge = 1e-12
+    design = Design([Phi], X.shape[0], ridge)
     assert subnormal_count(design.solve_matrix.matrix) == 0
     normal = Phi.mT @ Phi
-    rho = settings.ridge * torch.linalg.eigvalsh(normal)[-1]
+    rho = ridge * torch.linalg.eigvalsh(normal)[-1]
     Y = torch.randn(X.shape[0], 2, generator=torch.Generator().manual_seed(1), **F64)
     ridge_rows = torch.cat([Phi, rho.sqrt() * torch.eye(basis.n_features, **F64)])
     exact = torch.linalg.lstsq(ridge_rows, torch.cat([Y, Y.new_zeros(basis.n_features, 2)]), driver="gelsd").solution

@@ -6,9 +6,8 @@ import torch
 from torchgc import solve
 from torchgc.basis import MixtureBasis, grid
 from torchgc.derivatives import distinct_derivatives
-from torchgc.gradient_collocation import GradientCollocation
+from torchgc.gradient_collocation import ClampedOptions, ClampedScheme
 from torchgc.separable import SeparableJet, tensor_axes
-from torchgc.solver import SolverSettings
 
 from .problems import lqr
 
@@ -16,7 +15,7 @@ F64 = dict(dtype=torch.float64)
 
 
 def stacked(basis, X, order):
-    """The dense Phi_stack of GradientCollocation: derivative blocks, point-major, distinct derivatives."""
+    """The dense Phi_stack of ClampedScheme: derivative blocks, point-major, distinct derivatives."""
     d = X.shape[1]
     Phi = basis.features_jet(X, order)
     blocks = []
@@ -67,11 +66,9 @@ def test_solve_is_the_same_with_and_without_the_separable_products():
     # The collocation points in another order are no tensor grid: the dense stack; the fit is the same.
     case = lqr()
     X = case.basis.centres
-    assert isinstance(GradientCollocation(case.problem, case.basis, X, SolverSettings()).Phi_stack, SeparableJet)
+    assert isinstance(ClampedScheme(case.problem, case.basis, X, ClampedOptions()).Phi_stack, SeparableJet)
     order = torch.randperm(X.shape[0], generator=torch.Generator().manual_seed(0))
-    assert not isinstance(
-        GradientCollocation(case.problem, case.basis, X[order], SolverSettings()).Phi_stack, SeparableJet
-    )
+    assert not isinstance(ClampedScheme(case.problem, case.basis, X[order], ClampedOptions()).Phi_stack, SeparableJet)
     a = solve(case.problem, case.basis, collocation_points=X)
     b = solve(case.problem, case.basis, collocation_points=X[order])
     for n in (0, case.problem.n_steps // 2):

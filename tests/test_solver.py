@@ -6,13 +6,14 @@ import math
 import pytest
 import torch
 
-from torchgc import clamp_hessian, smoothed
-from torchgc._collocation import Design, HJBTerms
+from torchgc import smoothed
 from torchgc.baselines.riccati import RiccatiPolicy, linear_riccati_policy
+from torchgc.fit import Design, FitOptions
+from torchgc.hjb import HJBTerms, clamp_hessian
 from torchgc.rewards import gaussian_quadrature
 from torchgc.rollout import evaluate
 from torchgc.separable import SeparableJet
-from torchgc.solver import DivergenceError, SolverSettings, solve
+from torchgc.solver import DivergenceError, solve
 from torchgc.systems import build_problem
 
 from . import problems
@@ -42,7 +43,7 @@ def test_lq_matches_riccati_at_every_step(changes, settings):
     sys_cfg, problem, basis, starts = problems.lqr(**changes)
     std = settings.pop("smoothing", None)
     solved = problem if std is None else smoothed(problem, std)
-    solution = solve(solved, basis, settings=SolverSettings(**settings))
+    solution = solve(solved, basis, options=settings)
     exact = linear_riccati_policy(problem, sys_cfg)
     assert max_relative_gradient_error(solution.policy, exact, problem, starts) < 1e-6
     assert max_relative_gradient_error(solution.policy, exact, problem, basis.centres) < 1e-6
@@ -124,7 +125,7 @@ def test_factored_solve_matches_the_lstsq_reference(monkeypatch):
     _, problem, basis, starts = problems.lqr(horizon=0.1)
     factored = solve(problem, basis)
     monkeypatch.setattr(SeparableJet, "build", staticmethod(lambda *args: None))
-    ridge = SolverSettings().ridge
+    ridge = FitOptions().ridge
     monkeypatch.setattr(Design, "solve", lambda design, Y: lstsq_solve(design, Y, ridge))
     direct = solve(problem, basis)
     assert torch.allclose(factored.policy.weights, direct.policy.weights, rtol=1e-8, atol=1e-9)
@@ -152,7 +153,7 @@ def test_ridge_zero_on_a_singular_design_is_the_minimum_norm_fit():
     )
     A = (U * singular_values) @ V.mT
     Y = torch.randn(R, 3, generator=g, dtype=torch.float64)
-    design = Design([A], R, SolverSettings(ridge=0.0))
+    design = Design([A], R, ridge=0.0)
     assert design.effective_rank == rank
     torch.testing.assert_close(design.solve(Y), torch.linalg.pinv(A, rtol=1e-10) @ Y, rtol=1e-12, atol=1e-12)
 
@@ -164,7 +165,7 @@ def test_float32_takes_cholesky_where_no_eigenvalue_is_at_rounding(monkeypatch):
     A = torch.randn(80, 20, generator=g, dtype=torch.float64)
     Y = torch.randn(80, 3, generator=g, dtype=torch.float64)
     monkeypatch.setattr(torch.linalg, "eigh", lambda *a, **k: pytest.fail("eigh on a well-conditioned design"))
-    design = Design([A.float()], 80, SolverSettings())
+    design = Design([A.float()], 80, FitOptions().ridge)
     assert design.effective_rank == 20
     exact = torch.linalg.lstsq(A, Y).solution
     torch.testing.assert_close(design.solve(Y.float()).double(), exact, rtol=1e-5, atol=1e-5)
@@ -174,11 +175,11 @@ def test_divergence_is_detected_with_its_step():
     # A convex terminal reward (value Hessian +5 I) makes the Riccati equation escape in finite time.
     _, problem, basis, _ = problems.lqr(Qf=[[-5.0, 0.0], [0.0, -5.0]], horizon=1.0)
     with pytest.raises(DivergenceError) as info:
-        solve(problem, basis, settings=SolverSettings(hessian_clamp=None))
+        solve(problem, basis, options={"hessian_clamp": None})
     assert 0 <= info.value.step < problem.n_steps
     assert f"step {info.value.step}" in str(info.value) and "grew" in info.value.cause
     # The clamp on the value Hessian is what keeps this problem finite.
-    solve(problem, basis, settings=SolverSettings(hessian_clamp=1.0))
+    solve(problem, basis, options={"hessian_clamp": 1.0})
 
 
 def test_non_finite_targets_stop_the_pass():
@@ -194,7 +195,7 @@ def test_neighbour_agreement_removes_the_cancelling_combinations():
     """On scenario A's 13x13 grid the value and Jacobian rows leave 90 of 507 directions to the ridge; the
     agreement rows determine them, and the weights stay small."""
     _, problem, basis, _ = problems.point_mass(horizon=0.1)
-    plain = solve(problem, basis, settings=SolverSettings(agreement_weight=0.0))
+    plain = solve(problem, basis, options={"agreement_weight": 0.0})
     agreeing = solve(problem, basis)  # the default agreement weight
     assert plain.effective_rank < 0.9 * basis.n_features
     assert agreeing.effective_rank == basis.n_features

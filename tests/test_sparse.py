@@ -11,10 +11,11 @@ from torchgc.basis import MixtureBasis, grid
 from torchgc.experiment.build import basis_and_points
 from torchgc.experiment.config import ConfigError
 from torchgc.export import export_policy, load_exported
+from torchgc.gradient_collocation import ClampedOptions
 from torchgc.linear_solvers import CHOLESPY_CUDA_COLUMNS, SparseRidgeSolver
 from torchgc.policy import load_policy
 from torchgc.rewards import with_goals
-from torchgc.solver import SolverSettings, solve
+from torchgc.solver import solve
 from torchgc.sparse import features_jet
 from torchgc.systems import build_problem
 from torchgc.systems.linear import Config as LinearConfig
@@ -93,8 +94,8 @@ def test_truncation_needs_grid_centres():
 
 def test_sparse_solve_equals_dense_solve_on_scenario_a():
     problem, basis = scenario_a_problem(horizon=0.2), scenario_a_basis()
-    dense = solve(problem, basis, settings=SolverSettings(linear_solver="dense"))
-    sparse = solve(problem, basis, settings=SolverSettings(linear_solver="sparse"))
+    dense = solve(problem, basis, options={"linear_solver": "dense"})
+    sparse = solve(problem, basis, options={"linear_solver": "sparse"})
     assert math.isnan(sparse.condition_number) and sparse.effective_rank is None
     x = random_points(100, 2, -3.0, 9.0, seed=5)
     for n in range(problem.n_steps + 1):
@@ -107,8 +108,8 @@ def test_goals_share_the_sparse_factor():
     """Several goals on the sparse path: the (K, G d) weights equal the dense multi-goal solve's."""
     problem, basis = scenario_a_problem(horizon=0.1), scenario_a_basis(1e-6)
     goals = with_goals(problem, [[8.0, 3.0], [-2.0, 7.0]], 10 * torch.eye(2, **F64))
-    dense = solve(goals, basis, settings=SolverSettings(linear_solver="dense"))
-    sparse = solve(goals, basis, settings=SolverSettings(linear_solver="sparse"))
+    dense = solve(goals, basis, options={"linear_solver": "dense"})
+    sparse = solve(goals, basis, options={"linear_solver": "sparse"})
     assert len(sparse.policies) == 2
     for a, b in zip(sparse.policies, dense.policies):
         assert (a.weights - b.weights).abs().max() < 1e-8 * b.weights.abs().max()
@@ -127,18 +128,16 @@ def test_sparse_ridge_solve_in_blocks_of_columns_equals_the_dense_one(dtype):
     assert (W.double() - expected).abs().max() < 1e3 * torch.finfo(dtype).eps * expected.abs().max()
 
 
-@pytest.mark.parametrize("method", ["value_collocation", "value_collocation_derivatives"])
-def test_value_collocation_refuses_the_sparse_solvers(method):
+@pytest.mark.parametrize("method", ["rusanov", "value_collocation", "value_collocation_derivatives"])
+def test_the_dense_schemes_have_no_linear_solver_option(method):
     problem, basis = scenario_a_problem(horizon=0.05), scenario_a_basis(1e-6)
-    with pytest.raises(ValueError, match="dense design only, got solver.linear_solver='sparse'"):
-        solve(problem, basis, settings=SolverSettings(linear_solver="sparse"), method=method)
+    with pytest.raises(ValueError, match=f"method '{method}' does not read 'linear_solver'"):
+        solve(problem, basis, method=method, options={"linear_solver": "sparse"})
 
 
 def test_linear_solver_and_truncation_are_checked():
     with pytest.raises(ValueError, match="linear_solver must be one of auto, dense, sparse, got 'qr'"):
-        SolverSettings(linear_solver="qr")
-    with pytest.raises(ValueError, match="linear_solver 'sparse' needs scheme 'clamped_jacobian'"):
-        SolverSettings(linear_solver="sparse", scheme="lax_friedrichs")
+        ClampedOptions(linear_solver="qr")
     block = dict(centres=dict(low=[0.0, 0.0], high=[1.0, 1.0], grid=[3, 3]), precision=[[1.0, 0.0], [0.0, 1.0]])
     cfg = OmegaConf.create({"solver": dict(block, collocation_points=None, sweep_scale_precision=True)})
     for tol, ok in ((1e-6, True), (1.5, False)):
@@ -170,7 +169,7 @@ def test_lq_stays_exact_with_a_truncated_basis_and_the_sparse_solve(d, n):
     h = 3.0 / (n - 1)
     basis = MixtureBasis(grid([-1.5] * d, [1.5] * d, [n] * d, **F64), 6.0 / h**2 * torch.eye(d, **F64), truncation=1e-3)
     assert basis.n_window < basis.n_centres
-    solution = solve(problem, basis, settings=SolverSettings(linear_solver="sparse"))
+    solution = solve(problem, basis, options={"linear_solver": "sparse"})
     exact = linear_riccati_policy(problem, config)
     x = random_points(60, d, -1.2, 1.2, seed=6)
     for step in range(problem.n_steps + 1):
@@ -196,7 +195,7 @@ def test_truncated_policy_saves_loads_and_exports(tmp_path):
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_sparse_solve_on_cuda_equals_cpu():
     problem, basis = scenario_a_problem(horizon=0.1), scenario_a_basis(1e-4)
-    settings = SolverSettings(linear_solver="sparse")
-    cpu = solve(problem, basis, settings=settings)
-    gpu = solve(scenario_a_problem(horizon=0.1, device="cuda"), basis.to("cuda"), settings=settings)
+    options = {"linear_solver": "sparse"}
+    cpu = solve(problem, basis, options=options)
+    gpu = solve(scenario_a_problem(horizon=0.1, device="cuda"), basis.to("cuda"), options=options)
     assert torch.allclose(gpu.policy.weights.cpu(), cpu.policy.weights, rtol=1e-8, atol=1e-10)

@@ -8,10 +8,9 @@ from torchgc.basis import MixtureBasis, grid
 from torchgc.derivatives import jet
 from torchgc.policy import ValuePolicy
 from torchgc.rollout import evaluate
-from torchgc.solver import DivergenceError, SolverSettings, solve
+from torchgc.solver import DivergenceError, solve
 from torchgc.systems import build_problem
 from torchgc.systems.linear import Config, matrices
-from torchgc.value_collocation import ValueCollocation
 
 F64 = torch.float64
 
@@ -119,26 +118,20 @@ def test_degree_one_basis_uses_the_same_kernels():
     assert solution.n_parameters == 25 * 6
 
 
-def test_unknown_residual_and_method_are_named():
+def test_unknown_method_and_option_are_named():
     problem, _, _ = riccati_value(dict(LQ, horizon=0.05, dt=0.01))
-    X = kernel_basis(5).centres
-    with pytest.raises(ValueError, match="'hjb' or 'derivatives'"):
-        ValueCollocation(problem, kernel_basis(5), X, SolverSettings(), residual="value")
-    with pytest.raises(ValueError, match="unknown method 'value'; known: gradient_collocation, value_collocation"):
+    with pytest.raises(ValueError, match="unknown method 'value'; known: clamped, rusanov, value_collocation"):
         solve(problem, kernel_basis(5), method="value")
+    with pytest.raises(ValueError, match="method 'value_collocation' does not read 'hessian_clamp'"):
+        solve(problem, kernel_basis(5), method="value_collocation", options={"hessian_clamp": 1.0})
 
 
 def test_divergence_names_the_step():
     """A reward that grows away from the origin makes -dP/dt = ... - PMP + Q blow up in finite time."""
     config = dict(LQ, Q=[[-40.0, 0.0], [0.0, -40.0]], Qf=[[-5.0, 0.0], [0.0, -5.0]], horizon=3.0, dt=0.01)
     problem = build_problem("linear", config)
-    with pytest.raises(DivergenceError, match="value collocation") as info:
-        solve(
-            problem,
-            kernel_basis(5),
-            settings=SolverSettings(hessian_clamp=None),
-            method="value_collocation_derivatives",
-        )
+    with pytest.raises(DivergenceError, match="value_collocation_derivatives failed") as info:
+        solve(problem, kernel_basis(5), method="value_collocation_derivatives", options={"hessian_clamp": None})
     assert 0 < info.value.step < problem.n_steps
 
 

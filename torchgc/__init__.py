@@ -1,12 +1,13 @@
-"""torchgc: optimal feedback control by gradient collocation of the Hamilton-Jacobi-Bellman equation."""
+"""torchgc: optimal feedback control by gradient collocation of the Hamilton-Jacobi-Bellman equation.
+
+What a user calls; everything else is importable from its module (torchgc.policy, torchgc.hjb, ...)."""
 
 from .basis import MixtureBasis, grid
-from .derivatives import jet
-from .policy import FeedbackPolicy, GradientPolicy, ValuePolicy, load_policy
+from .policy import load_policy
 from .problem import Problem, ProblemShapeError
 from .rewards import smoothed
-from .rollout import Evaluation, Trajectories, evaluate, rollout
-from .solver import SOLVERS, DivergenceError, Solution, SolverSettings, clamp_hessian, solve
+from .rollout import evaluate, rollout
+from .solver import SCHEMES, DivergenceError, Solution, solve
 
 __all__ = [
     "Problem",
@@ -14,19 +15,11 @@ __all__ = [
     "smoothed",
     "MixtureBasis",
     "grid",
-    "jet",
-    "SolverSettings",
+    "SCHEMES",
+    "solve",
     "Solution",
     "DivergenceError",
-    "SOLVERS",
-    "solve",
-    "clamp_hessian",
-    "FeedbackPolicy",
-    "GradientPolicy",
-    "ValuePolicy",
-    "load_policy",
-    "Trajectories",
-    "Evaluation",
     "rollout",
     "evaluate",
+    "load_policy",
 ]

@@ -1,15 +1,19 @@
-"""Gradient collocation (paper eqs. 14-17): fit p_t = grad_x v_t, a degree-1 mixture, step by step.
+"""The gradient-collocation schemes: fit p_t = grad_x v_t, a degree-1 mixture, step by step.
+
+``clamped`` (paper eqs. 14-17, ClampedScheme) fits p and its Jacobian to pointwise targets with the target
+value Hessian clamped; ``rusanov`` (RusanovScheme) fits p alone to Rusanov targets on stencils of the fitted
+field (numerical_hamiltonian.py, docs/scheme.md).
 
 Notation: problem.py. With s = t + dt and p_s known, the targets at the collocation points X are
 
     F(x)   = (1 - dt/tau) p_s(x) + dt grad_x h(x)                                   (HJBTerms: h, grad h)
     grad h = J_ps' f + src,   f = a + M p_s the optimal flow,   src = g1 + 1/2 p_s' dM p_s + J_a' p_s + noise
 
-and the fit of step n matches, for every component i of p at every point,
+and the clamped scheme's fit of step n matches, for every component i of p at every point,
 
     p_t(X) ~ F(X)                                   value rows                       (eq. 14)
     w_j J_pt(X) ~ w_j clamp(J_F(X))                 Jacobian rows, the clamped value Hessian (eq. 15)
-    w_c d2 p_t(X) ~ 0                               curvature rows (SolverSettings.curvature_weight)
+    w_c d2 p_t(X) ~ 0                               curvature rows (ClampedOptions.curvature_weight)
     w_a D W_t ~ 0                                   neighbouring local models agree (agreement_weight)
 
 The design [Phi; w_j dPhi; w_c d2Phi; w_a D] is the same for every component, every step and every goal:
@@ -19,37 +23,30 @@ linear-quadratic problems p is linear (every local model the same affine map) an
 definite, so neither the curvature and agreement rows nor the clamp change the exact answer; elsewhere the
 rows remove combinations of overlapping kernels that cancel at the points, and the clamp keeps the Riccati
 growth of the Hessian at a kink finite (docs/method.md). The step is explicit in time: where the closed loop
-is stiff, dt max rho(J_f) > solver.cfl, it is taken in equal sub-steps (docs/scheme.md).
+is stiff, dt max rho(J_f) > cfl, it is taken in equal sub-steps (docs/scheme.md).
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
 from . import sparse
-from ._collocation import (
-    Design,
-    DivergenceError,
-    FixedMatrix,
-    HamiltonianGradient,
-    HJBTerms,
-    RewardJets,
-    SolverSettings,
-    clamp_hessian,
-)
 from .basis import MixtureBasis
 from .derivatives import distinct_derivatives, jet
-from .linear_solvers import use_sparse
+from .fit import Design, DivergenceError, FitOptions, FixedMatrix, check_number
+from .hjb import HamiltonianGradient, HJBTerms, RewardJets, clamp_hessian
+from .linear_solvers import LINEAR_SOLVERS, use_sparse
 from .numerical_hamiltonian import StencilHamiltonian, refined_grid
 from .policy import GradientPolicy
 from .problem import Problem
 from .separable import SeparableJet
 
-__all__ = ["GradientCollocation", "RusanovCollocation", "gradient_scheme", "spectral_radius"]
+__all__ = ["ClampedOptions", "ClampedScheme", "RusanovOptions", "RusanovScheme", "spectral_radius"]
 
 # Beyond this many sub-steps of one step the fitted field's flow speed, not the scheme, is the problem.
 MAX_SUBSTEPS = 1000
@@ -75,23 +72,54 @@ def substep_counts(numbers: Tensor, cfl: float, n: int, dt: float, method: str, 
         raise DivergenceError(
             n,
             n * dt,
-            f"{what} {worst:.3g} would need more than {MAX_SUBSTEPS} sub-steps to stay below solver.cfl = {cfl}: "
-            f"{hint}",
+            f"{what} {worst:.3g} would need more than {MAX_SUBSTEPS} sub-steps to stay below cfl = {cfl}: {hint}",
             method,
         )
     return SubSteps(counts, int(most), worst)
 
 
-class GradientCollocation:
-    """The gradient-collocation scheme on a degree-1 ``basis`` at collocation points X (P, d)."""
+@dataclass(frozen=True)
+class ClampedOptions(FitOptions):
+    """The clamped scheme's options (and FitOptions')."""
 
-    method = "gradient collocation"
+    jacobian_weight: float = 0.5
+    """weight of the Jacobian rows against the value rows"""
+    curvature_weight: float = 0.15
+    """weight of the rows that pull the fitted field's second derivatives to 0 (0: none)"""
+    agreement_weight: float = 0.02
+    """weight of the rows that pull neighbouring local models together at their midpoints (0: none)"""
+    hessian_clamp: float | None = 5.0
+    """upper bound on the eigenvalues of the target value Hessian (hjb.clamp_hessian; None: no clamp)"""
+    cfl: float = 1.0
+    """the largest stiffness number dt max rho(J_f) of one sub-step, in (0, 1]; a step above it is sub-stepped"""
+    linear_solver: str = "auto"
+    """dense (Cholesky of the normal matrix), sparse (a sparse Cholesky; a truncated basis), or auto"""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_number(self, "jacobian_weight", 0.0)
+        check_number(self, "curvature_weight", 0.0, strict=False)
+        check_number(self, "agreement_weight", 0.0, strict=False)
+        check_number(self, "hessian_clamp", None, optional=True)
+        check_number(self, "cfl", 0.0, high=1.0)
+        if self.linear_solver not in LINEAR_SOLVERS:
+            raise ValueError(
+                f"ClampedOptions: linear_solver must be one of {', '.join(LINEAR_SOLVERS)}, got {self.linear_solver!r}"
+            )
+
+
+class ClampedScheme:
+    """The clamped gradient-collocation scheme on a degree-1 ``basis`` at collocation points X (P, d)."""
+
+    name = "clamped"
+    method = "gradient_collocation"
+    Options = ClampedOptions
     policy_class = GradientPolicy
 
-    def __init__(self, problem: Problem, basis: MixtureBasis, X: Tensor, settings: SolverSettings):
+    def __init__(self, problem: Problem, basis: MixtureBasis, X: Tensor, options: ClampedOptions):
         if basis.degree != 1:
             raise ValueError("solve: gradient collocation needs a degree-1 basis (local linear features)")
-        self.problem, self.basis, self.X, self.settings = problem, basis, X, settings
+        self.problem, self.basis, self.X, self.options = problem, basis, X, options
         P, d = X.shape
         self.goals = G = problem.n_goals
         self.weight_shape = (basis.n_features, G * d)
@@ -108,8 +136,8 @@ class GradientCollocation:
         self._field_sizes = [P * len(flat) for flat, _ in self.distinct]
         self._expand = [None if len(flat) == d**k else expand for k, (flat, expand) in enumerate(self.distinct)]
         gram = None  # the dense design's normal matrix where it is formed without the dense rows (below)
-        if use_sparse(basis, settings.linear_solver):
-            weights = settings.jacobian_weight, settings.curvature_weight, settings.agreement_weight
+        if use_sparse(basis, options.linear_solver):
+            weights = options.jacobian_weight, options.curvature_weight, options.agreement_weight
             A, Phi_stack = sparse.gradient_design(basis, X, order, *weights, [f for f, _ in self.distinct])
             blocks = [A]
         else:
@@ -118,17 +146,17 @@ class GradientCollocation:
             # the axes' Gram matrices, so that only the target rows are formed (separable.py).
             separable = SeparableJet.build(basis, X, order, [f for f, _ in self.distinct])
             if separable is not None:
-                gram = separable.gram([1.0, settings.jacobian_weight, settings.curvature_weight])
+                gram = separable.gram([1.0, options.jacobian_weight, options.curvature_weight])
             # The basis derivatives formed: the dense stack's (all orders) without the separable products, else the
             # design's rows: the target rows (order 1), and the curvature rows (order 2) unless the gram has them.
             formed = order if separable is None else 1 if gram is not None else 2
             Phi = basis.features_jet(X, formed)
-            blocks = [Phi[0], settings.jacobian_weight * Phi[1].reshape(P * d, -1)]
-            if settings.curvature_weight > 0 and gram is None:
+            blocks = [Phi[0], options.jacobian_weight * Phi[1].reshape(P * d, -1)]
+            if options.curvature_weight > 0 and gram is None:
                 rows, cols = torch.triu_indices(d, d, device=X.device)
-                blocks.append(settings.curvature_weight * Phi[2][:, rows, cols].reshape(P * len(rows), -1))
-            if settings.agreement_weight > 0:
-                blocks.append(settings.agreement_weight * basis.neighbour_agreement(sparse=True))
+                blocks.append(options.curvature_weight * Phi[2][:, rows, cols].reshape(P * len(rows), -1))
+            if options.agreement_weight > 0:
+                blocks.append(options.agreement_weight * basis.neighbour_agreement(sparse=True))
             Phi_stack = separable
             if separable is None:
                 Phi_stack = torch.cat(
@@ -139,9 +167,9 @@ class GradientCollocation:
                 )
         columns = self.weight_shape[1]
         self.Phi_stack = Phi_stack if isinstance(Phi_stack, SeparableJet) else FixedMatrix(Phi_stack, columns)
-        self.design = Design(blocks, P * (1 + d), settings, gram, columns)
+        self.design = Design(blocks, P * (1 + d), options.ridge, gram, columns)
         # the target rows' weights: 1 on the value rows, the Jacobian weight on the Jacobian rows
-        self.row_weights = X.new_full((P * (1 + d), 1), settings.jacobian_weight)
+        self.row_weights = X.new_full((P * (1 + d), 1), options.jacobian_weight)
         self.row_weights[:P] = 1.0
         self.terms = HJBTerms(problem, X, copies=G)
 
@@ -155,12 +183,12 @@ class GradientCollocation:
         G, (P, d) = self.goals, self.X.shape
         values = F.reshape(G, P, d).permute(1, 0, 2).reshape(P, G * d)
         jacobian = J.reshape(G, P, d, d).permute(1, 3, 0, 2).reshape(P * d, G * d)
-        return self.design.targets(values, self.settings.jacobian_weight * jacobian)
+        return self.design.targets(values, self.options.jacobian_weight * jacobian)
 
     def _targets(self, F: Tensor, JF: Tensor) -> tuple[Tensor, dict]:
         """``field_targets`` of the targets F and JF with JF's symmetric part clamped (clamp_hessian); the
         info's clamp_removed is per goal, (G, P)."""
-        clamped = clamp_hessian(JF, self.settings.hessian_clamp)
+        clamped = clamp_hessian(JF, self.options.hessian_clamp)
         info = clamped.info() | {"clamp_removed": clamped.removed.reshape(self.goals, -1)}
         return self.field_targets(F, clamped.hessian), info
 
@@ -179,7 +207,7 @@ class GradientCollocation:
 
     def step(self, n: int, fields: Tensor) -> tuple[Tensor, dict]:
         """The targets of step n from the field of step n + 1 at the points (``evaluate``), in equal sub-steps where the
-        stiffness number dt max_x rho(J_f(x)) exceeds ``settings.cfl`` (each sub-step one fit of the same
+        stiffness number dt max_x rho(J_f(x)) exceeds ``options.cfl`` (each sub-step one fit of the same
         factored design). J_f is the Jacobian of the optimal flow f = a + M p at the points: linearised, the
         explicit step amplifies the value Hessian by 1 + k (lambda_i + lambda_j) for the eigenvalues lambda of
         J_f, which stays in [-1, 1] for a stable closed loop while k rho(J_f) <= 1 (the stability bound).
@@ -191,10 +219,10 @@ class GradientCollocation:
         grad = self.terms.gradient(*p, n)
         sub = substep_counts(
             dt * spectral_radius(grad.flow_jacobian).reshape(self.goals, -1).amax(1),  # (G,)
-            self.settings.cfl,
+            self.options.cfl,
             n,
             dt,
-            self.method,
+            self.name,
             "stiffness number dt * max rho(J_f)",
             "the fitted field's closed-loop flow exploded, or dt is far too large for the problem's control authority",
         )
@@ -211,7 +239,7 @@ class GradientCollocation:
                     n * dt,
                     f"the weights grew without bound within one step of {sub.most} sub-steps (the field's "
                     "closed-loop flow stiffened faster than the sub-steps); enable or lower solver.hessian_clamp",
-                    self.method,
+                    self.name,
                 )
             rows = going.repeat_interleave(P)  # goal-major rows of the field
             p = tuple(
@@ -265,7 +293,7 @@ class GradientCollocation:
             cause = "non-finite targets: the dynamics, rewards or the previous fit gave NaN/inf"
             if torch.isfinite(JF).all():
                 cause = f"the target Hessians overflow (largest entry {float(JF.abs().max()):.3g}): the field diverged"
-            raise DivergenceError(n, n * self.problem.dt, cause, self.method) from None
+            raise DivergenceError(n, n * self.problem.dt, cause, self.name) from None
 
 
 def spectral_radius(J: Tensor) -> Tensor:
@@ -281,34 +309,55 @@ def spectral_radius(J: Tensor) -> Tensor:
     return torch.where(disc >= 0, half_trace.abs() + disc.clamp_min(0).sqrt(), det.clamp_min(0).sqrt())
 
 
-class RusanovCollocation:
+@dataclass(frozen=True)
+class RusanovOptions(FitOptions):
+    """The Rusanov scheme's options (and FitOptions')."""
+
+    agreement_weight: float = 0.02
+    """weight of the rows that pull neighbouring local models together at their midpoints (0: none)"""
+    refinement: int = 2
+    """value rows per centre spacing and axis: the stencil spacing is the collocation spacing / refinement"""
+    cfl: float = 1.0
+    """the largest CFL number dt sum_j alpha_j / delta_j of one sub-step, in (0, 1]; a larger step is sub-stepped"""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_number(self, "agreement_weight", 0.0, strict=False)
+        check_number(self, "cfl", 0.0, high=1.0)
+        if isinstance(self.refinement, bool) or not isinstance(self.refinement, int) or self.refinement < 1:
+            raise ValueError(f"RusanovOptions: refinement must be an integer >= 1, got {self.refinement!r}")
+
+
+class RusanovScheme:
     """The same model fitted to Rusanov targets (numerical_hamiltonian.py, docs/scheme.md): value rows on the
-    collocation grid X refined ``settings.refinement`` times per axis (the points ``self.X``), with the
+    collocation grid X refined ``options.refinement`` times per axis (the points ``self.X``), with the
     agreement rows below them, and no Jacobian rows, curvature rows or clamp. A step whose CFL number
-    exceeds ``settings.cfl`` is split into equal sub-steps, each one fit of the same factored design. G goals
-    (a problem with n_goals = G) share the design, with weights (K, G d) as in GradientCollocation; each
+    exceeds ``options.cfl`` is split into equal sub-steps, each one fit of the same factored design. G goals
+    (a problem with n_goals = G) share the design, with weights (K, G d) as in ClampedScheme; each
     goal is sub-stepped at its own CFL number, so its policy is its single-goal solve's."""
 
-    method = "gradient collocation (lax_friedrichs)"
+    name = "rusanov"
+    method = "gradient_collocation"
+    Options = RusanovOptions
     policy_class = GradientPolicy
 
-    def __init__(self, problem: Problem, basis: MixtureBasis, X: Tensor, settings: SolverSettings):
+    def __init__(self, problem: Problem, basis: MixtureBasis, X: Tensor, options: RusanovOptions):
         if basis.degree != 1:
             raise ValueError("solve: gradient collocation needs a degree-1 basis (local linear features)")
-        self.problem, self.basis, self.settings = problem, basis, settings
-        self.X, spacing = refined_grid(X, settings.refinement)
+        self.problem, self.basis, self.options = problem, basis, options
+        self.X, spacing = refined_grid(X, options.refinement)
         P, d = self.X.shape
         self.goals = problem.n_goals
         self.weight_shape = (basis.n_features, self.goals * d)
         self.stencils = StencilHamiltonian(problem, basis, self.X, spacing, self.goals)
         blocks = [basis.features(self.X)]
-        if settings.agreement_weight > 0:
-            blocks.append(settings.agreement_weight * basis.neighbour_agreement(sparse=True))
+        if options.agreement_weight > 0:
+            blocks.append(options.agreement_weight * basis.neighbour_agreement(sparse=True))
         gram = None  # the value rows' normal matrix from the axes' Gram matrices, where the basis factorises
         values = SeparableJet.build(basis, self.X, 0, [distinct_derivatives(d, 0, self.X.device)[0]])
         if values is not None:
             gram = values.gram([1.0])
-        self.design = Design(blocks, P, settings, gram, self.weight_shape[1])
+        self.design = Design(blocks, P, options.ridge, gram, self.weight_shape[1])
         self.rewards = RewardJets(problem, self.X, order=1)  # the stencils hold the rest of the Hamiltonian
 
     needs_jacobian = False  # value rows only
@@ -340,10 +389,10 @@ class RusanovCollocation:
         p, grad_h, rate = self.stencils.evaluate(W, fields)
         sub = substep_counts(
             dt * rate,  # (G,)
-            self.settings.cfl,
+            self.options.cfl,
             n,
             dt,
-            self.method,
+            self.name,
             "CFL number dt * max sum_j |f_j| / delta_j",
             "the fitted flow speed exploded, or dt is far too large for the grid spacing",
         )
@@ -357,9 +406,3 @@ class RusanovCollocation:
             p, grad_h = torch.where(going, p_next, p), torch.where(going, grad_h_next, grad_h)
         info = {"cfl": sub.worst, "substeps": float(sub.most)}
         return self.field_targets(decay * p + k * (g1 + grad_h)), info
-
-
-def gradient_scheme(problem: Problem, basis: MixtureBasis, X: Tensor, settings: SolverSettings):
-    """The gradient-collocation scheme that ``settings.scheme`` names (the entry of solver.SOLVERS)."""
-    cls = RusanovCollocation if settings.scheme == "lax_friedrichs" else GradientCollocation
-    return cls(problem, basis, X, settings)

@@ -55,7 +55,7 @@ def refined_grid(X: Tensor, refinement: int) -> tuple[Tensor, Tensor]:
     counts = [len(a) for a in axes]
     if int(torch.tensor(counts).prod()) != m or min(counts) < 2:
         raise ProblemShapeError(
-            f"solver.scheme 'lax_friedrichs' needs collocation points on a tensor grid with at least 2 values per "
+            f"solver.method 'rusanov' needs collocation points on a tensor grid with at least 2 values per "
             f"axis (its stencil spacing is the grid's); got {m} points with {counts} distinct values per axis"
         )
     fine = [

@@ -71,9 +71,9 @@ def gradient_design(
     distinct: list[Tensor],
 ) -> tuple[Tensor, Tensor]:
     """Gradient collocation's design [Phi; w_j dPhi; w_c d2Phi; w_a D] at X as one sparse (R, K) COO matrix (a
-    weight of 0 leaves its rows out, as SolverSettings' do), and the stacked basis derivatives Phi_stack up to
+    weight of 0 leaves its rows out, as ClampedOptions' do), and the stacked basis derivatives Phi_stack up to
     ``order``, sparse CSR, the derivatives of order n those of the flat indices ``distinct[n]``
-    (derivatives.distinct_derivatives): the row layouts of the dense GradientCollocation
+    (derivatives.distinct_derivatives): the row layouts of the dense ClampedScheme
     (gradient_collocation.py)."""
     m, d = X.shape
     K = basis.n_features

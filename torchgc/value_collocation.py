@@ -1,45 +1,79 @@
-"""Value collocation (paper eqs. 12-13 and the variant of Sec. V): the scheme gradient collocation is compared with.
+"""Value collocation (paper eqs. 12-13 and the variant of Sec. V): the schemes gradient collocation is compared with.
 
-Notation: problem.py; HJBTerms (_collocation.py) for the Hamiltonian's terms. v_n(x) = Phi(x) @ w_n with a
+Notation: problem.py; HJBTerms (hjb.py) for the Hamiltonian's terms. v_n(x) = Phi(x) @ w_n with a
 degree-2 basis (local quadratic features, L = 1 + d + d(d+1)/2 per centre), w_n: (K,). The target at t_n from
 v_s, s = t_n + dt (explicit Euler in time, as eq. 13):
 
     T(x) = (1 - dt/tau) v_s(x) + dt h(x),   h = g_s + 1/2 p_s' M p_s + a' p_s + 1/2 Tr[D Hess v_s]
 
-Two fits, selected by ``residual``:
+Two schemes:
 
-    "hjb"          eq. 13: v_t(X) ~ T(X) only (and v_T(X) ~ g_T(X), eq. 12)
-    "derivatives"  Sec. V: also grad v_t(X) ~ grad T(X) and w_j Hess v_t(X) ~ w_j clamp(Hess T(X)) (upper
-                   triangle), the value-model counterpart of gradient collocation's rows
+    value_collocation              eq. 13: v_t(X) ~ T(X) only (and v_T(X) ~ g_T(X), eq. 12)
+    value_collocation_derivatives  Sec. V: also grad v_t(X) ~ grad T(X) and w_j Hess v_t(X) ~ w_j clamp(Hess T(X))
+                                   (upper triangle), the value-model counterpart of the clamped scheme's rows
 
 Both add the curvature rows (w_c times the third derivatives of v, i.e. the second derivatives of grad v,
-pulled to 0) and the neighbour-agreement rows, and "derivatives" clamps the target Hessian like gradient
-collocation, so the two methods are compared with the same stabilisation. On a linear-quadratic problem v is
+pulled to 0) and the neighbour-agreement rows, and the second clamps the target Hessian like the clamped
+scheme, so the methods are compared with the same stabilisation. On a linear-quadratic problem v is
 quadratic (every local model the same), its third derivatives vanish and its Hessian is negative definite,
 so none of them changes the exact answer.
 
-The "hjb" fit has one row per point for K = C L unknowns: with the points at the centres only the
+The eq. 13 fit has one row per point for K = C L unknowns: with the points at the centres only the
 regularising rows determine the rest (without agreement rows it needs P >= K points).
 """
 
 from __future__ import annotations
 
 import itertools
-from typing import Literal
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
-from ._collocation import Design, HJBTerms, SolverSettings, clamp_hessian
 from ._rounding import drop_negligible_
 from .basis import MixtureBasis
 from .derivatives import jet
+from .fit import Design, FitOptions, check_number
+from .hjb import HJBTerms, clamp_hessian
 from .policy import ValuePolicy
 from .problem import Problem
 
-__all__ = ["ValueCollocation"]
+__all__ = [
+    "ValueCollocationOptions",
+    "ValueCollocationScheme",
+    "ValueCollocationDerivativesOptions",
+    "ValueCollocationDerivativesScheme",
+]
 
-Residual = Literal["hjb", "derivatives"]
+
+@dataclass(frozen=True)
+class ValueCollocationOptions(FitOptions):
+    """The value_collocation scheme's options (and FitOptions')."""
+
+    curvature_weight: float = 0.15
+    """weight of the rows that pull the fitted value's third derivatives to 0 (0: none)"""
+    agreement_weight: float = 0.02
+    """weight of the rows that pull neighbouring local models together at their midpoints (0: none)"""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_number(self, "curvature_weight", 0.0, strict=False)
+        check_number(self, "agreement_weight", 0.0, strict=False)
+
+
+@dataclass(frozen=True)
+class ValueCollocationDerivativesOptions(ValueCollocationOptions):
+    """The value_collocation_derivatives scheme's options (and ValueCollocationOptions')."""
+
+    jacobian_weight: float = 0.5
+    """weight of the Hessian rows against the value and gradient rows"""
+    hessian_clamp: float | None = 5.0
+    """upper bound on the eigenvalues of the target value Hessian (hjb.clamp_hessian; None: no clamp)"""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_number(self, "jacobian_weight", 0.0)
+        check_number(self, "hessian_clamp", None, optional=True)
 
 
 def _unique_triples(d: int) -> Tensor:
@@ -47,42 +81,31 @@ def _unique_triples(d: int) -> Tensor:
     return torch.tensor(list(itertools.combinations_with_replacement(range(d), 3)), dtype=torch.long)
 
 
-class ValueCollocation:
-    """The value-collocation scheme at collocation points X (P, d).
+class ValueCollocationScheme:
+    """The value_collocation scheme (eq. 13) at collocation points X (P, d).
 
     ``basis`` may be degree 1: it is promoted to degree 2 with the same centres and precision (the same
-    kernels, local quadratic features), so that one basis serves both solvers.
+    kernels, local quadratic features), so that one basis serves every scheme.
     """
 
+    name = "value_collocation"
+    method = "value_collocation"
+    Options = ValueCollocationOptions
     policy_class = ValuePolicy
+    derivatives = False  # the gradient and Hessian rows of Sec. V
 
-    def __init__(
-        self, problem: Problem, basis: MixtureBasis, X: Tensor, settings: SolverSettings, residual: Residual = "hjb"
-    ):
-        if residual not in ("hjb", "derivatives"):
-            raise ValueError(f"value collocation: residual must be 'hjb' or 'derivatives', got {residual!r}")
-        if settings.scheme != "clamped_jacobian":
-            raise ValueError(
-                f"value collocation has the pointwise targets of eq. 13 only, got solver.scheme={settings.scheme!r}"
-            )
+    def __init__(self, problem: Problem, basis: MixtureBasis, X: Tensor, options: FitOptions):
         if problem.n_goals > 1:
             raise ValueError("value collocation solves one goal at a time; pass problem.for_goal(g)")
-        if settings.linear_solver == "sparse":
-            raise ValueError(
-                f"value collocation has a dense design only, got solver.linear_solver={settings.linear_solver!r}; "
-                "set solver.linear_solver: dense (or auto)"
-            )
         if basis.degree == 1:
             basis = MixtureBasis(basis.centres, basis.precision, degree=2, truncation=basis.truncation)
-        self.problem, self.basis, self.X, self.settings = problem, basis, X, settings
-        self.method = f"value collocation ({residual})"
+        self.problem, self.basis, self.X, self.options = problem, basis, X, options
         self.weight_shape = (basis.n_features,)
         self.decay = 1.0 if problem.discount is None else 1.0 - problem.dt / problem.discount
-        self.derivatives = residual == "derivatives"
         P, d = X.shape
         # The target needs v_s, grad v_s and (noise) Hess v_s; its derivatives one and two orders more.
         self.need = (2 if problem.stochastic else 1) + (2 if self.derivatives else 0)
-        curvature = settings.curvature_weight > 0
+        curvature = options.curvature_weight > 0
         # each step's products Phi @ w sum the rows over the features (_rounding.py)
         Phi = basis.features_jet(X, max(self.need, 3 if curvature else 2))
         self.Phi = [drop_negligible_(T) for T in Phi]
@@ -91,24 +114,24 @@ class ValueCollocation:
         if self.derivatives:
             blocks += [
                 self.Phi[1].reshape(P * d, -1),
-                settings.jacobian_weight
+                options.jacobian_weight
                 * self.Phi[2][:, self.pairs[0], self.pairs[1]].reshape(P * d * (d + 1) // 2, -1),
             ]
         if curvature:
             i, j, l = _unique_triples(d).to(X.device).unbind(1)
-            blocks.append(settings.curvature_weight * self.Phi[3][:, i, j, l].reshape(-1, basis.n_features))
-        if settings.agreement_weight > 0:
-            blocks.append(settings.agreement_weight * basis.neighbour_agreement(sparse=True))
-        self.design = Design(blocks, P * (1 + d + d * (d + 1) // 2) if self.derivatives else P, settings)
+            blocks.append(options.curvature_weight * self.Phi[3][:, i, j, l].reshape(-1, basis.n_features))
+        if options.agreement_weight > 0:
+            blocks.append(options.agreement_weight * basis.neighbour_agreement(sparse=True))
+        self.design = Design(blocks, P * (1 + d + d * (d + 1) // 2) if self.derivatives else P, options.ridge)
         self.terms = HJBTerms(problem, X)
 
     def _targets(self, T0: Tensor, T1: Tensor, T2: Tensor) -> tuple[Tensor, dict]:
         """The right-hand side for the target's value T0 (P,), gradient T1 (P, d) and Hessian T2 (P, d, d);
-        "hjb" fits T0 only and reports T2, the previous fit's Hessian, in the diagnostics."""
-        clamped = clamp_hessian(T2, self.settings.hessian_clamp if self.derivatives else None)
+        eq. 13 fits T0 only and reports T2, the previous fit's Hessian, in the diagnostics."""
+        clamped = clamp_hessian(T2, self.options.hessian_clamp if self.derivatives else None)
         if not self.derivatives:
             return self.design.targets(T0)[:, None], clamped.info() | {"clamp_removed": None}
-        H = self.settings.jacobian_weight * clamped.hessian[:, self.pairs[0], self.pairs[1]]
+        H = self.options.jacobian_weight * clamped.hessian[:, self.pairs[0], self.pairs[1]]
         return self.design.targets(T0, T1.reshape(-1), H.reshape(-1))[:, None], clamped.info()
 
     def terminal(self) -> tuple[Tensor, dict]:
@@ -126,3 +149,12 @@ class ValueCollocation:
             return self._targets(decay * V[0] + dt * h, V[1], V[2])
         grad_h, H, _ = self.terms.gradient(V[1], V[2], V[3], V[4] if stochastic else None, n)
         return self._targets(decay * V[0] + dt * h, decay * V[1] + dt * grad_h, decay * V[2] + dt * H)
+
+
+class ValueCollocationDerivativesScheme(ValueCollocationScheme):
+    """The value_collocation_derivatives scheme (Sec. V): value collocation with gradient and Hessian rows."""
+
+    name = "value_collocation_derivatives"
+    method = "value_collocation_derivatives"
+    Options = ValueCollocationDerivativesOptions
+    derivatives = True

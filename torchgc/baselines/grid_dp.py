@@ -35,17 +35,18 @@ from __future__ import annotations
 import itertools
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor
 
-from .._collocation import DivergenceError, SolverSettings
 from ..basis import MixtureBasis, axes_product
-from ..gradient_collocation import gradient_scheme
+from ..fit import DivergenceError, FitOptions
 from ..policy import GradientPolicy
 from ..problem import Problem
+from ..solver import SCHEMES, scheme_options
 
 __all__ = ["CubicSpline2D", "GridDP", "GreedyPolicy", "Projection", "project_onto_basis", "solve_grid_dp"]
 
@@ -319,13 +320,17 @@ class Projection:
 
 
 def project_onto_basis(
-    dp: GridDP, basis: MixtureBasis, collocation_points: Tensor | None = None, settings: SolverSettings | None = None
+    dp: GridDP,
+    basis: MixtureBasis,
+    collocation_points: Tensor | None = None,
+    method: str = "clamped",
+    options: Mapping[str, Any] | FitOptions | None = None,
 ) -> Projection:
     """The representation's ceiling: the DP's gradient field fitted at every step with gradient collocation's
-    model and rows (the scheme ``settings.scheme`` names, its ``field_targets``), as a GradientPolicy.
+    model and rows (those of the gradient scheme ``method``, its ``field_targets``), as a GradientPolicy.
 
     At each t_n the value rows take p_n = grad I[V_n] at the scheme's points and the Jacobian rows (where the
-    scheme has them) its Hessian (the spline's), with the regularising rows and weights of ``settings`` and no
+    scheme has them) its Hessian (the spline's), with the regularising rows and weights of ``options`` and no
     Hessian clamp (the targets are the optimum's, not the recursion's). Rolled out, its average reward is what
     a fit of this model with these rows reaches when every target is the optimum's: GC's gap to the DP splits
     into the share the representation loses (the ceiling's gap) and the share the recursion loses (the rest).
@@ -333,14 +338,20 @@ def project_onto_basis(
 
     Args:
         dp: a solved grid DP; basis: a degree-1 MixtureBasis on the same 2-D state space;
-        collocation_points: (P, 2), default the centres; settings: the solver's settings (row weights, ridge,
-            scheme; max_residual is not applied), default SolverSettings().
+        collocation_points: (P, 2), default the centres; method: a gradient scheme of torchgc.solver.SCHEMES;
+        options: its options (row weights, ridge; max_residual is not applied), default its defaults.
 
     Raises:
         DivergenceError: a step's fit is non-finite.
     """
     start = time.perf_counter()
-    settings = settings or SolverSettings()
+    cls = SCHEMES[method] if method in SCHEMES else None
+    if cls is None or not hasattr(cls, "field_targets"):
+        gradient = [name for name, c in SCHEMES.items() if hasattr(c, "field_targets")]
+        raise ValueError(
+            f"project_onto_basis: method must be a gradient scheme ({', '.join(gradient)}), got {method!r}"
+        )
+    options = scheme_options(method, options)
     X = basis.centres if collocation_points is None else collocation_points
     if basis.degree != 1 or X.ndim != 2 or X.shape[1] != 2 or basis.dim != 2:
         raise ValueError(
@@ -348,7 +359,7 @@ def project_onto_basis(
             f"dimension {basis.dim} and points {tuple(X.shape)}"
         )
     problem = dp.problem
-    scheme = gradient_scheme(problem, basis, X, settings)
+    scheme = cls(problem, basis, X, options)
     design, order = scheme.design, 2 if scheme.needs_jacobian else 1
     N = dp.coefficients.shape[0] - 1
     weights = X.new_empty(N + 1, basis.n_features, 2)

@@ -12,7 +12,7 @@ from ..basis import MixtureBasis, grid
 from ..problem import Problem
 from ..rewards import smoothed
 from ..solver import Solution, solve
-from .config import ConfigError, solver_settings
+from .config import ConfigError, solver_options
 
 __all__ = ["config_grid", "basis_and_points", "solver_problem", "solve_config"]
 
@@ -69,10 +69,10 @@ def solve_config(
     points: torch.Tensor,
     callback: Callable[[int, dict[str, float]], None] | None = None,
 ) -> Solution:
-    """``torchgc.solve`` as the solver block says: its method and settings, on the problem with its reward
-    filtered (solver.reward_smoothing), the policy clamped to the points' box (solver.clamp_to_domain)."""
+    """``torchgc.solve`` as the solver block says: its scheme and the scheme's options, on the problem with its
+    reward filtered (solver.reward_smoothing), the policy clamped to the points' box (solver.clamp_to_domain)."""
     s = cfg.solver
-    solution = solve(solver_problem(cfg, problem), basis, points, solver_settings(s), callback, method=s.method)
+    solution = solve(solver_problem(cfg, problem), basis, points, s.method, solver_options(s), callback)
     if s.clamp_to_domain:
         for policy in solution.policies:  # one per goal; solution.policy is the first
             policy.clamp_to(*solution.domain)

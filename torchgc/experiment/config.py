@@ -4,12 +4,16 @@ A config file may start from another with ``extends: other.yaml`` (a path relati
 then override the other's (lists are replaced, not merged).
 
 Every key is documented in docs/CONFIG.md. A typo or a wrong type fails with the full key path, e.g.
-``Key 'gird' not in 'GridConfig' ... full_key: solver.centres.gird``.
+``Key 'gird' not in 'GridConfig' ... full_key: solver.centres.gird``. The solver block holds SolverConfig's keys
+and the options of the scheme its ``method`` names (``torchgc.solver.SCHEMES[method].Options``); a key that
+scheme does not read is an error naming it.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import difflib
+import functools
 import re
 import typing
 from dataclasses import dataclass, field
@@ -21,9 +25,19 @@ import yaml
 from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from ..solver import SolverSettings
+from ..fit import FitOptions
+from ..solver import SCHEMES
 
-__all__ = ["ConfigError", "GridConfig", "SolverConfig", "EvaluationConfig", "RunConfig", "load_config"]
+__all__ = [
+    "ConfigError",
+    "GridConfig",
+    "SolverConfig",
+    "EvaluationConfig",
+    "RunConfig",
+    "load_config",
+    "solver_options",
+    "own_method",
+]
 
 
 class ConfigError(ValueError):
@@ -39,26 +53,32 @@ class GridConfig:
     grid: list[int] = MISSING
 
 
-# The solver block is the SolverSettings fields (one source of truth for names and defaults) plus the
-# method, the geometry of the basis, the optional resolution sweep, the reward filter and the policy's domain.
-_hints = typing.get_type_hints(SolverSettings)
-SolverConfig = dataclasses.make_dataclass(
-    "SolverConfig",
-    [
-        ("method", str, field(default="gradient_collocation")),
-        ("centres", GridConfig, field(default=MISSING)),
-        ("collocation_points", Optional[GridConfig], field(default=None)),  # noqa: UP045 (OmegaConf needs Optional)
-        ("precision", list[list[float]], field(default=MISSING)),
-        ("truncation", float, field(default=0.0)),
-        ("sweep", Optional[list[int]], field(default=None)),  # noqa: UP045
-        ("sweep_scale_precision", bool, field(default=True)),
-        # Applied around the solve (build.solve_config): a problem transformation and a policy option.
-        ("reward_smoothing", Optional[list[float]], field(default=None)),  # noqa: UP045
-        ("reward_smoothing_nodes", int, field(default=3)),
-        ("clamp_to_domain", bool, field(default=False)),
-    ]
-    + [(f.name, _hints[f.name], field(default=f.default)) for f in dataclasses.fields(SolverSettings)],
-)
+@dataclass
+class SolverConfig:
+    """The solver block's own keys: the scheme, the geometry of its basis and what is applied around the solve.
+    The options of the scheme ``method`` names sit beside them (``solver_schema``)."""
+
+    method: str = "clamped"
+    centres: GridConfig = MISSING
+    collocation_points: Optional[GridConfig] = None  # noqa: UP045 (OmegaConf needs Optional)
+    precision: list[list[float]] = MISSING
+    truncation: float = 0.0
+    sweep: Optional[list[int]] = None  # noqa: UP045
+    sweep_scale_precision: bool = True
+    # Applied around the solve (build.solve_config): a problem transformation and a policy option.
+    reward_smoothing: Optional[list[float]] = None  # noqa: UP045
+    reward_smoothing_nodes: int = 3
+    clamp_to_domain: bool = False
+
+
+@functools.cache
+def solver_schema(method: str) -> type:
+    """The solver block's schema under ``solver.method: method``: SolverConfig's keys and the fields of the
+    scheme's options (one source of truth for their names, types and defaults)."""
+    options = SCHEMES[method].Options
+    hints = typing.get_type_hints(options)
+    fields = [(f.name, hints[f.name], field(default=f.default)) for f in dataclasses.fields(options)]
+    return dataclasses.make_dataclass("SolverConfig", fields, bases=(SolverConfig,))
 
 
 @dataclass
@@ -152,6 +172,7 @@ def load_config(path: str | Path | None, overrides: list[str] = (), base: DictCo
             )
     try:
         schema = OmegaConf.structured(RunConfig)
+        OmegaConf.set_struct(schema.solver, False)  # the scheme's options join it below (_typed_solver)
         layers = [schema]
         if base is not None:
             layers.append(base)
@@ -173,6 +194,7 @@ def load_config(path: str | Path | None, overrides: list[str] = (), base: DictCo
                     f"config key {key!r}: an override cannot set an entry inside a list; set the whole list, "
                     "e.g. problem.obstacles=[{start: [1, 2], alpha: 10, covariance: [[1, 0], [0, 1]]}]"
                 ) from None
+        cfg.solver = _typed_solver(cfg.solver)
         OmegaConf.to_container(cfg, throw_on_missing=True)
     except OmegaConfBaseException as e:
         raise _key_error(e) from None
@@ -195,6 +217,30 @@ def load_config(path: str | Path | None, overrides: list[str] = (), base: DictCo
     return cfg
 
 
+def _typed_solver(solver: DictConfig) -> DictConfig:
+    """The solver block checked against ``solver_schema`` of its method: a key the scheme does not read, a typo
+    or a wrong type is a ConfigError naming ``solver.<key>``."""
+    method = solver.method
+    if method not in SCHEMES:
+        raise ConfigError(f"config key 'solver.method': unknown {method!r}; known: {', '.join(SCHEMES)}")
+    schema = solver_schema(method)
+    known = [f.name for f in dataclasses.fields(schema)]
+    for key in solver:
+        if key not in known:
+            options = [f.name for f in dataclasses.fields(SCHEMES[method].Options)]
+            close = difflib.get_close_matches(key, known, n=1)
+            hint = f" Did you mean: {close[0]!r}?" if close else ""
+            raise ConfigError(
+                f"config key 'solver.{key}': solver.method {method!r} does not read it (its options: "
+                f"{', '.join(options)}).{hint}"
+            )
+    try:
+        return OmegaConf.merge(OmegaConf.structured(schema), OmegaConf.to_container(solver))
+    except OmegaConfBaseException as e:
+        key = getattr(e, "full_key", None)
+        raise ConfigError(f"config key 'solver.{key}': {str(e).splitlines()[0]}" if key else f"config: {e}") from None
+
+
 def settings_error(e: ValueError, fields: list[str], block: str) -> ConfigError:
     """A settings dataclass' ValueError as a ConfigError naming ``block.<field>``, the first field it names."""
     message = str(e)
@@ -202,13 +248,21 @@ def settings_error(e: ValueError, fields: list[str], block: str) -> ConfigError:
     return ConfigError(f"config key '{block}.{named[0][1]}': {message}" if named else f"config block {block!r}: {e}")
 
 
-def solver_settings(solver: DictConfig) -> SolverSettings:
-    """The SolverSettings part of the solver block; ConfigError naming the key ``solver.<field>``."""
-    names = [f.name for f in dataclasses.fields(SolverSettings)]
+def solver_options(solver: DictConfig) -> FitOptions:
+    """The options of the scheme the solver block names; ConfigError naming the key ``solver.<field>``."""
+    options = SCHEMES[solver.method].Options
+    names = [f.name for f in dataclasses.fields(options)]
+    values = OmegaConf.to_container(solver, resolve=True)
     try:
-        return SolverSettings(**{k: v for k, v in OmegaConf.to_container(solver).items() if k in names})
+        return options(**{name: values[name] for name in names})
     except ValueError as e:
         raise settings_error(e, names, "solver") from None
+
+
+def own_method(cfg: DictConfig) -> str:
+    """The key of the run's own results (metrics.json's ``methods``): the collocation method of its scheme,
+    ``gradient_collocation`` for the clamped and Rusanov schemes."""
+    return SCHEMES[cfg.solver.method].method
 
 
 def torch_dtype(cfg: DictConfig) -> torch.dtype:

@@ -27,7 +27,7 @@ from ..rollout import evaluate
 from ..solver import DivergenceError, Solution
 from ..systems import config_dict, system_module
 from .build import basis_and_points, solve_config
-from .config import ConfigError, load_config
+from .config import ConfigError, load_config, own_method
 from .context import MethodResult, RunContext
 from .figures import run_figures
 from .methods import run_method
@@ -199,7 +199,7 @@ def run(cfg: DictConfig, run_dir: str | Path, progress: bool = True) -> dict[str
             ev,
             solution.policy,
         )
-        ctx.results[cfg.solver.method] = main
+        ctx.results[own_method(cfg)] = main
         for stage, options in cfg.methods.items():
             result = ctx.results[stage] = run_method(stage, options, ctx)
             if result.evaluation is not None:
@@ -300,9 +300,9 @@ def reevaluate(run_dir: str | Path) -> tuple[float, float]:
             "it has no policy to evaluate"
         )
     try:
-        reference = float(recorded["methods"][cfg.solver.method]["avg_reward"])
+        reference = float(recorded["methods"][own_method(cfg)]["avg_reward"])
     except (KeyError, TypeError, ValueError):
-        raise ConfigError(f"{run_dir}: metrics.json records no average reward for {cfg.solver.method!r}") from None
+        raise ConfigError(f"{run_dir}: metrics.json records no average reward for {own_method(cfg)!r}") from None
     if not (run_dir / "policy.pt2").is_file():
         raise ConfigError(f"{run_dir} is not a finished run: policy.pt2 is missing")
     try:

@@ -19,10 +19,9 @@ from omegaconf import DictConfig
 from .._structured import SchemaError
 from ..basis import MixtureBasis
 from ..problem import ProblemShapeError
-from ..solver import SOLVERS
 from ..systems import build_problem, system_config, system_module
 from .build import basis_and_points, config_grid, solver_problem
-from .config import ConfigError, device, solver_settings, torch_dtype
+from .config import ConfigError, device, solver_options, torch_dtype
 from .context import RunContext
 from .methods import check_method
 
@@ -98,10 +97,6 @@ def validate(cfg: DictConfig) -> Validated:
         )
     dtype, dev = torch_dtype(cfg), device(cfg)
     sys_cfg, problem = _build(cfg, dtype, dev)
-    if cfg.solver.method not in SOLVERS:
-        raise ConfigError(
-            f"config key 'solver.method': unknown {cfg.solver.method!r}; known: {', '.join(sorted(SOLVERS))}"
-        )
     d = problem.state_dim
     basis, points = basis_and_points(cfg, dtype, dev)
     starts = config_grid(cfg.evaluation.starts, dtype, dev, key="evaluation.starts")
@@ -116,11 +111,7 @@ def validate(cfg: DictConfig) -> Validated:
         problem.check(starts)
     except ProblemShapeError as e:
         raise ConfigError(f"config block 'problem': {e} (evaluated at evaluation.starts)") from None
-    if solver_settings(cfg.solver).linear_solver == "sparse" and cfg.solver.method != "gradient_collocation":
-        raise ConfigError(
-            f"config key 'solver.linear_solver': {cfg.solver.linear_solver!r} is gradient collocation's only; "
-            f"solver.method {cfg.solver.method!r} has a dense design (use dense or auto)"
-        )
+    solver_options(cfg.solver)  # the values of the scheme's options (load_config checked their names and types)
     solver_problem(cfg, problem)  # the reward filter's standard deviations fit the state dimension
     _check_sweep(cfg, dtype, dev)
     if cfg.evaluation.samples < 1:

@@ -15,6 +15,7 @@ import torch
 from matplotlib.animation import FuncAnimation, PillowWriter
 from matplotlib.figure import Figure
 
+from ..config import own_method
 from ..context import MethodResult, RunContext
 from . import evaluated, nearest_starts, plot_over_time
 
@@ -108,7 +109,7 @@ def animate_swing_up(states: torch.Tensor, length: float, track: float, dt: floa
 def figures(ctx: RunContext, results: dict[str, MethodResult]) -> dict[str, Figure]:
     """The time series and phase portrait; also writes swing_up.gif, the main solution from the first showcase
     start (hanging down), into the run directory."""
-    main = results[ctx.cfg.solver.method].evaluation.trajectories.states
+    main = results[own_method(ctx.cfg)].evaluation.trajectories.states
     first = showcase_starts(ctx.starts)[0]
     cfg = ctx.system_config
     animate_swing_up(main[:, first], cfg.length, cfg.track, ctx.problem.dt, Path(ctx.run_dir) / "swing_up.gif")

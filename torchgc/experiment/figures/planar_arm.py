@@ -16,6 +16,7 @@ from matplotlib.figure import Figure
 from ...problem import time_grid
 from ...systems.planar_arm import ArmKinematics, clearance, kinematics
 from ...systems.point_mass import obstacles
+from ..config import own_method
 from ..context import MethodResult, RunContext
 
 __all__ = ["figures"]
@@ -66,7 +67,7 @@ def _representative(ctx: RunContext, arm: ArmKinematics, obs, states: torch.Tens
 def world_and_landscape(ctx: RunContext, arm: ArmKinematics, obs, results: dict[str, MethodResult]) -> Figure:
     """Paper Fig. 1: the arm among the obstacles in the world; the state reward g over joint space with
     the goal's contours and the main method's trajectories from every start."""
-    main = results[ctx.cfg.solver.method]
+    main = results[own_method(ctx.cfg)]
     states = main.evaluation.trajectories.states[:, : ctx.starts.shape[0]]
     b = _representative(ctx, arm, obs, states)
     fig, (left, right) = plt.subplots(1, 2, figsize=(12, 5))
@@ -109,7 +110,7 @@ def world_and_landscape(ctx: RunContext, arm: ArmKinematics, obs, results: dict[
 def trajectory_frames(ctx: RunContext, arm: ArmKinematics, obs, results: dict[str, MethodResult]) -> Figure:
     """Paper Fig. 4: the arm along one trajectory from the same start for every method."""
     methods = [(n, r) for n, r in results.items() if r.evaluation is not None]
-    main = results[ctx.cfg.solver.method].evaluation.trajectories.states[:, : ctx.starts.shape[0]]
+    main = results[own_method(ctx.cfg)].evaluation.trajectories.states[:, : ctx.starts.shape[0]]
     b = _representative(ctx, arm, obs, main)
     fig, axes = plt.subplots(1, len(methods), figsize=(5.5 * len(methods), 4.8), squeeze=False)
     steps = torch.linspace(0, ctx.problem.n_steps, FRAMES).round().long()
@@ -141,7 +142,7 @@ def sweep_plot(ctx: RunContext, results: dict[str, MethodResult]) -> Figure:
     n = [r["grid"][0] for r in rows]
     ax.plot(n, [r["avg_reward"] for r in rows], "o-", color="tab:blue", label=ctx.cfg.solver.method)
     for name, res in results.items():
-        if name != ctx.cfg.solver.method:
+        if name != own_method(ctx.cfg):
             ax.axhline(res.metrics["avg_reward"], ls="--", color="tab:red", label=name)
     if failed:
         ax.plot(failed, [min(r["avg_reward"] for r in rows)] * len(failed), "kx", ms=9, label="diverged")

@@ -19,7 +19,7 @@ import torch
 
 from ...baselines.ilqr import ILQRSettings, ilqr
 from ...rollout import evaluate
-from ..config import ConfigError, settings_error
+from ..config import ConfigError, own_method, settings_error
 from ..context import MethodResult, RunContext
 
 # The options are ILQRSettings' fields (one source of names and defaults) plus the headline controller.
@@ -44,10 +44,10 @@ def check(ctx: RunContext, config) -> None:
     if config.headline not in _CONTROLLERS:
         raise ConfigError(f"config key 'methods.ilqr.headline': must be one of {_CONTROLLERS}, got {config.headline!r}")
     _settings(config)
-    if config.refine and ctx.cfg.solver.method != "gradient_collocation":
+    if config.refine and own_method(ctx.cfg) != "gradient_collocation":
         raise ConfigError(
-            "config key 'methods.ilqr.refine': starts from gradient collocation's controls, so it needs "
-            f"solver.method: gradient_collocation, got {ctx.cfg.solver.method!r}"
+            "config key 'methods.ilqr.refine': starts from gradient collocation's controls, so it needs a "
+            f"gradient-collocation scheme (solver.method: clamped or rusanov), got {ctx.cfg.solver.method!r}"
         )
 
 
