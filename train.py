@@ -105,9 +105,9 @@ def main(argv: list[str] | None = None) -> int:
         if m.get("outside_fraction", 0.0) > 0.0:
             share = f"{100 * m['outside_fraction']:.3g} %"
             print(f"  {'':>22}  {share} of its trajectory states lie outside the box it was solved on")
-    for row in metrics.get("sweep", []):
+    for row in metrics.get("resolutions", []):
         shown = "diverged" if row["diverged"] else f"{row['avg_reward']:.6g}"
-        print(f"  sweep {'x'.join(map(str, row['grid'])):>7}: {shown}")
+        print(f"  resolution {'x'.join(map(str, row['grid'])):>7}: {shown}")
     print(f"total {metrics['total_seconds']:.1f} s")
     return 0
 

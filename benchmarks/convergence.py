@@ -11,7 +11,7 @@ Per scenario (its experiment config, loaded with ``load_config`` and the overrid
    counts per axis: both average rewards and their difference (the reference's own resolution error), its
    solve seconds and the share of its trajectory states outside its grid. The finer one is the reference.
 2. At each resolution n (n x n centres = collocation points, the kernel precision scaled so that S h^2 stays
-   the config's, as the runner's ``solver.sweep`` does): GC's average reward, its gap to the reference
+   the config's, as the runner's ``solver.resolutions`` does): GC's average reward, its gap to the reference
    (DP - GC, and in % of |DP|), the solve seconds (setup and pass) and the evaluation seconds; divergence is
    a result. Finer resolutions are skipped once a solve took longer than ``--max-solve-seconds``.
 3. The ceiling at the same resolution: the reference's gradient field fitted at every step with the solver's

@@ -10,9 +10,14 @@ from torchgc.experiment.config import load_config
 from .helpers import ROOT, run_capturing_figures
 
 
-def test_arm_run_writes_contacts_figures_and_sweep(tmp_path, monkeypatch):
+def test_arm_run_writes_contacts_figures_and_resolutions(tmp_path, monkeypatch):
     run_dir = tmp_path / "run"
-    tiny = ["problem.horizon=0.1", "solver.centres.grid=[7,7]", "evaluation.starts.grid=[3,3]", "solver.sweep=[5,7]"]
+    tiny = [
+        "problem.horizon=0.1",
+        "solver.centres.grid=[7,7]",
+        "evaluation.starts.grid=[3,3]",
+        "solver.resolutions=[5,7]",
+    ]
     cfg = load_config(ROOT / "configs" / "arm_2dof_potential_field_search.yaml", tiny)
     _, drawn = run_capturing_figures(cfg, run_dir, monkeypatch)
     metrics = json.loads((run_dir / "metrics.json").read_text())
@@ -22,16 +27,16 @@ def test_arm_run_writes_contacts_figures_and_sweep(tmp_path, monkeypatch):
             assert key in m, (method, key)
         assert m["fk_configurations"] == 9 * 11
     assert len(metrics["methods"]["potential_field"]["search"]["avg_rewards"]) == 14  # w_o: {0} U 13 powers
-    assert [row["grid"] for row in metrics["sweep"]] == [[5, 5], [7, 7]]
+    assert [row["grid"] for row in metrics["resolutions"]] == [[5, 5], [7, 7]]
     default = load_config(ROOT / "configs" / "arm_2dof.yaml").methods.potential_field
     assert (default.obstacle_weights.low, default.goal_weights.low) == (-6, -2)  # the search's winner
-    figures = ("arm_world_and_landscape", "arm_trajectories", "arm_sweep")
+    figures = ("arm_world_and_landscape", "arm_trajectories", "arm_resolutions")
     for name in figures:
         assert (run_dir / f"{name}.png").is_file(), name
     # the sweep figure plots the sweep's rewards against its grids; the landscape one trajectory per start
-    sweep_line = drawn["arm_sweep"].axes[0].get_lines()[0]
+    sweep_line = drawn["arm_resolutions"].axes[0].get_lines()[0]
     assert list(sweep_line.get_xdata()) == [5, 7]
-    assert list(sweep_line.get_ydata()) == [row["avg_reward"] for row in metrics["sweep"]]
+    assert list(sweep_line.get_ydata()) == [row["avg_reward"] for row in metrics["resolutions"]]
     landscape = drawn["arm_world_and_landscape"].axes[1]
     paths = [line for line in landscape.get_lines() if line.get_color() == "tab:orange"]
     assert len(paths) == 9 and landscape.get_xlabel() == "theta1 [rad]"
@@ -43,10 +48,10 @@ def test_arm_run_writes_contacts_figures_and_sweep(tmp_path, monkeypatch):
     assert {f"fig/{name}" for name in figures} <= set(events.Tags()["images"])
 
 
-def test_sweep_config_is_the_arm_config_plus_the_sweep():
-    base, sweep = (load_config(ROOT / "configs" / f"{n}.yaml") for n in ("arm_2dof", "arm_2dof_sweep"))
-    assert sweep.solver.sweep[0] == 5 and sweep.solver.sweep[-1] >= 25
+def test_resolutions_config_is_the_arm_config_plus_the_ladder():
+    base, sweep = (load_config(ROOT / "configs" / f"{n}.yaml") for n in ("arm_2dof", "arm_2dof_resolutions"))
+    assert sweep.solver.resolutions[0] == 5 and sweep.solver.resolutions[-1] >= 25
     for cfg in (base, sweep):
         cfg.name = "x"
-        cfg.solver.sweep = None
+        cfg.solver.resolutions = None
     assert base == sweep

@@ -23,7 +23,7 @@ CUDA = torch.device("cuda")
 STEPS = 5  # a few steps on a coarse grid: the devices' rounding is under test, not the scheme
 # every config but those that pose another's problem on finer grids, sweeps, searches or references, and the 4-D
 # cart-pole (slow at any size)
-SLOW = ("_fine", "_sweep", "_search", "_reference", "cartpole")
+SLOW = ("_fine", "_resolutions", "_search", "_reference", "cartpole")
 CONFIGS = sorted(p.stem for p in (ROOT / "configs").glob("*.yaml") if not any(s in p.stem for s in SLOW))
 PATHS = {
     "sparse": ("point_mass_u", ["solver.truncation=1e-4", "solver.linear_solver=sparse"]),

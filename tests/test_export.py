@@ -13,7 +13,7 @@ from .helpers import ROOT, config_problem
 
 # Every config's policy, except the variants that pose their base config's problem with another grid or other
 # methods only (cut to a coarse grid below, they would export their base's policy again).
-VARIANTS = ("sweep", "_fine", "_reference", "_search")
+VARIANTS = ("_resolutions", "_fine", "_reference", "_search")
 CONFIGS = sorted(p.stem for p in (ROOT / "configs").glob("*.yaml") if not any(v in p.stem for v in VARIANTS))
 
 

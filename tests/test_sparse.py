@@ -139,7 +139,7 @@ def test_linear_solver_and_truncation_are_checked():
     with pytest.raises(ValueError, match="linear_solver must be one of auto, dense, sparse, got 'qr'"):
         ClampedOptions(linear_solver="qr")
     block = dict(centres=dict(low=[0.0, 0.0], high=[1.0, 1.0], grid=[3, 3]), precision=[[1.0, 0.0], [0.0, 1.0]])
-    cfg = OmegaConf.create({"solver": dict(block, collocation_points=None, sweep_scale_precision=True)})
+    cfg = OmegaConf.create({"solver": dict(block, collocation_points=None, resolutions_scale_precision=True)})
     for tol, ok in ((1e-6, True), (1.5, False)):
         cfg.solver.truncation = tol
         if ok:

@@ -27,7 +27,7 @@ def test_train_writes_a_complete_run(tmp_path):
     run_dir = tmp_path / "run"
     # the starts' first column lies beyond the centres' box (x1 = -2): GC's policy is extrapolated there (exactly on
     # LQ, whose field is linear), and the run reports the share of such states
-    out = train_lqr(run_dir, "problem.horizon=0.5", "solver.sweep=[5,9]", "evaluation.starts.low=[-2.5,-1.5]")
+    out = train_lqr(run_dir, "problem.horizon=0.5", "solver.resolutions=[5,9]", "evaluation.starts.low=[-2.5,-1.5]")
     assert out.returncode == 0, out.stderr
     metrics = json.loads((run_dir / "metrics.json").read_text())
     gc, ric = metrics["methods"]["gradient_collocation"], metrics["methods"]["riccati"]
@@ -35,8 +35,8 @@ def test_train_writes_a_complete_run(tmp_path):
     assert abs(gc["avg_reward"] - ric["avg_reward"]) < 1e-4 * abs(ric["avg_reward"])
     assert gc["solve_seconds"] > 0 and gc["eval_seconds"] > 0
     assert 0 < gc["outside_fraction"] < 1 / 7 and "of its trajectory states lie outside" in out.stdout
-    assert [row["grid"] for row in metrics["sweep"]] == [[5, 5], [9, 9]]
-    assert all(0 < row["outside_fraction"] < 1 / 7 for row in metrics["sweep"])  # the sweep's boxes are the same
+    assert [row["grid"] for row in metrics["resolutions"]] == [[5, 5], [9, 9]]
+    assert all(0 < row["outside_fraction"] < 1 / 7 for row in metrics["resolutions"])  # the sweep's boxes are the same
     for name in ("config.yaml", "policy.pt", "fit_diagnostics.png", "trajectories.png"):
         assert (run_dir / name).is_file(), name
     events = EventAccumulator(str(run_dir), size_guidance=STORE_EVERYTHING_SIZE_GUIDANCE)

@@ -36,7 +36,7 @@ def basis_and_points(cfg: DictConfig, dtype, dev, n: int | None = None) -> tuple
         precision = matrix("solver.precision", OmegaConf.to_container(s.precision), (d, d), dtype, dev, "positive")
     except ValueError as e:
         raise ConfigError(f"config key 'solver.precision': {str(e).removeprefix('solver.precision ')}") from None
-    if n is not None and s.sweep_scale_precision:
+    if n is not None and s.resolutions_scale_precision:
         # Keep the kernel width in proportion to the grid spacing: spacing scales as 1/(n - 1).
         scale = torch.tensor([(n - 1) / (g - 1) for g in s.centres.grid], dtype=dtype, device=dev)
         precision = precision * scale[:, None] * scale[None, :]

@@ -11,10 +11,13 @@ scheme does not read is an error naming it.
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import difflib
 import functools
+import inspect
 import re
+import textwrap
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,6 +40,7 @@ __all__ = [
     "load_config",
     "solver_options",
     "own_method",
+    "solver_keys_markdown",
 ]
 
 
@@ -56,19 +60,34 @@ class GridConfig:
 @dataclass
 class SolverConfig:
     """The solver block's own keys: the scheme, the geometry of its basis and what is applied around the solve.
-    The options of the scheme ``method`` names sit beside them (``solver_schema``)."""
+    The options of the scheme ``method`` names sit beside them (``solver_schema``). One line under each field
+    documents it in docs/CONFIG.md (``solver_keys_markdown``)."""
 
     method: str = "clamped"
+    """the scheme of the backward pass, a key of `torchgc.solver.SCHEMES`: `clamped`, `rusanov`, `value_collocation`,
+    `value_collocation_derivatives` (README, "Use")"""
     centres: GridConfig = MISSING
+    """grid of kernel centres mu"""
     collocation_points: Optional[GridConfig] = None  # noqa: UP045 (OmegaConf needs Optional)
+    """grid of collocation points; `null`: the centres"""
     precision: list[list[float]] = MISSING
+    """kernel precision S (the paper's sigma), d x d symmetric positive definite"""
     truncation: float = 0.0
-    sweep: Optional[list[int]] = None  # noqa: UP045
-    sweep_scale_precision: bool = True
+    """compact support: a kernel is dropped where its weight exp(-(x-mu)'S(x-mu)) is below this (needs grid centres; 0:
+    the dense basis)"""
+    resolutions: Optional[list[int]] = None  # noqa: UP045
+    """list of n >= 2: also solve with n x ... x n centres (= collocation points) and report each (`metrics.json`
+    `resolutions`)"""
+    resolutions_scale_precision: bool = True
+    """in that ladder, scale S with the squared grid density (constant width / spacing)"""
     # Applied around the solve (build.solve_config): a problem transformation and a policy option.
     reward_smoothing: Optional[list[float]] = None  # noqa: UP045
+    """standard deviations (one per state dimension, or one for all) of a Gaussian filter of the state reward for the
+    solve only (`torchgc.smoothed`)"""
     reward_smoothing_nodes: int = 3
+    """Gauss-Hermite nodes per dimension of that filter"""
     clamp_to_domain: bool = False
+    """the policy evaluates its model at x clamped to the collocation points' box (`MixturePolicy.clamp_to`)"""
 
 
 @functools.cache
@@ -274,3 +293,59 @@ def device(cfg: DictConfig) -> torch.device:
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ConfigError(f"config key 'device': {cfg.device!r} requested but CUDA is not available; use device=cpu")
     return dev
+
+
+# ---- docs/CONFIG.md's solver section, from the dataclasses' field docstrings --------------------------------
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """The one-line docstring under each field of dataclass ``cls`` and of its bases, by field name."""
+    docs: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if not dataclasses.is_dataclass(klass) or klass.__module__ == "types":
+            continue
+        try:
+            body = ast.parse(textwrap.dedent(inspect.getsource(klass))).body[0].body
+        except (OSError, TypeError, IndexError):
+            continue
+        for node, after in zip(body, body[1:]):
+            if (
+                isinstance(node, ast.AnnAssign)
+                and isinstance(node.target, ast.Name)
+                and isinstance(after, ast.Expr)
+                and isinstance(after.value, ast.Constant)
+                and isinstance(after.value.value, str)
+            ):
+                docs[node.target.id] = " ".join(after.value.value.split())
+    return docs
+
+
+def _default(f: dataclasses.Field) -> str:
+    if f.default is MISSING or (f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING):
+        return "required"
+    value = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+    if isinstance(value, bool) or value is None:
+        return f"`{'null' if value is None else str(value).lower()}`"
+    return f"`{value!r}`" if isinstance(value, (int, float)) else f"`{value}`"
+
+
+def _rows(cls: type, names: list[str] | None = None) -> list[str]:
+    docs = field_docs(cls)
+    out = ["| key | default | meaning |", "|---|---|---|"]
+    for f in dataclasses.fields(cls):
+        if names is None or f.name in names:
+            out.append(f"| `{f.name}` | {_default(f)} | {docs.get(f.name, '')} |")
+    return out
+
+
+def solver_keys_markdown() -> str:
+    """docs/CONFIG.md's generated solver section: SolverConfig's keys, the keys every scheme reads (FitOptions)
+    and each scheme's own, one line each from the fields' docstrings."""
+    lines = ["The block's own keys (`SolverConfig`):", "", *_rows(SolverConfig), ""]
+    lines += ["Every scheme's options (`torchgc.fit.FitOptions`):", "", *_rows(FitOptions), ""]
+    common = {f.name for f in dataclasses.fields(FitOptions)}
+    for name, scheme in SCHEMES.items():
+        own = [f.name for f in dataclasses.fields(scheme.Options) if f.name not in common]
+        lines += [f"`solver.method: {name}` also reads (`{scheme.Options.__module__}.{scheme.Options.__name__}`):", ""]
+        lines += [*_rows(scheme.Options, own), ""]
+    return "\n".join(lines)

@@ -37,4 +37,4 @@ class RunContext:
     run_dir: Path | None = None
     writer: Any = None
     results: dict[str, MethodResult] = field(default_factory=dict)
-    sweep: list[dict[str, Any]] = field(default_factory=list)
+    resolutions: list[dict[str, Any]] = field(default_factory=list)

@@ -1,4 +1,4 @@
-"""One run: config -> problem -> solve -> methods -> sweep -> figures -> tensorboard and run directory.
+"""One run: config -> validate -> the STAGES solve, methods, log, figures, export -> the run directory.
 
 Run directory contents: config.yaml (resolved), metrics.json, the tensorboard events file, policy.pt
 (``torchgc.load_policy``), policy.pt2 (and policy.onnx), and one PNG per figure. The config is validated
@@ -13,6 +13,8 @@ import datetime
 import json
 import math
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +35,19 @@ from .figures import run_figures
 from .methods import run_method
 from .validate import validate
 
-__all__ = ["run", "new_run_dir", "reevaluate", "check_run_dir"]
+__all__ = [
+    "run",
+    "RunState",
+    "STAGES",
+    "solve_stage",
+    "methods_stage",
+    "log_stage",
+    "figures_stage",
+    "export_stage",
+    "new_run_dir",
+    "reevaluate",
+    "check_run_dir",
+]
 
 
 def new_run_dir(cfg: DictConfig, root: str | Path = "runs", kind: str = "") -> Path:
@@ -69,9 +83,9 @@ def _summaries(cfg: DictConfig, sys_cfg: Any, problem, result: MethodResult) -> 
         result.metrics.update(summarize(sys_cfg, problem, result.evaluation))
 
 
-def _sweep(ctx: RunContext, dtype, dev) -> list[dict[str, Any]]:
+def _resolutions(ctx: RunContext, dtype, dev) -> list[dict[str, Any]]:
     rows = []
-    for n in tqdm(list(ctx.cfg.solver.sweep), desc="resolution sweep"):
+    for n in tqdm(list(ctx.cfg.solver.resolutions), desc="resolutions"):
         basis, points = basis_and_points(ctx.cfg, dtype, dev, n)
         row: dict[str, Any] = {"grid": [n] * ctx.problem.state_dim}
         try:
@@ -90,8 +104,8 @@ def _sweep(ctx: RunContext, dtype, dev) -> list[dict[str, Any]]:
                 outside_fraction=ev.outside_fraction(*sol.domain),
                 diverged=False,
             )
-            ctx.writer.add_scalar("sweep/avg_reward", ev.avg_reward, n)
-            ctx.writer.add_scalar("sweep/solve_seconds", sol.solve_seconds, n)
+            ctx.writer.add_scalar("resolutions/avg_reward", ev.avg_reward, n)
+            ctx.writer.add_scalar("resolutions/solve_seconds", sol.solve_seconds, n)
         rows.append(row)
     return rows
 
@@ -153,13 +167,142 @@ def _fail(run_dir: Path, metrics: dict[str, Any], method: str, e: Exception) -> 
     _write_json(run_dir / "metrics.json", metrics)
 
 
+@dataclass
+class RunState:
+    """What the stages of a run share: the context the methods and figures see, the basis and points of the
+    solve, metrics.json as it grows, and ``method``, the method at work (named by a failure)."""
+
+    ctx: RunContext
+    basis: Any
+    points: torch.Tensor
+    metrics: dict[str, Any]
+    progress: bool
+    begin: float
+    method: str
+
+
+def solve_stage(state: RunState) -> None:
+    """Stage "solve": the backward pass of solver.method and its rollout from the starts (ctx.solution, and
+    ctx.results under the scheme's method, e.g. gradient_collocation)."""
+    ctx, cfg = state.ctx, state.ctx.cfg
+    problem = ctx.problem
+    solution = ctx.solution = _solve(cfg, problem, state.basis, state.points, state.progress, ctx.writer)
+    ev = evaluate(problem, solution.policy, ctx.starts, ctx.samples, ctx.seed)
+    _check_rollout(state.method, problem, ev, _EXTRAPOLATION)
+    ctx.results[own_method(cfg)] = MethodResult(
+        {
+            "avg_reward": ev.avg_reward,
+            "stderr": ev.stderr,
+            "solve_seconds": solution.solve_seconds,
+            "setup_seconds": solution.setup_seconds,
+            "eval_seconds": ev.seconds,
+            "condition_number": solution.condition_number,
+            "effective_rank": solution.effective_rank,
+            "n_parameters": solution.n_parameters,
+            "max_residual": float(solution.diagnostics["residual"].max()),
+            # where the trajectories leave the fitted region, the policy is the model's extrapolation
+            # (or, with solver.clamp_to_domain, its value on the box's boundary)
+            "outside_fraction": ev.outside_fraction(*solution.domain),
+        },
+        ev,
+        solution.policy,
+    )
+
+
+def methods_stage(state: RunState) -> None:
+    """Stage "methods": every entry of ``methods`` in order (baselines, the grid DP last), each rollout checked."""
+    ctx = state.ctx
+    problem = ctx.problem
+    for name, options in ctx.cfg.methods.items():
+        state.method = name
+        result = ctx.results[name] = run_method(name, options, ctx)
+        if result.evaluation is not None:
+            _check_rollout(name, problem, result.evaluation)
+        elif not math.isfinite(result.metrics["avg_reward"]):
+            raise DivergenceError(
+                problem.n_steps, problem.horizon, f"the average reward is {result.metrics['avg_reward']}", name
+            )
+    state.method = ctx.cfg.solver.method
+
+
+def log_stage(state: RunState) -> None:
+    """Stage "log": every method's metrics into metrics.json and tensorboard, the solve's diagnostics, and the
+    resolution ladder (solver.resolutions)."""
+    ctx, cfg, metrics = state.ctx, state.ctx.cfg, state.metrics
+    solution, writer = ctx.solution, ctx.writer
+    for name, result in ctx.results.items():
+        _summaries(cfg, ctx.system_config, ctx.problem, result)
+        metrics["methods"][name] = result.metrics
+        for key in ("avg_reward", "solve_seconds", "eval_seconds"):
+            if key in result.metrics:
+                group = "eval" if key == "avg_reward" else "time"
+                writer.add_scalar(f"{group}/{name}/{key}", result.metrics[key], 0)
+    metrics["solver"] = {
+        "method": cfg.solver.method,
+        "n_centres": state.basis.n_centres,
+        "n_collocation_points": state.points.shape[0],
+        "condition_number": solution.condition_number,
+        "effective_rank": solution.effective_rank,
+    }
+    if solution.clamp_removed is not None:
+        top = int(solution.clamp_removed.argmax())
+        metrics["solver"]["clamp_removed"] = {
+            "total": float(solution.clamp_removed.sum()),
+            "max": float(solution.clamp_removed[top]),
+            "at": solution.collocation_points[top].tolist(),
+        }
+    if cfg.solver.resolutions:
+        ctx.resolutions = metrics["resolutions"] = _resolutions(ctx, ctx.problem.dtype, ctx.problem.device)
+
+
+def figures_stage(state: RunState) -> None:
+    """Stage "figures": every figure as a PNG in the run directory and in tensorboard, then the HParams row."""
+    ctx, cfg, writer = state.ctx, state.ctx.cfg, state.ctx.writer
+    for name, fig in run_figures(ctx, ctx.results).items():
+        fig.savefig(Path(ctx.run_dir) / f"{name}.png", dpi=110)
+        writer.add_figure(f"fig/{name}", fig, close=True)
+    # lists (grids, matrices) as their text, so that a sweep over them shows in the HParams table
+    flat = {
+        k: v if isinstance(v, (int, float, str, bool)) else str(v)
+        for k, v in _flatten(OmegaConf.to_container(cfg, resolve=True)).items()
+        if v is not None
+    }
+    writer.add_hparams(
+        flat, {f"hparam/{n}/avg_reward": r.metrics["avg_reward"] for n, r in ctx.results.items()}, run_name="."
+    )
+
+
+def export_stage(state: RunState) -> None:
+    """Stage "export", last: the policy files, then metrics.json; a run that failed before leaves none."""
+    ctx, metrics = state.ctx, state.metrics
+    run_dir, problem, policy = Path(ctx.run_dir), ctx.problem, ctx.solution.policy
+    policy.system = {"name": ctx.cfg.problem.system, "config": config_dict(ctx.system_config)}
+    policy.save(run_dir / "policy.pt")
+    files = [export_policy(policy, run_dir / "policy.pt2", problem.state_dim)]
+    if ctx.cfg.export.onnx:
+        files.append(export_onnx(policy, run_dir / "policy.onnx", problem.state_dim))
+    metrics["exports"] = {f.name: f.stat().st_size for f in [run_dir / "policy.pt", *files]}
+    metrics["total_seconds"] = time.perf_counter() - state.begin
+    _write_json(run_dir / "metrics.json", metrics)
+
+
+# The stages of a run, in order; each reads and extends the RunState.
+STAGES: list[tuple[str, Callable[[RunState], None]]] = [
+    ("solve", solve_stage),
+    ("methods", methods_stage),
+    ("log", log_stage),
+    ("figures", figures_stage),
+    ("export", export_stage),
+]
+
+
 def run(cfg: DictConfig, run_dir: str | Path, progress: bool = True) -> dict[str, Any]:
     """Execute the run described by ``cfg`` (from ``load_config``) into ``run_dir``; returns metrics.json.
 
-    The whole config is validated first (ConfigError, and no run directory is created). A failure after
-    that (DivergenceError: a diverged solve, a non-finite rollout or average reward; or any other error)
-    writes metrics.json with status "failed", the method, the step and the cause, removes the policy files,
-    and is raised again.
+    The whole config is validated first (ConfigError, and no run directory is created); then the ``STAGES``
+    run in order. A failure after that (DivergenceError: a diverged solve, a non-finite rollout or average
+    reward; or any other error) writes metrics.json with status "failed", the method, the step and the cause,
+    removes the policy files, and is raised again.
     """
     begin = time.perf_counter()
     run_dir = Path(run_dir)
@@ -167,95 +310,21 @@ def run(cfg: DictConfig, run_dir: str | Path, progress: bool = True) -> dict[str
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
     checked = validate(cfg)
-    ctx, basis, points = checked.context, checked.basis, checked.points
-    problem, sys_cfg, starts, system = ctx.problem, ctx.system_config, ctx.starts, cfg.problem.system
+    ctx = checked.context
     run_dir.mkdir(parents=True, exist_ok=True)
     OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)
 
     writer = ctx.writer = SummaryWriter(str(run_dir))
     ctx.run_dir = run_dir
     writer.add_text("config", "```yaml\n" + OmegaConf.to_yaml(cfg, resolve=True) + "```")
-    metrics: dict[str, Any] = {"name": cfg.name, "system": system, "status": "ok", "methods": {}}
-    stage = cfg.solver.method  # the method at work, named by a failure
+    metrics: dict[str, Any] = {"name": cfg.name, "system": cfg.problem.system, "status": "ok", "methods": {}}
+    state = RunState(ctx, checked.basis, checked.points, metrics, progress, begin, cfg.solver.method)
     try:
-        solution = ctx.solution = _solve(cfg, problem, basis, points, progress, writer)
-        ev = evaluate(problem, solution.policy, starts, ctx.samples, ctx.seed)
-        _check_rollout(stage, problem, ev, _EXTRAPOLATION)
-        main = MethodResult(
-            {
-                "avg_reward": ev.avg_reward,
-                "stderr": ev.stderr,
-                "solve_seconds": solution.solve_seconds,
-                "setup_seconds": solution.setup_seconds,
-                "eval_seconds": ev.seconds,
-                "condition_number": solution.condition_number,
-                "effective_rank": solution.effective_rank,
-                "n_parameters": solution.n_parameters,
-                "max_residual": float(solution.diagnostics["residual"].max()),
-                # where the trajectories leave the fitted region, the policy is the model's extrapolation
-                # (or, with solver.clamp_to_domain, its value on the box's boundary)
-                "outside_fraction": ev.outside_fraction(*solution.domain),
-            },
-            ev,
-            solution.policy,
-        )
-        ctx.results[own_method(cfg)] = main
-        for stage, options in cfg.methods.items():
-            result = ctx.results[stage] = run_method(stage, options, ctx)
-            if result.evaluation is not None:
-                _check_rollout(stage, problem, result.evaluation)
-            elif not math.isfinite(result.metrics["avg_reward"]):
-                raise DivergenceError(
-                    problem.n_steps, problem.horizon, f"the average reward is {result.metrics['avg_reward']}", stage
-                )
-        stage = cfg.solver.method
-        for name, result in ctx.results.items():
-            _summaries(cfg, sys_cfg, problem, result)
-            metrics["methods"][name] = result.metrics
-            for key in ("avg_reward", "solve_seconds", "eval_seconds"):
-                if key in result.metrics:
-                    group = "eval" if key == "avg_reward" else "time"
-                    writer.add_scalar(f"{group}/{name}/{key}", result.metrics[key], 0)
-        metrics["solver"] = {
-            "method": cfg.solver.method,
-            "n_centres": basis.n_centres,
-            "n_collocation_points": points.shape[0],
-            "condition_number": solution.condition_number,
-            "effective_rank": solution.effective_rank,
-        }
-        if solution.clamp_removed is not None:
-            top = int(solution.clamp_removed.argmax())
-            metrics["solver"]["clamp_removed"] = {
-                "total": float(solution.clamp_removed.sum()),
-                "max": float(solution.clamp_removed[top]),
-                "at": solution.collocation_points[top].tolist(),
-            }
-        if cfg.solver.sweep:
-            ctx.sweep = metrics["sweep"] = _sweep(ctx, ctx.problem.dtype, ctx.problem.device)
-        for name, fig in run_figures(ctx, ctx.results).items():
-            fig.savefig(run_dir / f"{name}.png", dpi=110)
-            writer.add_figure(f"fig/{name}", fig, close=True)
-        # lists (grids, matrices) as their text, so that a sweep over them shows in the HParams table
-        flat = {
-            k: v if isinstance(v, (int, float, str, bool)) else str(v)
-            for k, v in _flatten(OmegaConf.to_container(cfg, resolve=True)).items()
-            if v is not None
-        }
-        writer.add_hparams(
-            flat, {f"hparam/{n}/avg_reward": r.metrics["avg_reward"] for n, r in ctx.results.items()}, run_name="."
-        )
-        # The policy files last: a run that failed anywhere before leaves none.
-        solution.policy.system = {"name": system, "config": config_dict(sys_cfg)}
-        solution.policy.save(run_dir / "policy.pt")
-        files = [export_policy(solution.policy, run_dir / "policy.pt2", problem.state_dim)]
-        if cfg.export.onnx:
-            files.append(export_onnx(solution.policy, run_dir / "policy.onnx", problem.state_dim))
-        metrics["exports"] = {f.name: f.stat().st_size for f in [run_dir / "policy.pt", *files]}
-        metrics["total_seconds"] = time.perf_counter() - begin
-        _write_json(run_dir / "metrics.json", metrics)
+        for _, stage in STAGES:
+            stage(state)
         return metrics
     except Exception as e:
-        _fail(run_dir, metrics, stage, e)
+        _fail(run_dir, metrics, state.method, e)
         raise
     finally:
         writer.close()

@@ -72,19 +72,21 @@ def _build(cfg: DictConfig, dtype, dev):
     return sys_cfg, problem
 
 
-def _check_sweep(cfg: DictConfig, dtype, dev) -> None:
-    """Every sweep entry is a resolution n >= 2 whose basis can be built (its precision scaled by
+def _check_resolutions(cfg: DictConfig, dtype, dev) -> None:
+    """Every solver.resolutions entry is a resolution n >= 2 whose basis can be built (its precision scaled by
     ((n - 1)/(g - 1))^2 stays positive definite only when the configured grid has 2 or more centres per axis)."""
     s = cfg.solver
-    for i, n in enumerate(s.sweep or []):
+    for i, n in enumerate(s.resolutions or []):
         if n < 2:
-            raise ConfigError(f"config key 'solver.sweep[{i}]': a resolution needs n >= 2 centres per axis, got {n}")
-    if s.sweep and s.sweep_scale_precision and min(s.centres.grid) < 2:
+            raise ConfigError(
+                f"config key 'solver.resolutions[{i}]': a resolution needs n >= 2 centres per axis, got {n}"
+            )
+    if s.resolutions and s.resolutions_scale_precision and min(s.centres.grid) < 2:
         raise ConfigError(
-            "config key 'solver.sweep_scale_precision': scaling the precision to the sweep's spacing needs "
+            "config key 'solver.resolutions_scale_precision': scaling the precision to each resolution's spacing needs "
             f"solver.centres.grid >= 2 per axis, got {list(s.centres.grid)}; set it to false"
         )
-    for n in s.sweep or []:
+    for n in s.resolutions or []:
         basis_and_points(cfg, dtype, dev, n)
 
 
@@ -113,7 +115,7 @@ def validate(cfg: DictConfig) -> Validated:
         raise ConfigError(f"config block 'problem': {e} (evaluated at evaluation.starts)") from None
     solver_options(cfg.solver)  # the values of the scheme's options (load_config checked their names and types)
     solver_problem(cfg, problem)  # the reward filter's standard deviations fit the state dimension
-    _check_sweep(cfg, dtype, dev)
+    _check_resolutions(cfg, dtype, dev)
     if cfg.evaluation.samples < 1:
         raise ConfigError(f"config key 'evaluation.samples': must be >= 1, got {cfg.evaluation.samples}")
     if cfg.export.onnx and importlib.util.find_spec("onnxscript") is None:

@@ -134,10 +134,10 @@ def trajectory_frames(ctx: RunContext, arm: ArmKinematics, obs, results: dict[st
     return fig
 
 
-def sweep_plot(ctx: RunContext, results: dict[str, MethodResult]) -> Figure:
+def resolutions_plot(ctx: RunContext, results: dict[str, MethodResult]) -> Figure:
     """Paper Fig. 3: the main method's average reward (and solve time) against the centre grid."""
-    rows = [r for r in ctx.sweep if not r.get("diverged")]
-    failed = [r["grid"][0] for r in ctx.sweep if r.get("diverged")]
+    rows = [r for r in ctx.resolutions if not r.get("diverged")]
+    failed = [r["grid"][0] for r in ctx.resolutions if r.get("diverged")]
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
     n = [r["grid"][0] for r in rows]
     ax.plot(n, [r["avg_reward"] for r in rows], "o-", color="tab:blue", label=ctx.cfg.solver.method)
@@ -156,7 +156,7 @@ def sweep_plot(ctx: RunContext, results: dict[str, MethodResult]) -> Figure:
     seconds.plot(n, [r["solve_seconds"] for r in rows], "s:", color="0.4")
     seconds.set_ylabel("solve seconds", color="0.4")
     ax.legend(fontsize=8, loc="lower right")
-    ax.set_title("resolution sweep (paper Fig. 3)", fontsize=10)
+    ax.set_title("resolution ladder (paper Fig. 3)", fontsize=10)
     fig.tight_layout()
     return fig
 
@@ -171,6 +171,6 @@ def figures(ctx: RunContext, results: dict[str, MethodResult]) -> dict[str, Figu
             "arm_world_and_landscape": world_and_landscape(ctx, arm, obs, results),
             "arm_trajectories": trajectory_frames(ctx, arm, obs, results),
         }
-        if ctx.sweep and any(not r.get("diverged") for r in ctx.sweep):
-            figs["arm_sweep"] = sweep_plot(ctx, results)
+        if ctx.resolutions and any(not r.get("diverged") for r in ctx.resolutions):
+            figs["arm_resolutions"] = resolutions_plot(ctx, results)
     return figs
