@@ -4,13 +4,20 @@ A config file may start from another with ``extends: other.yaml`` (a path relati
 then override the other's (lists are replaced, not merged).
 
 Every key is documented in docs/CONFIG.md. A typo or a wrong type fails with the full key path, e.g.
-``Key 'gird' not in 'GridConfig' ... full_key: solver.centres.gird``.
+``Key 'gird' not in 'GridConfig' ... full_key: solver.centres.gird``. The solver block holds SolverConfig's keys
+and the options of the scheme its ``method`` names (``torchgc.solver.SCHEMES[method].Options``); a key that
+scheme does not read is an error naming it.
 """
 
 from __future__ import annotations
 
+import ast
 import dataclasses
+import difflib
+import functools
+import inspect
 import re
+import textwrap
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,9 +28,20 @@ import yaml
 from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from ..solver import SolverSettings
+from ..fit import FitOptions
+from ..solver import SCHEMES
 
-__all__ = ["ConfigError", "GridConfig", "SolverConfig", "EvaluationConfig", "RunConfig", "load_config"]
+__all__ = [
+    "ConfigError",
+    "GridConfig",
+    "SolverConfig",
+    "EvaluationConfig",
+    "RunConfig",
+    "load_config",
+    "solver_options",
+    "own_method",
+    "solver_keys_markdown",
+]
 
 
 class ConfigError(ValueError):
@@ -39,26 +57,47 @@ class GridConfig:
     grid: list[int] = MISSING
 
 
-# The solver block is the SolverSettings fields (one source of truth for names and defaults) plus the
-# method, the geometry of the basis, the optional resolution sweep, the reward filter and the policy's domain.
-_hints = typing.get_type_hints(SolverSettings)
-SolverConfig = dataclasses.make_dataclass(
-    "SolverConfig",
-    [
-        ("method", str, field(default="gradient_collocation")),
-        ("centres", GridConfig, field(default=MISSING)),
-        ("collocation_points", Optional[GridConfig], field(default=None)),  # noqa: UP045 (OmegaConf needs Optional)
-        ("precision", list[list[float]], field(default=MISSING)),
-        ("truncation", float, field(default=0.0)),
-        ("sweep", Optional[list[int]], field(default=None)),  # noqa: UP045
-        ("sweep_scale_precision", bool, field(default=True)),
-        # Applied around the solve (build.solve_config): a problem transformation and a policy option.
-        ("reward_smoothing", Optional[list[float]], field(default=None)),  # noqa: UP045
-        ("reward_smoothing_nodes", int, field(default=3)),
-        ("clamp_to_domain", bool, field(default=False)),
-    ]
-    + [(f.name, _hints[f.name], field(default=f.default)) for f in dataclasses.fields(SolverSettings)],
-)
+@dataclass
+class SolverConfig:
+    """The solver block's own keys: the scheme, the geometry of its basis and what is applied around the solve.
+    The options of the scheme ``method`` names sit beside them (``solver_schema``). One line under each field
+    documents it in docs/CONFIG.md (``solver_keys_markdown``)."""
+
+    method: str = "clamped"
+    """the scheme of the backward pass, a key of `torchgc.solver.SCHEMES`: `clamped`, `rusanov`, `value_collocation`,
+    `value_collocation_derivatives` (README, "Use")"""
+    centres: GridConfig = MISSING
+    """grid of kernel centres mu"""
+    collocation_points: Optional[GridConfig] = None  # noqa: UP045 (OmegaConf needs Optional)
+    """grid of collocation points; `null`: the centres"""
+    precision: list[list[float]] = MISSING
+    """kernel precision S (the paper's sigma), d x d symmetric positive definite"""
+    truncation: float = 0.0
+    """compact support: a kernel is dropped where its weight exp(-(x-mu)'S(x-mu)) is below this (needs grid centres; 0:
+    the dense basis)"""
+    resolutions: Optional[list[int]] = None  # noqa: UP045
+    """list of n >= 2: also solve with n x ... x n centres (= collocation points) and report each (`metrics.json`
+    `resolutions`)"""
+    resolutions_scale_precision: bool = True
+    """in that ladder, scale S with the squared grid density (constant width / spacing)"""
+    # Applied around the solve (build.solve_config): a problem transformation and a policy option.
+    reward_smoothing: Optional[list[float]] = None  # noqa: UP045
+    """standard deviations (one per state dimension, or one for all) of a Gaussian filter of the state reward for the
+    solve only (`torchgc.smoothed`)"""
+    reward_smoothing_nodes: int = 3
+    """Gauss-Hermite nodes per dimension of that filter"""
+    clamp_to_domain: bool = False
+    """the policy evaluates its model at x clamped to the collocation points' box (`MixturePolicy.clamp_to`)"""
+
+
+@functools.cache
+def solver_schema(method: str) -> type:
+    """The solver block's schema under ``solver.method: method``: SolverConfig's keys and the fields of the
+    scheme's options (one source of truth for their names, types and defaults)."""
+    options = SCHEMES[method].Options
+    hints = typing.get_type_hints(options)
+    fields = [(f.name, hints[f.name], field(default=f.default)) for f in dataclasses.fields(options)]
+    return dataclasses.make_dataclass("SolverConfig", fields, bases=(SolverConfig,))
 
 
 @dataclass
@@ -152,6 +191,7 @@ def load_config(path: str | Path | None, overrides: list[str] = (), base: DictCo
             )
     try:
         schema = OmegaConf.structured(RunConfig)
+        OmegaConf.set_struct(schema.solver, False)  # the scheme's options join it below (_typed_solver)
         layers = [schema]
         if base is not None:
             layers.append(base)
@@ -173,6 +213,7 @@ def load_config(path: str | Path | None, overrides: list[str] = (), base: DictCo
                     f"config key {key!r}: an override cannot set an entry inside a list; set the whole list, "
                     "e.g. problem.obstacles=[{start: [1, 2], alpha: 10, covariance: [[1, 0], [0, 1]]}]"
                 ) from None
+        cfg.solver = _typed_solver(cfg.solver)
         OmegaConf.to_container(cfg, throw_on_missing=True)
     except OmegaConfBaseException as e:
         raise _key_error(e) from None
@@ -195,6 +236,30 @@ def load_config(path: str | Path | None, overrides: list[str] = (), base: DictCo
     return cfg
 
 
+def _typed_solver(solver: DictConfig) -> DictConfig:
+    """The solver block checked against ``solver_schema`` of its method: a key the scheme does not read, a typo
+    or a wrong type is a ConfigError naming ``solver.<key>``."""
+    method = solver.method
+    if method not in SCHEMES:
+        raise ConfigError(f"config key 'solver.method': unknown {method!r}; known: {', '.join(SCHEMES)}")
+    schema = solver_schema(method)
+    known = [f.name for f in dataclasses.fields(schema)]
+    for key in solver:
+        if key not in known:
+            options = [f.name for f in dataclasses.fields(SCHEMES[method].Options)]
+            close = difflib.get_close_matches(key, known, n=1)
+            hint = f" Did you mean: {close[0]!r}?" if close else ""
+            raise ConfigError(
+                f"config key 'solver.{key}': solver.method {method!r} does not read it (its options: "
+                f"{', '.join(options)}).{hint}"
+            )
+    try:
+        return OmegaConf.merge(OmegaConf.structured(schema), OmegaConf.to_container(solver))
+    except OmegaConfBaseException as e:
+        key = getattr(e, "full_key", None)
+        raise ConfigError(f"config key 'solver.{key}': {str(e).splitlines()[0]}" if key else f"config: {e}") from None
+
+
 def settings_error(e: ValueError, fields: list[str], block: str) -> ConfigError:
     """A settings dataclass' ValueError as a ConfigError naming ``block.<field>``, the first field it names."""
     message = str(e)
@@ -202,13 +267,21 @@ def settings_error(e: ValueError, fields: list[str], block: str) -> ConfigError:
     return ConfigError(f"config key '{block}.{named[0][1]}': {message}" if named else f"config block {block!r}: {e}")
 
 
-def solver_settings(solver: DictConfig) -> SolverSettings:
-    """The SolverSettings part of the solver block; ConfigError naming the key ``solver.<field>``."""
-    names = [f.name for f in dataclasses.fields(SolverSettings)]
+def solver_options(solver: DictConfig) -> FitOptions:
+    """The options of the scheme the solver block names; ConfigError naming the key ``solver.<field>``."""
+    options = SCHEMES[solver.method].Options
+    names = [f.name for f in dataclasses.fields(options)]
+    values = OmegaConf.to_container(solver, resolve=True)
     try:
-        return SolverSettings(**{k: v for k, v in OmegaConf.to_container(solver).items() if k in names})
+        return options(**{name: values[name] for name in names})
     except ValueError as e:
         raise settings_error(e, names, "solver") from None
+
+
+def own_method(cfg: DictConfig) -> str:
+    """The key of the run's own results (metrics.json's ``methods``): the collocation method of its scheme,
+    ``gradient_collocation`` for the clamped and Rusanov schemes."""
+    return SCHEMES[cfg.solver.method].method
 
 
 def torch_dtype(cfg: DictConfig) -> torch.dtype:
@@ -220,3 +293,59 @@ def device(cfg: DictConfig) -> torch.device:
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ConfigError(f"config key 'device': {cfg.device!r} requested but CUDA is not available; use device=cpu")
     return dev
+
+
+# ---- docs/CONFIG.md's solver section, from the dataclasses' field docstrings --------------------------------
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """The one-line docstring under each field of dataclass ``cls`` and of its bases, by field name."""
+    docs: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if not dataclasses.is_dataclass(klass) or klass.__module__ == "types":
+            continue
+        try:
+            body = ast.parse(textwrap.dedent(inspect.getsource(klass))).body[0].body
+        except (OSError, TypeError, IndexError):
+            continue
+        for node, after in zip(body, body[1:]):
+            if (
+                isinstance(node, ast.AnnAssign)
+                and isinstance(node.target, ast.Name)
+                and isinstance(after, ast.Expr)
+                and isinstance(after.value, ast.Constant)
+                and isinstance(after.value.value, str)
+            ):
+                docs[node.target.id] = " ".join(after.value.value.split())
+    return docs
+
+
+def _default(f: dataclasses.Field) -> str:
+    if f.default is MISSING or (f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING):
+        return "required"
+    value = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+    if isinstance(value, bool) or value is None:
+        return f"`{'null' if value is None else str(value).lower()}`"
+    return f"`{value!r}`" if isinstance(value, (int, float)) else f"`{value}`"
+
+
+def _rows(cls: type, names: list[str] | None = None) -> list[str]:
+    docs = field_docs(cls)
+    out = ["| key | default | meaning |", "|---|---|---|"]
+    for f in dataclasses.fields(cls):
+        if names is None or f.name in names:
+            out.append(f"| `{f.name}` | {_default(f)} | {docs.get(f.name, '')} |")
+    return out
+
+
+def solver_keys_markdown() -> str:
+    """docs/CONFIG.md's generated solver section: SolverConfig's keys, the keys every scheme reads (FitOptions)
+    and each scheme's own, one line each from the fields' docstrings."""
+    lines = ["The block's own keys (`SolverConfig`):", "", *_rows(SolverConfig), ""]
+    lines += ["Every scheme's options (`torchgc.fit.FitOptions`):", "", *_rows(FitOptions), ""]
+    common = {f.name for f in dataclasses.fields(FitOptions)}
+    for name, scheme in SCHEMES.items():
+        own = [f.name for f in dataclasses.fields(scheme.Options) if f.name not in common]
+        lines += [f"`solver.method: {name}` also reads (`{scheme.Options.__module__}.{scheme.Options.__name__}`):", ""]
+        lines += [*_rows(scheme.Options, own), ""]
+    return "\n".join(lines)

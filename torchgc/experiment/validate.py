@@ -19,10 +19,9 @@ from omegaconf import DictConfig
 from .._structured import SchemaError
 from ..basis import MixtureBasis
 from ..problem import ProblemShapeError
-from ..solver import SOLVERS
 from ..systems import build_problem, system_config, system_module
 from .build import basis_and_points, config_grid, solver_problem
-from .config import ConfigError, device, solver_settings, torch_dtype
+from .config import ConfigError, device, solver_options, torch_dtype
 from .context import RunContext
 from .methods import check_method
 
@@ -73,19 +72,21 @@ def _build(cfg: DictConfig, dtype, dev):
     return sys_cfg, problem
 
 
-def _check_sweep(cfg: DictConfig, dtype, dev) -> None:
-    """Every sweep entry is a resolution n >= 2 whose basis can be built (its precision scaled by
+def _check_resolutions(cfg: DictConfig, dtype, dev) -> None:
+    """Every solver.resolutions entry is a resolution n >= 2 whose basis can be built (its precision scaled by
     ((n - 1)/(g - 1))^2 stays positive definite only when the configured grid has 2 or more centres per axis)."""
     s = cfg.solver
-    for i, n in enumerate(s.sweep or []):
+    for i, n in enumerate(s.resolutions or []):
         if n < 2:
-            raise ConfigError(f"config key 'solver.sweep[{i}]': a resolution needs n >= 2 centres per axis, got {n}")
-    if s.sweep and s.sweep_scale_precision and min(s.centres.grid) < 2:
+            raise ConfigError(
+                f"config key 'solver.resolutions[{i}]': a resolution needs n >= 2 centres per axis, got {n}"
+            )
+    if s.resolutions and s.resolutions_scale_precision and min(s.centres.grid) < 2:
         raise ConfigError(
-            "config key 'solver.sweep_scale_precision': scaling the precision to the sweep's spacing needs "
+            "config key 'solver.resolutions_scale_precision': scaling the precision to each resolution's spacing needs "
             f"solver.centres.grid >= 2 per axis, got {list(s.centres.grid)}; set it to false"
         )
-    for n in s.sweep or []:
+    for n in s.resolutions or []:
         basis_and_points(cfg, dtype, dev, n)
 
 
@@ -98,10 +99,6 @@ def validate(cfg: DictConfig) -> Validated:
         )
     dtype, dev = torch_dtype(cfg), device(cfg)
     sys_cfg, problem = _build(cfg, dtype, dev)
-    if cfg.solver.method not in SOLVERS:
-        raise ConfigError(
-            f"config key 'solver.method': unknown {cfg.solver.method!r}; known: {', '.join(sorted(SOLVERS))}"
-        )
     d = problem.state_dim
     basis, points = basis_and_points(cfg, dtype, dev)
     starts = config_grid(cfg.evaluation.starts, dtype, dev, key="evaluation.starts")
@@ -116,13 +113,9 @@ def validate(cfg: DictConfig) -> Validated:
         problem.check(starts)
     except ProblemShapeError as e:
         raise ConfigError(f"config block 'problem': {e} (evaluated at evaluation.starts)") from None
-    if solver_settings(cfg.solver).linear_solver in ("sparse", "cg") and cfg.solver.method != "gradient_collocation":
-        raise ConfigError(
-            f"config key 'solver.linear_solver': {cfg.solver.linear_solver!r} is gradient collocation's only; "
-            f"solver.method {cfg.solver.method!r} has a dense design (use dense or auto)"
-        )
+    solver_options(cfg.solver)  # the values of the scheme's options (load_config checked their names and types)
     solver_problem(cfg, problem)  # the reward filter's standard deviations fit the state dimension
-    _check_sweep(cfg, dtype, dev)
+    _check_resolutions(cfg, dtype, dev)
     if cfg.evaluation.samples < 1:
         raise ConfigError(f"config key 'evaluation.samples': must be >= 1, got {cfg.evaluation.samples}")
     if cfg.export.onnx and importlib.util.find_spec("onnxscript") is None:

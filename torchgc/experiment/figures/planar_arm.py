@@ -16,6 +16,7 @@ from matplotlib.figure import Figure
 from ...problem import time_grid
 from ...systems.planar_arm import ArmKinematics, clearance, kinematics
 from ...systems.point_mass import obstacles
+from ..config import own_method
 from ..context import MethodResult, RunContext
 
 __all__ = ["figures"]
@@ -66,7 +67,7 @@ def _representative(ctx: RunContext, arm: ArmKinematics, obs, states: torch.Tens
 def world_and_landscape(ctx: RunContext, arm: ArmKinematics, obs, results: dict[str, MethodResult]) -> Figure:
     """Paper Fig. 1: the arm among the obstacles in the world; the state reward g over joint space with
     the goal's contours and the main method's trajectories from every start."""
-    main = results[ctx.cfg.solver.method]
+    main = results[own_method(ctx.cfg)]
     states = main.evaluation.trajectories.states[:, : ctx.starts.shape[0]]
     b = _representative(ctx, arm, obs, states)
     fig, (left, right) = plt.subplots(1, 2, figsize=(12, 5))
@@ -109,7 +110,7 @@ def world_and_landscape(ctx: RunContext, arm: ArmKinematics, obs, results: dict[
 def trajectory_frames(ctx: RunContext, arm: ArmKinematics, obs, results: dict[str, MethodResult]) -> Figure:
     """Paper Fig. 4: the arm along one trajectory from the same start for every method."""
     methods = [(n, r) for n, r in results.items() if r.evaluation is not None]
-    main = results[ctx.cfg.solver.method].evaluation.trajectories.states[:, : ctx.starts.shape[0]]
+    main = results[own_method(ctx.cfg)].evaluation.trajectories.states[:, : ctx.starts.shape[0]]
     b = _representative(ctx, arm, obs, main)
     fig, axes = plt.subplots(1, len(methods), figsize=(5.5 * len(methods), 4.8), squeeze=False)
     steps = torch.linspace(0, ctx.problem.n_steps, FRAMES).round().long()
@@ -133,15 +134,15 @@ def trajectory_frames(ctx: RunContext, arm: ArmKinematics, obs, results: dict[st
     return fig
 
 
-def sweep_plot(ctx: RunContext, results: dict[str, MethodResult]) -> Figure:
+def resolutions_plot(ctx: RunContext, results: dict[str, MethodResult]) -> Figure:
     """Paper Fig. 3: the main method's average reward (and solve time) against the centre grid."""
-    rows = [r for r in ctx.sweep if not r.get("diverged")]
-    failed = [r["grid"][0] for r in ctx.sweep if r.get("diverged")]
+    rows = [r for r in ctx.resolutions if not r.get("diverged")]
+    failed = [r["grid"][0] for r in ctx.resolutions if r.get("diverged")]
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
     n = [r["grid"][0] for r in rows]
     ax.plot(n, [r["avg_reward"] for r in rows], "o-", color="tab:blue", label=ctx.cfg.solver.method)
     for name, res in results.items():
-        if name != ctx.cfg.solver.method:
+        if name != own_method(ctx.cfg):
             ax.axhline(res.metrics["avg_reward"], ls="--", color="tab:red", label=name)
     if failed:
         ax.plot(failed, [min(r["avg_reward"] for r in rows)] * len(failed), "kx", ms=9, label="diverged")
@@ -155,7 +156,7 @@ def sweep_plot(ctx: RunContext, results: dict[str, MethodResult]) -> Figure:
     seconds.plot(n, [r["solve_seconds"] for r in rows], "s:", color="0.4")
     seconds.set_ylabel("solve seconds", color="0.4")
     ax.legend(fontsize=8, loc="lower right")
-    ax.set_title("resolution sweep (paper Fig. 3)", fontsize=10)
+    ax.set_title("resolution ladder (paper Fig. 3)", fontsize=10)
     fig.tight_layout()
     return fig
 
@@ -170,6 +171,6 @@ def figures(ctx: RunContext, results: dict[str, MethodResult]) -> dict[str, Figu
             "arm_world_and_landscape": world_and_landscape(ctx, arm, obs, results),
             "arm_trajectories": trajectory_frames(ctx, arm, obs, results),
         }
-        if ctx.sweep and any(not r.get("diverged") for r in ctx.sweep):
-            figs["arm_sweep"] = sweep_plot(ctx, results)
+        if ctx.resolutions and any(not r.get("diverged") for r in ctx.resolutions):
+            figs["arm_resolutions"] = resolutions_plot(ctx, results)
     return figs
