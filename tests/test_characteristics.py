@@ -7,13 +7,13 @@ import math
 import pytest
 import torch
 
-from torchgc import MixtureBasis, grid
+from torchgc import MixtureBasis, grid, load_policy
 from torchgc.baselines.ilqr import ILQRSettings, TrackingController, ilqr
 from torchgc.characteristics import CharacteristicsSettings, costates, data_starts, optimal_characteristics
 from torchgc.export import export_policy, load_exported
+from torchgc.policy import TrajectoryLibraryPolicy
 from torchgc.refine import RefineSettings, refine, refit_gradient_policy
 from torchgc.rollout import rollout
-from torchgc.trajectory_library import TrajectoryLibraryPolicy, load_library_policy
 
 from . import problems
 from .test_ilqr import discrete_lqr
@@ -126,7 +126,7 @@ def test_library_policy_export_and_file_equal_the_live_one(tmp_path):
     exported = load_exported(export_policy(policy, tmp_path / "policy.pt2", problem.state_dim))
     torch.testing.assert_close(exported(t, x), u, rtol=0, atol=1e-12)
     policy.save(tmp_path / "policy.pt")
-    loaded = load_library_policy(tmp_path / "policy.pt", problem.control_matrix)
+    loaded = load_policy(tmp_path / "policy.pt", problem.control_matrix)
     torch.testing.assert_close(loaded(t, x), u, rtol=0, atol=0)
     # on its own trajectory, at its own states, the library replays the planned controls
     torch.testing.assert_close(policy.control_at_step(5, r.states[5]), r.controls[5], rtol=0, atol=1e-12)

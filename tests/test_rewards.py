@@ -64,6 +64,26 @@ def test_closed_form_gradients_match_reverse_mode(moving):
     torch.testing.assert_close(goal.gradient(ends.detach()), reference, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize("moving", [False, True])
+@pytest.mark.parametrize("w", [2, 3])
+def test_closed_form_hessian_matches_forward_over_reverse_mode(moving, w):
+    obs, _ = random_obstacles(moving, w=w)
+    g = torch.Generator().manual_seed(6)
+    points = 3 * torch.randn(30, 2, w, generator=g, dtype=f64)
+    t = torch.rand(30, generator=g, dtype=f64) * 5
+    # per point j: the Hessian of g in p_j, by autograd of the closed-form gradient (checked above)
+    reference = torch.stack(
+        [
+            torch.autograd.functional.jacobian(lambda p, b=b: obs.gradient(t[b : b + 1], p[None])[0], points[b])
+            .diagonal(dim1=0, dim2=2)
+            .movedim(-1, 0)
+            for b in range(points.shape[0])
+        ]
+    )  # (B, z, w, w)
+    assert reference.abs().max() > 0.1
+    torch.testing.assert_close(obs.hessian(t, points), reference, rtol=1e-10, atol=1e-11)
+
+
 def central_differences(f, x: torch.Tensor, h: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-row gradient (B, d) and Hessian (B, d, d) of a row-wise f: (B, d) -> (B,) by central differences."""
     d = x.shape[1]

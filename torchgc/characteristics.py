@@ -202,11 +202,11 @@ def optimal_characteristics(
     spacing: Tensor,
     initial_controls: list[Tensor],
     settings: CharacteristicsSettings | None = None,
-    callback: Callable[[dict[str, float]], None] | None = None,
+    callback: Callable[[dict[str, float], Characteristics], None] | None = None,
 ) -> Characteristics:
     """Locally optimal trajectories from ``starts`` (B, d): iLQR from each of ``initial_controls`` (each
     (N, B, m)), the best return kept per start, then the neighbour exchange until no start improves (or
-    ``settings.max_sweeps``). ``callback`` gets each round's record as it is made."""
+    ``settings.max_sweeps``). ``callback`` gets each round's record and the trajectories as they are then."""
     settings = settings or CharacteristicsSettings()
     if problem.stochastic:  # trajectories are planned on the noise-free dynamics
         problem = replace(problem, diffusion=None)
@@ -224,7 +224,7 @@ def optimal_characteristics(
             }
         )
         if callback is not None:
-            callback(rounds[-1])
+            callback(rounds[-1], chars)
 
     chars = None
     for init in initial_controls:

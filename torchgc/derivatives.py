@@ -61,3 +61,18 @@ def distinct_derivatives(d: int, n: int, device=None) -> tuple[Tensor, Tensor]:
     flat = [sum(i * d ** (n - 1 - t) for t, i in enumerate(c)) for c in combos]
     expand = [position[tuple(sorted(m))] for m in itertools.product(range(d), repeat=n)]
     return torch.tensor(flat, device=device), torch.tensor(expand, device=device)
+
+
+def hessian_of(gradient: Callable[[Tensor], Tensor], x: Tensor) -> Tensor:
+    """Per-row Hessians (B, d, d) of a function whose per-row gradient is ``gradient``: (B, d) -> (B, d), by
+    central differences of that gradient, all 2d shifted copies of x in one call, stacked copy-major (rows
+    k B .. (k+1) B - 1 are copy k), so a gradient whose rows carry a time can tile its times. The step
+    eps^(1/3) (1 + |x_j|) balances truncation against rounding; on a quadratic the difference is exact up to
+    rounding. Nested automatic differentiation is several times slower and cannot run through a gradient that
+    is itself computed by reverse mode."""
+    B, d = x.shape
+    h = torch.finfo(x.dtype).eps ** (1 / 3) * (1 + x.abs())  # (B, d)
+    shift = torch.diag_embed(h).movedim(1, 0)  # (d, B, d): copy j shifts coordinate j
+    g = gradient(torch.cat([x + shift, x - shift]).reshape(2 * d * B, d)).reshape(2, d, B, d)
+    H = ((g[0] - g[1]) / (2 * h.T[..., None])).permute(1, 2, 0)  # H[b, :, j] = d gradient / d x_j
+    return 0.5 * (H + H.mT)

@@ -37,6 +37,8 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
+from .derivatives import hessian_of
+
 __all__ = ["Problem", "ProblemShapeError"]
 
 
@@ -73,6 +75,8 @@ class Problem:
             grad_x g_T(x), ``(B,),(B, d) -> (B, d)`` and ``(B, d) -> (B, d)``, for controllers that need them
             at every step (``reward_gradients``) and for the solvers' reward derivatives at the collocation
             points; reverse (or forward) mode when None. ``check`` compares them with reverse mode.
+        state_reward_hessian: optional closed form of the Hessian of g_t(x), ``(B,),(B, d) -> (B, d, d)``, for
+            iLQR; central differences of the gradient when None. ``check`` compares it with those.
         name: for messages and logs.
         n_goals: G > 1 when ``terminal_reward`` returns (B, G): G problems that differ only in their terminal
             reward (goals), solved in one backward pass that shares the design and its factorisation
@@ -92,6 +96,7 @@ class Problem:
     reward_depends_on_time: bool = False
     state_reward_gradient: Callable[[Tensor, Tensor], Tensor] | None = None
     terminal_reward_gradient: Callable[[Tensor], Tensor] | None = None
+    state_reward_hessian: Callable[[Tensor, Tensor], Tensor] | None = None
     name: str = "problem"
     n_goals: int = 1
 
@@ -192,6 +197,10 @@ class Problem:
             return self.state_reward_gradient(t, x)
         return _row_gradient(lambda y: self.state_reward(t, y), x)
 
+    def state_reward_hess(self, t: Tensor, x: Tensor) -> Tensor | None:
+        """The closed-form Hessian of g_t(x), (B, d, d), or None where the problem has none."""
+        return None if self.state_reward_hessian is None else self.state_reward_hessian(t, x)
+
     def terminal_reward_grad(self, x: Tensor) -> Tensor:
         """grad_x g_T(x), (B, d): the closed form where given, else reverse mode."""
         if self.terminal_reward_gradient is not None:
@@ -250,7 +259,22 @@ class Problem:
                     )
 
     def _check_gradients(self, t: Tensor, x: Tensor) -> None:
-        """The closed-form reward gradients, if any, against reverse mode on the batch x."""
+        """The closed-form reward gradients, if any, against reverse mode on the batch x, and the closed-form
+        Hessian against central differences of the gradient."""
+        if self.state_reward_hessian is not None:
+            H = self.state_reward_hessian(t, x)
+            d = self.state_dim
+            if tuple(H.shape) != (x.shape[0], d, d):
+                raise ProblemShapeError(
+                    f"{self.name}: state_reward_hessian returned shape {tuple(H.shape)}, expected {(x.shape[0], d, d)}"
+                )
+            ref = hessian_of(lambda y: self.state_reward_grad(t.repeat(2 * d), y), x)
+            scale = (float(ref.abs().max()) + 1e-30) * max(1e-6, 1e4 * torch.finfo(x.dtype).eps)
+            if not torch.allclose(H, ref, rtol=1e-4, atol=scale):
+                raise ProblemShapeError(
+                    f"{self.name}: state_reward_hessian differs from central differences of the reward's gradient "
+                    f"by up to {float((H - ref).abs().max()):.3g}; fix it or leave it None"
+                )
         given = {
             "state_reward_gradient": self.state_reward_gradient,
             "terminal_reward_gradient": self.terminal_reward_gradient,

@@ -5,7 +5,7 @@ evaluation starts), batched iLQR warm-started by that policy and by zero control
 of torchgc.characteristics, gives locally optimal trajectories that agree across decision boundaries. From
 them a global feedback policy:
 
-- ``library``: the trajectory-library policy (torchgc.trajectory_library): the nearest kept trajectory, tracked
+- ``library``: the trajectory-library policy (torchgc.policy): the nearest kept trajectory, tracked
   with its TV-LQR gains;
 - ``gradient``: the same mixture as the backward pass, refitted per time step by ridge least squares to the
   trajectories' costates (torchgc.characteristics.gradient_targets), a GradientPolicy like the backward pass's.
@@ -28,10 +28,9 @@ from .characteristics import (
     gradient_targets,
     optimal_characteristics,
 )
-from .policy import FeedbackPolicy, GradientPolicy
+from .policy import FeedbackPolicy, GradientPolicy, TrajectoryLibraryPolicy
 from .problem import Problem
 from .rollout import rollout
-from .trajectory_library import TrajectoryLibraryPolicy
 
 __all__ = ["RefineSettings", "Refinement", "refine", "refit_gradient_policy", "POLICIES"]
 
@@ -106,6 +105,7 @@ def refine(
     exclude: Tensor,
     settings: RefineSettings | None = None,
     callback: Callable[[dict[str, float]], None] | None = None,
+    evaluation: Callable[[FeedbackPolicy], float] | None = None,
 ) -> Refinement:
     """Refine ``policy`` (the backward pass's; None where it diverged: zero controls alone) on ``problem``.
 
@@ -116,6 +116,8 @@ def refine(
         centres_per_axis: the basis's centres per axis: the data grid has the same proportions.
         exclude: (E, d) the evaluation starts, never taken as data starts.
         callback: gets each round's record (torchgc.characteristics) as it is made.
+        evaluation: the average reward of a policy (on the evaluation starts, say); when given, every round's
+            record also holds ``eval_avg_reward``, the policy made from that round's trajectories.
     """
     settings = settings or RefineSettings()
     begin = time.perf_counter()
@@ -127,11 +129,25 @@ def refine(
     if policy is not None:
         noise_free = replace(problem, diffusion=None) if problem.stochastic else problem
         initial.insert(0, rollout(noise_free, policy, starts).controls)
-    chars = optimal_characteristics(problem, starts, spacing, initial, cs, callback)
-    if settings.policy == "library":
-        refined = TrajectoryLibraryPolicy(
-            chars.states, chars.controls, chars.gains, spacing, problem.control_matrix, problem.control_cost, problem.dt
-        )
-    else:
-        refined = refit_gradient_policy(problem, basis, chars, settings.ridge, domain)
-    return Refinement(refined, chars, time.perf_counter() - begin)
+
+    def make(chars: Characteristics) -> FeedbackPolicy:
+        if settings.policy == "library":
+            return TrajectoryLibraryPolicy(
+                chars.states,
+                chars.controls,
+                chars.gains,
+                spacing,
+                problem.control_matrix,
+                problem.control_cost,
+                problem.dt,
+            )
+        return refit_gradient_policy(problem, basis, chars, settings.ridge, domain)
+
+    def on_round(record: dict[str, float], chars: Characteristics) -> None:
+        if evaluation is not None:
+            record["eval_avg_reward"] = evaluation(make(chars))
+        if callback is not None:
+            callback(record)
+
+    chars = optimal_characteristics(problem, starts, spacing, initial, cs, on_round)
+    return Refinement(make(chars), chars, time.perf_counter() - begin)

@@ -135,6 +135,40 @@ class GaussianObstacles:
             slope = slope + t[:, None, None] * (weighted @ C[w * w + w + 1 : w * w + 2 * w + 1].mT)
         return -slope / points.shape[-2]
 
+    def hessian(self, t: Tensor, points: Tensor) -> Tensor:
+        """d^2 g / dp_j^2 for points (B, z, w): (B, z, w, w) (g couples no two points).
+
+        With r_i = P_i (p - c_i(t)) and bump_i = exp(-(p - c_i)' P_i (p - c_i)):
+        d^2 g / dp^2 = sum_i alpha_i bump_i (2 P_i - 4 r_i r_i') / z. For static obstacles the sum over i is
+        a few products of the (B, z, n) weights with per-obstacle coefficients (r r' expanded in p), as in
+        ``gradient``; moving ones take the direct sum.
+        """
+        w, z = points.shape[-1], points.shape[-2]
+        weighted = self.bumps(t, points) * self.alphas  # (B, z, n)
+        P = self.precisions
+        if self.moving:
+            r = torch.einsum("nij,bznj->bzni", P, points[..., None, :] - self.centres_at(t)[:, None])
+            H = 2.0 * torch.einsum("bzn,nij->bzij", weighted, P) - 4.0 * torch.einsum(
+                "bzn,bzni,bznj->bzij", weighted, r, r
+            )
+            return H / z
+        if not hasattr(self, "_hessian_coefficients"):
+            a = torch.einsum("nij,nj->ni", P, self.centres - self.origin)  # (n, w)
+            n = P.shape[0]
+            quad = torch.einsum("nac,ndb->ncdab", P, P).reshape(n, w**4)  # P p p' P, by vec(p p')
+            cross = torch.einsum("nac,nb->ncab", P, a).reshape(n, w**3)  # (P p) a', by p
+            const = (2.0 * P - 4.0 * a[:, :, None] * a[:, None, :]).reshape(n, w * w)
+            self._hessian_coefficients = (quad, cross, const)
+        quad, cross, const = self._hessian_coefficients
+        p = points - self.origin
+        Q = (weighted @ quad).unflatten(-1, (w * w, w * w))  # (B, z, (c, d), (a, b))
+        pp = (p[..., :, None] * p[..., None, :]).flatten(-2)
+        X = (weighted @ cross).unflatten(-1, (w, w * w))  # (B, z, c, (a, b))
+        Pp_a = (p[..., None, :] @ X).squeeze(-2).unflatten(-1, (w, w))  # sum_i w_i (P_i p) a_i'
+        H = (weighted @ const).unflatten(-1, (w, w)) - 4.0 * (pp[..., None, :] @ Q).squeeze(-2).unflatten(-1, (w, w))
+        H = H + 4.0 * (Pp_a + Pp_a.mT)
+        return H / z
+
 
 class QuadraticGoal:
     """g_T = -(p - target)' Lambda (p - target) for end points p: (B, w) -> (B,); for G targets (G, w) at
@@ -223,7 +257,7 @@ def smoothed(problem: Problem, std: Sequence[float], nodes: int = 3) -> Problem:
     if nodes < 1:
         raise ValueError(f"smoothed: nodes must be >= 1, got {nodes}")
     z, w = gaussian_quadrature(torch.as_tensor(std, dtype=problem.dtype, device=problem.device).expand(d), nodes)
-    reward, gradient = problem.state_reward, problem.state_reward_gradient
+    reward, gradient, hessian = problem.state_reward, problem.state_reward_gradient, problem.state_reward_hessian
 
     def filtered(fn):
         def mean(t: Tensor, x: Tensor) -> Tensor:
@@ -237,6 +271,7 @@ def smoothed(problem: Problem, std: Sequence[float], nodes: int = 3) -> Problem:
         problem,
         state_reward=filtered(reward),
         state_reward_gradient=None if gradient is None else filtered(gradient),
+        state_reward_hessian=None if hessian is None else filtered(hessian),
         name=f"{problem.name} (reward filtered, std {std})",
     )
 

@@ -18,7 +18,8 @@ Notation (problem.py for the problem's):
     k:  (N, B, m) feedforward step        K:  (N, B, m, d) feedback gains
 
 Backward pass (Gauss-Newton: the dynamics' second derivatives are dropped, which is what makes it iLQR and
-not DDP), with Levenberg-Marquardt regularisation mu per start on Quu:
+not DDP), with Levenberg-Marquardt regularisation mu per start on Quu (raised within the pass at a step where
+Quu + mu s I is not positive definite, ``_backward``):
 
     Qx = lx + fx'Vx      Qu = lu + fu'Vx      Qxx = lxx + fx'Vxx fx      Quu = luu + fu'Vxx fu      Qux = fu'Vxx fx
     k = -(Quu + mu s I)^{-1} Qu,   K = -(Quu + mu s I)^{-1} Qux,   s = dt tr(q)/m   (mu is dimensionless)
@@ -36,14 +37,13 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
-from ..derivatives import jet
+from ..derivatives import hessian_of, jet
 from ..policy import FeedbackPolicy
 from ..problem import Problem
 from ..rollout import rollout
@@ -173,32 +173,13 @@ class _Derivatives(NamedTuple):
     VxxT: Tensor  # (B, d, d)
     w: Tensor  # (N, B, 1)
 
-    def take(self, idx: Tensor) -> _Derivatives:
-        """The expansion of the trajectories ``idx`` only."""
-        return _Derivatives(*(v[:, idx] for v in self[:4]), self.VxT[idx], self.VxxT[idx], self.w[:, idx])
-
-
-def hessian_of(gradient: Callable[[Tensor], Tensor], x: Tensor) -> Tensor:
-    """Per-row Hessians (B, d, d) of a function whose per-row gradient is ``gradient``: (B, d) -> (B, d), by
-    central differences of that gradient, all 2d shifted copies of x in one call, stacked copy-major (rows
-    k B .. (k+1) B - 1 are copy k), so a gradient whose rows carry a time can tile its times. The step
-    eps^(1/3) (1 + |x_j|) balances truncation against rounding; on a quadratic the difference is exact up to
-    rounding. Nested automatic differentiation is several times slower and cannot run through a gradient that
-    is itself computed by reverse mode."""
-    B, d = x.shape
-    h = torch.finfo(x.dtype).eps ** (1 / 3) * (1 + x.abs())  # (B, d)
-    shift = torch.diag_embed(h).movedim(1, 0)  # (d, B, d): copy j shifts coordinate j
-    g = gradient(torch.cat([x + shift, x - shift]).reshape(2 * d * B, d)).reshape(2, d, B, d)
-    H = ((g[0] - g[1]) / (2 * h.T[..., None])).permute(1, 2, 0)  # H[b, :, j] = d gradient / d x_j
-    return 0.5 * (H + H.mT)
-
 
 def _derivatives(problem: Problem, X: Tensor, U: Tensor) -> _Derivatives:
     """fx, fu, lx, lxx along the trajectory and the terminal cost's gradient and Hessian.
 
     All N steps are one batch of N*B rows: the problem's callables are row-independent, so ``jet`` gives every
-    per-row derivative at once. The rewards' Hessians are central differences of their gradients
-    (``hessian_of``; the gradients are closed forms where the problem has them).
+    per-row derivative at once. The rewards' Hessians are the problem's closed form where it has one, else
+    central differences of their gradients (``hessian_of``).
     """
     N, B, d = X.shape[0] - 1, X.shape[1], X.shape[2]
     m = U.shape[-1]
@@ -217,7 +198,8 @@ def _derivatives(problem: Problem, X: Tensor, U: Tensor) -> _Derivatives:
     fx = jet(step, x, 1)[1]
     fu = dt * problem.control_matrix(x)
     lx = -w * dt * state_gradient(x)
-    lxx = -(w * dt)[..., None] * hessian_of(state_gradient, x)
+    H = problem.state_reward_hess(t, x)
+    lxx = -(w * dt)[..., None] * (hessian_of(state_gradient, x) if H is None else H)
     wT = problem.discount_factor(X.new_full((B,), problem.horizon))[:, None]
     return _Derivatives(
         fx.reshape(N, B, d, d),
@@ -268,10 +250,15 @@ def _cholesky_solve(R: Tensor, L: Tensor) -> Tensor:
 
 
 def _backward(
-    problem: Problem, U: Tensor, derivs: _Derivatives, mu: Tensor
-) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """k (N, B, m), K (N, B, m, d), dV1 (B,), dV2 (B,) and a (B,) flag: Quu + mu s I was not positive definite
-    at some step (those starts' k, K are meaningless).
+    problem: Problem, U: Tensor, derivs: _Derivatives, mu: Tensor, settings: ILQRSettings
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """k (N, B, m), K (N, B, m, d), dV1 (B,), dV2 (B,), mu (B,) and two (B,) flags: the start gave up at mu_max,
+    and its mu was raised (the k, K of either are meaningless).
+
+    At the first step where Quu + mu s I is not positive definite, a start's mu is raised (by mu_factor, from
+    at least mu_min) until it is; ``_regularised_backward`` then repeats the pass with that mu at every step,
+    as Tassa et al. do. Raising at the failing step finds the mu that step needs in one pass, where raising by
+    one factor per pass costs a pass per factor.
 
     x and u are stacked, z = (x, u): with fz = [fx | fu] one product gives Qz = (Qx, Qu) and one pair the
     whole block Hessian Qzz = [[Qxx, Qxu], [Qux, Quu]]. The loop is overhead-bound (small matrices, N steps),
@@ -289,10 +276,13 @@ def _backward(
     lzz[..., :d, :d] = lxx
     lzz[..., d:, d:] = luu
     eye = torch.eye(m, dtype=U.dtype, device=U.device)
-    reg = (mu * problem.dt * torch.diagonal(q).mean())[:, None, None] * eye  # mu s I, (B, m, m)
+    s = problem.dt * torch.diagonal(q).mean()
+    mu = mu.clone()
+    reg = (mu * s)[:, None, None] * eye  # mu s I, (B, m, m)
     sol = U.new_empty(N, B, m, 1 + d)  # [k | K] per step
     dV = U.new_zeros(B, 1, 2)  # (dV1, 2 dV2)
-    failed = torch.zeros(B, dtype=torch.bool, device=U.device)
+    stalled = torch.zeros(B, dtype=torch.bool, device=U.device)
+    raised = torch.zeros_like(stalled)
     Vx, Vxx = VxT.unsqueeze(-1), VxxT
     for n in range(N - 1, -1, -1):
         Qz = lz[n] + fzT[n] @ Vx  # (B, d+m, 1)
@@ -300,7 +290,17 @@ def _backward(
         Qx, Qu = Qz[:, :d], Qz[:, d:]
         Qxx, Qux, Quu = Qzz[:, :d, :d], Qzz[:, d:, :d], Qzz[:, d:, d:]
         L, bad = _cholesky(Quu + reg)
-        failed |= bad
+        todo = torch.nonzero(bad & ~stalled & ~raised).squeeze(1)
+        raised[todo] = True
+        while todo.numel():  # raise mu where this step's Quu + mu s I is not positive definite
+            mu[todo] = torch.clamp_min(mu[todo] * settings.mu_factor, settings.mu_min)
+            over = mu[todo] > settings.mu_max
+            stalled[todo[over]] = True
+            todo = todo[~over]
+            reg[todo] = (mu[todo] * s)[:, None, None] * eye
+            L_todo, bad_todo = _cholesky(Quu[todo] + reg[todo])
+            L[todo] = L_todo
+            todo = todo[bad_todo]
         S = -_cholesky_solve(torch.cat([Qu, Qux], dim=-1), L)  # (B, m, 1+d) = [k | K]
         sol[n] = S
         KT = S[..., 1:].mT
@@ -311,7 +311,7 @@ def _backward(
         Vxx = Qxx + KT @ (QuuS[..., 1:] + Qux) + QuxTS[..., 1:]
         Vxx = 0.5 * (Vxx + Vxx.mT)
         dV = dV + S[..., :1].mT @ torch.cat([Qu, QuuS[..., :1]], dim=-1)  # (k'Qu, k'Quu k)
-    return sol[..., 0], sol[..., 1:], dV[:, 0, 0], 0.5 * dV[:, 0, 1], failed
+    return sol[..., 0], sol[..., 1:], dV[:, 0, 0], 0.5 * dV[:, 0, 1], mu, stalled, raised
 
 
 @dataclass
@@ -331,24 +331,16 @@ class _Step:
 def _regularised_backward(
     problem: Problem, U: Tensor, derivs: _Derivatives, mu: Tensor, settings: ILQRSettings
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """k, K, dV1, dV2 as ``_backward``, with mu raised per start until Quu + mu s I is positive definite at every
-    step; returns them, the final mu and a (b,) flag: the start gave up at mu_max. Only the starts that failed
-    are passed again."""
-    b = U.shape[1]
-    k, K, dV1, dV2, failed = _backward(problem, U, derivs, mu)
-    mu = mu.clone()
-    stalled = torch.zeros(b, dtype=torch.bool, device=U.device)
-    todo = torch.nonzero(failed).squeeze(1)
+    """``_backward`` repeated, for the starts whose mu it raised, with that mu at every step, until a pass
+    raises none: the k, K of one uniform mu per start (Tassa et al.'s). Only those starts are passed again."""
+    k, K, dV1, dV2, mu, stalled, raised = _backward(problem, U, derivs, mu, settings)
+    todo = torch.nonzero(raised & ~stalled).squeeze(1)
     while todo.numel():
-        mu[todo] = torch.clamp_min(mu[todo] * settings.mu_factor, settings.mu_min)
-        stalled[todo] = mu[todo] > settings.mu_max
-        todo = todo[~stalled[todo]]
-        if not todo.numel():
-            break
-        k[:, todo], K[:, todo], dV1[todo], dV2[todo], failed = _backward(
-            problem, U[:, todo], derivs.take(todo), mu[todo]
+        sub = _Derivatives(*(v[:, todo] for v in derivs[:4]), derivs.VxT[todo], derivs.VxxT[todo], derivs.w[:, todo])
+        k[:, todo], K[:, todo], dV1[todo], dV2[todo], mu[todo], stalled[todo], again = _backward(
+            problem, U[:, todo], sub, mu[todo], settings
         )
-        todo = todo[failed]
+        todo = todo[again & ~stalled[todo]]
     return k, K, dV1, dV2, mu, stalled
 
 

@@ -28,7 +28,10 @@ import yaml
 from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from ..baselines.ilqr import ILQRSettings
+from ..characteristics import CharacteristicsSettings
 from ..fit import FitOptions
+from ..refine import RefineSettings
 from ..solver import SCHEMES
 
 __all__ = [
@@ -55,6 +58,32 @@ class GridConfig:
     low: list[float] = MISSING
     high: list[float] = MISSING
     grid: list[int] = MISSING
+
+
+@dataclass
+class RefineConfig:
+    """The keys of `solver.refine` (torchgc.refine): optimal trajectories from data starts, compared by return,
+    and the global policy made from them. One line under each field documents it in docs/CONFIG.md."""
+
+    policy: str = "library"
+    """the exported policy: `library` (the nearest kept trajectory, tracked with its gains) or `gradient` (the
+    mixture refitted per step to the trajectories' costates)"""
+    data_per_feature: float = 1.5
+    """data starts (a cell-centred grid over the collocation box, never an evaluation start) per basis feature"""
+    neighbours: Optional[int] = None  # noqa: UP045
+    """the exchange's neighbours of a data start, its this many nearest; `null`: 3^d - 1"""
+    max_sweeps: int = 30
+    """the most exchange sweeps (it stops earlier when no start improves)"""
+    improvement: float = 1.0e-6
+    """an exchange counts when it raises a start's return by more than this times 1 + |return|"""
+    max_iterations: int = 200
+    """iLQR's most iterations per optimisation"""
+    tolerance: float = 1.0e-7
+    """iLQR's convergence tolerance, relative to 1 + |cost|"""
+    ridge: float = 1.0e-10
+    """the gradient refit's Tikhonov weight, relative to the mean diagonal of each step's normal matrix"""
+    max_rows: int = 8192
+    """the most trajectories the exchange simulates at once"""
 
 
 @dataclass
@@ -88,6 +117,8 @@ class SolverConfig:
     """Gauss-Hermite nodes per dimension of that filter"""
     clamp_to_domain: bool = False
     """the policy evaluates its model at x clamped to the collocation points' box (`MixturePolicy.clamp_to`)"""
+    refine: Optional[RefineConfig] = None  # noqa: UP045
+    """refinement by optimal characteristics after the backward pass (`solver.refine` below); `null`: off"""
 
 
 @functools.cache
@@ -278,6 +309,27 @@ def solver_options(solver: DictConfig) -> FitOptions:
         raise settings_error(e, names, "solver") from None
 
 
+def refine_settings(solver: DictConfig) -> RefineSettings | None:
+    """The refinement stage's settings from ``solver.refine`` (None when it is off); ConfigError naming the key."""
+    r = solver.refine
+    if r is None:
+        return None
+    try:
+        ilqr = ILQRSettings(max_iterations=r.max_iterations, tolerance=r.tolerance)
+        characteristics = CharacteristicsSettings(
+            data_per_feature=r.data_per_feature,
+            neighbours=r.neighbours,
+            max_sweeps=r.max_sweeps,
+            improvement=r.improvement,
+            max_rows=r.max_rows,
+            ilqr=ilqr,
+        )
+        return RefineSettings(policy=r.policy, ridge=r.ridge, characteristics=characteristics)
+    except ValueError as e:
+        names = [f.name for f in dataclasses.fields(RefineConfig)]
+        raise settings_error(e, names, "solver.refine") from None
+
+
 def own_method(cfg: DictConfig) -> str:
     """The key of the run's own results (metrics.json's ``methods``): the collocation method of its scheme,
     ``gradient_collocation`` for the clamped and Rusanov schemes."""
@@ -342,6 +394,7 @@ def solver_keys_markdown() -> str:
     """docs/CONFIG.md's generated solver section: SolverConfig's keys, the keys every scheme reads (FitOptions)
     and each scheme's own, one line each from the fields' docstrings."""
     lines = ["The block's own keys (`SolverConfig`):", "", *_rows(SolverConfig), ""]
+    lines += ["`solver.refine` (`RefineConfig`):", "", *_rows(RefineConfig), ""]
     lines += ["Every scheme's options (`torchgc.fit.FitOptions`):", "", *_rows(FitOptions), ""]
     common = {f.name for f in dataclasses.fields(FitOptions)}
     for name, scheme in SCHEMES.items():

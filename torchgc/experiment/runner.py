@@ -1,4 +1,4 @@
-"""One run: config -> validate -> the STAGES solve, methods, log, figures, export -> the run directory.
+"""One run: config -> validate -> the STAGES solve, refine, methods, log, figures, export -> the run directory.
 
 Run directory contents: config.yaml (resolved), metrics.json, the tensorboard events file, policy.pt
 (``torchgc.load_policy``), policy.pt2 (and policy.onnx), and one PNG per figure. The config is validated
@@ -25,11 +25,12 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 from ..export import export_onnx, export_policy, load_exported
+from ..refine import refine
 from ..rollout import evaluate
 from ..solver import DivergenceError, Solution
 from ..systems import config_dict, system_module
 from .build import basis_and_points, solve_config
-from .config import ConfigError, load_config, own_method
+from .config import ConfigError, load_config, own_method, refine_settings
 from .context import MethodResult, RunContext
 from .figures import run_figures
 from .methods import run_method
@@ -40,6 +41,7 @@ __all__ = [
     "RunState",
     "STAGES",
     "solve_stage",
+    "refine_stage",
     "methods_stage",
     "log_stage",
     "figures_stage",
@@ -209,6 +211,66 @@ def solve_stage(state: RunState) -> None:
     )
 
 
+def refine_stage(state: RunState) -> None:
+    """Stage "refine" (solver.refine; nothing when it is null): optimal characteristics from data starts
+    warm-started by the backward pass, and the policy made from them (torchgc.refine). It becomes the run's own
+    result, figure and export; the backward pass's figures stay in metrics under ``backward_pass``, and each
+    round's under ``rounds``."""
+    ctx, cfg = state.ctx, state.ctx.cfg
+    settings = refine_settings(cfg.solver)
+    if settings is None:
+        return
+    name = own_method(cfg)
+    state.method = f"{name} (refine)"
+    problem, solution, writer = ctx.problem, ctx.solution, ctx.writer
+    bar = tqdm(
+        desc="refine: iLQR from data starts, exchange sweeps", unit="round", disable=not state.progress, leave=False
+    )
+
+    def evaluation(policy) -> float:
+        return evaluate(problem, policy, ctx.starts, ctx.samples, ctx.seed).avg_reward
+
+    def callback(record: dict[str, Any]) -> None:
+        i = bar.n
+        bar.update(1)
+        bar.set_postfix(data=f"{record['data_avg_reward']:.3f}", eval=f"{record['eval_avg_reward']:.3f}", refresh=False)
+        for key in ("data_avg_reward", "eval_avg_reward", "improved", "seconds"):
+            writer.add_scalar(f"refine/{key}", record[key], i)
+
+    try:
+        result = refine(
+            problem,
+            solution.policy,
+            state.basis,
+            solution.domain,
+            list(cfg.solver.centres.grid),
+            ctx.starts,
+            settings,
+            callback,
+            evaluation,
+        )
+    finally:
+        bar.close()
+    ev = evaluate(problem, result.policy, ctx.starts, ctx.samples, ctx.seed)
+    _check_rollout(state.method, problem, ev)
+    backward = ctx.results[name]
+    metrics = dict(backward.metrics)
+    metrics.update(
+        avg_reward=ev.avg_reward,
+        stderr=ev.stderr,
+        eval_seconds=ev.seconds,
+        solve_seconds=solution.solve_seconds + result.seconds,
+        refine_seconds=result.seconds,
+        outside_fraction=ev.outside_fraction(*solution.domain),
+        policy=settings.policy,
+        n_data_starts=result.characteristics.states.shape[1],
+        backward_pass={key: backward.metrics[key] for key in ("avg_reward", "stderr", "solve_seconds", "eval_seconds")},
+        rounds=result.rounds,
+    )
+    ctx.results[name] = MethodResult(metrics, ev, result.policy)
+    state.method = cfg.solver.method
+
+
 def methods_stage(state: RunState) -> None:
     """Stage "methods": every entry of ``methods`` in order (baselines, the grid DP last), each rollout checked."""
     ctx = state.ctx
@@ -275,7 +337,7 @@ def figures_stage(state: RunState) -> None:
 def export_stage(state: RunState) -> None:
     """Stage "export", last: the policy files, then metrics.json; a run that failed before leaves none."""
     ctx, metrics = state.ctx, state.metrics
-    run_dir, problem, policy = Path(ctx.run_dir), ctx.problem, ctx.solution.policy
+    run_dir, problem, policy = Path(ctx.run_dir), ctx.problem, ctx.results[own_method(ctx.cfg)].controller
     policy.system = {"name": ctx.cfg.problem.system, "config": config_dict(ctx.system_config)}
     policy.save(run_dir / "policy.pt")
     files = [export_policy(policy, run_dir / "policy.pt2", problem.state_dim)]
@@ -289,6 +351,7 @@ def export_stage(state: RunState) -> None:
 # The stages of a run, in order; each reads and extends the RunState.
 STAGES: list[tuple[str, Callable[[RunState], None]]] = [
     ("solve", solve_stage),
+    ("refine", refine_stage),
     ("methods", methods_stage),
     ("log", log_stage),
     ("figures", figures_stage),

@@ -21,7 +21,7 @@ from ..basis import MixtureBasis
 from ..problem import ProblemShapeError
 from ..systems import build_problem, system_config, system_module
 from .build import basis_and_points, config_grid, solver_problem
-from .config import ConfigError, device, solver_options, torch_dtype
+from .config import ConfigError, device, refine_settings, solver_options, torch_dtype
 from .context import RunContext
 from .methods import check_method
 
@@ -114,6 +114,12 @@ def validate(cfg: DictConfig) -> Validated:
     except ProblemShapeError as e:
         raise ConfigError(f"config block 'problem': {e} (evaluated at evaluation.starts)") from None
     solver_options(cfg.solver)  # the values of the scheme's options (load_config checked their names and types)
+    refine = refine_settings(cfg.solver)
+    if refine is not None and refine.policy == "gradient" and basis.degree != 1:
+        raise ConfigError(
+            "config key 'solver.refine.policy': `gradient` refits a gradient basis, but "
+            f"solver.method {cfg.solver.method!r} fits values; use `library`"
+        )
     solver_problem(cfg, problem)  # the reward filter's standard deviations fit the state dimension
     _check_resolutions(cfg, dtype, dev)
     if cfg.evaluation.samples < 1:

@@ -16,7 +16,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from .._structured import SchemaError, to_dataclass
-from ..policy import MixturePolicy, load_policy
+from ..policy import FeedbackPolicy, load_policy
 from ..problem import Problem
 
 __all__ = ["SYSTEMS", "system_module", "system_config", "build_problem", "config_dict", "load_system_policy"]
@@ -64,12 +64,12 @@ def config_dict(config: Any) -> dict[str, Any]:
     return asdict(config)
 
 
-def load_system_policy(path: str | Path, map_location: Any = None) -> MixturePolicy:
+def load_system_policy(path: str | Path, map_location: Any = None) -> FeedbackPolicy:
     """``torchgc.load_policy`` for a file that names its system (a policy saved by train.py): b(x) is rebuilt
     from the registry, in the saved weights' dtype and device."""
     state = torch.load(path, map_location=map_location, weights_only=True)
     if not isinstance(state, dict) or not state.get("system"):
         raise ValueError(f"load_system_policy: {path} names no system; use torchgc.load_policy(path, control_matrix)")
-    system, weights = state["system"], state["weights"]
-    problem = build_problem(system["name"], system["config"], dtype=weights.dtype, device=weights.device)
+    system, q = state["system"], state["control_cost"]  # q: the dtype and device of every saved policy
+    problem = build_problem(system["name"], system["config"], dtype=q.dtype, device=q.device)
     return load_policy(path, problem.control_matrix, map_location)

@@ -117,6 +117,9 @@ def build(config: Config, dtype=torch.float64, device="cpu") -> Problem:
         if obs is not None
         else (lambda t, x: torch.zeros_like(x)),
         terminal_reward_gradient=goal.gradient,
+        state_reward_hessian=(lambda t, x: obs.hessian(t, x[:, None, :])[:, 0])
+        if obs is not None
+        else (lambda t, x: x.new_zeros(x.shape[0], d, d)),
         name="point_mass",
     )
 
