@@ -3,6 +3,7 @@ against the discrete-time Riccati solution, the exchange placing a moving decisi
 trajectory-library policy against its export, and data starts apart from the evaluation starts."""
 
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -10,15 +11,21 @@ import torch
 from torchgc import MixtureBasis, grid, load_policy
 from torchgc.baselines.ilqr import ILQRSettings, TrackingController, ilqr
 from torchgc.characteristics import CharacteristicsSettings, costates, data_starts, optimal_characteristics
+from torchgc.experiment.config import ConfigError, load_config
+from torchgc.experiment.runner import reevaluate
+from torchgc.experiment.validate import validate
 from torchgc.export import export_policy, load_exported
 from torchgc.policy import TrajectoryLibraryPolicy
 from torchgc.refine import RefineSettings, refine, refit_gradient_policy
 from torchgc.rollout import rollout
+from torchgc.systems import load_system_policy
 
 from . import problems
+from .helpers import run_capturing_figures
 from .test_ilqr import discrete_lqr
 
 F64 = dict(dtype=torch.float64)
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _returns(problem, controls, starts):
@@ -130,3 +137,47 @@ def test_library_policy_export_and_file_equal_the_live_one(tmp_path):
     torch.testing.assert_close(loaded(t, x), u, rtol=0, atol=0)
     # on its own trajectory, at its own states, the library replays the planned controls
     torch.testing.assert_close(policy.control_at_step(5, r.states[5]), r.controls[5], rtol=0, atol=1e-12)
+
+
+def test_train_refines_and_exports_the_refined_policy(tmp_path, monkeypatch):
+    """The refine stage through the runner on a tiny budget: the run's own average reward is the refined policy's,
+    the exported file reproduces it, and the backward pass and every round are reported."""
+    cfg = load_config(
+        ROOT / "configs" / "point_mass_u.yaml",
+        [
+            "problem.horizon=0.3",
+            "solver.centres.grid=[5,5]",
+            "evaluation.starts.grid=[4,4]",
+            "methods={}",
+            "threads=1",
+            "solver.refine={max_sweeps: 2}",
+        ],
+    )
+    run_dir = tmp_path / "run"
+    metrics, _ = run_capturing_figures(cfg, run_dir, monkeypatch)
+    gc = metrics["methods"]["gradient_collocation"]
+    assert gc["policy"] == "library" and gc["n_data_starts"] >= 1.5 * 25 * 3
+    assert {"avg_reward", "solve_seconds", "eval_seconds"} <= gc["backward_pass"].keys()
+    kinds = [r["round"] for r in gc["rounds"]]
+    assert kinds[:2] == ["initialisation"] * 2 and 1 <= kinds.count("exchange") <= 2
+    for r in gc["rounds"]:
+        assert {"data_avg_reward", "eval_avg_reward", "improved", "seconds"} <= r.keys()
+    # the kept trajectories only improve, and the refined policy beats the backward pass here
+    data = [r["data_avg_reward"] for r in gc["rounds"]]
+    assert data == sorted(data)
+    assert gc["avg_reward"] > gc["backward_pass"]["avg_reward"]
+    again, recorded = reevaluate(run_dir)
+    assert recorded == gc["avg_reward"] and again == pytest.approx(recorded, rel=1e-12)
+    assert isinstance(load_system_policy(run_dir / "policy.pt"), TrajectoryLibraryPolicy)
+
+
+def test_refine_config_errors_name_the_key():
+    base = ROOT / "configs" / "point_mass_u.yaml"
+    with pytest.raises(ConfigError, match=r"solver\.refine\.policy"):
+        validate(load_config(base, ["solver.refine={policy: nearest}"]))
+    with pytest.raises(ConfigError, match=r"solver\.refine\.data_per_feature"):
+        validate(load_config(base, ["solver.refine={data_per_feature: 0}"]))
+    with pytest.raises(ConfigError, match=r"solver\.refine\.max_iterations"):
+        validate(load_config(base, ["solver.refine={max_iterations: 0}"]))
+    with pytest.raises(ConfigError, match=r"solver\.refine"):
+        load_config(base, ["solver.refine={neighbors: 3}"])

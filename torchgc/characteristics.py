@@ -60,7 +60,7 @@ class CharacteristicsSettings:
     max_sweeps: int = 30
     improvement: float = 1e-6
     max_rows: int = 8192
-    ilqr: ILQRSettings = field(default_factory=lambda: ILQRSettings(max_iterations=200, tolerance=1e-7))
+    ilqr: ILQRSettings = field(default_factory=lambda: ILQRSettings(max_iterations=100, tolerance=1e-6))
 
     def __post_init__(self) -> None:
         if not self.data_per_feature > 0:

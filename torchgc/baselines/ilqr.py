@@ -358,14 +358,17 @@ def _line_search(
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Per start the largest alpha in 1, 1/2, ... whose actual decrease is at least ``armijo`` times the predicted
     alpha dV1 + alpha^2 dV2: (accepted (b,), states, controls, cost) of the accepted trials (the inputs where
-    none was). alpha = 1 is tried first for every start; only the starts it fails try the smaller steps, all of
-    them in one batch of rollouts (row a*b' + i is start i with step alphas[a])."""
+    none was). The alphas are tried in groups, largest first, each group in one batch of rollouts (row a*b' + i
+    is start i with step alphas[a]); only the starts no earlier group accepted try the next."""
     N, b, m = U.shape
     all_alphas = 0.5 ** torch.arange(settings.line_search_steps, dtype=U.dtype, device=U.device)
     accepted = torch.zeros(b, dtype=torch.bool, device=U.device)
     X, U, J = X.clone(), U.clone(), J.clone()
     todo = torch.arange(b, device=U.device)
-    for alphas in (all_alphas[:1], all_alphas[1:]):
+    # alpha = 1, then 1/2 and 1/4, then the rest: most accepted steps are in the first groups, and a group's
+    # rollouts cost in proportion to its size
+    steps = settings.line_search_steps
+    for alphas in all_alphas.split([1, min(2, steps - 1), max(0, steps - 3)]):
         A, c = alphas.shape[0], todo.numel()
         if A == 0 or c == 0:
             break

@@ -76,9 +76,9 @@ class RefineConfig:
     """the most exchange sweeps (it stops earlier when no start improves)"""
     improvement: float = 1.0e-6
     """an exchange counts when it raises a start's return by more than this times 1 + |return|"""
-    max_iterations: int = 200
+    max_iterations: int = 100
     """iLQR's most iterations per optimisation"""
-    tolerance: float = 1.0e-7
+    tolerance: float = 1.0e-6
     """iLQR's convergence tolerance, relative to 1 + |cost|"""
     ridge: float = 1.0e-10
     """the gradient refit's Tikhonov weight, relative to the mean diagonal of each step's normal matrix"""
