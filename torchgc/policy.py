@@ -9,6 +9,7 @@ same mapping survives ``torch.export``.
 
 from __future__ import annotations
 
+import math
 import pickle
 from collections.abc import Callable
 from pathlib import Path
@@ -32,6 +33,19 @@ class FeedbackPolicy(nn.Module):
     """
 
     def __init__(self, control_matrix: Callable[[Tensor], Tensor], control_cost: Tensor, dt: float, n_steps: int):
+        name = type(self).__name__
+        if not callable(control_matrix):
+            raise TypeError(
+                f"{name}: control_matrix must be b(x), a callable (B, d) -> (B, d, m), got {control_matrix!r}"
+            )
+        if not isinstance(control_cost, Tensor) or not control_cost.is_floating_point():
+            raise TypeError(
+                f"{name}: control_cost must be a floating-point (m, m) tensor, got {type(control_cost).__name__}"
+            )
+        if control_cost.ndim != 2 or control_cost.shape[0] != control_cost.shape[1]:
+            raise ValueError(f"{name}: control_cost must have shape (m, m), got {tuple(control_cost.shape)}")
+        if not math.isfinite(dt) or dt <= 0:
+            raise ValueError(f"{name}: dt must be a positive finite number, got {dt}")
         super().__init__()
         self.control_matrix = control_matrix
         self.dt = float(dt)
@@ -122,6 +136,11 @@ class MixturePolicy(FeedbackPolicy):
         system: dict[str, Any] | None = None,
         domain: tuple[Tensor, Tensor] | None = None,
     ):
+        if not isinstance(basis, MixtureBasis) or not isinstance(weights, Tensor):
+            raise TypeError(
+                f"{type(self).__name__}: basis must be a MixtureBasis and weights a tensor, got "
+                f"{type(basis).__name__} and {type(weights).__name__}"
+            )
         self._check(basis, weights)
         super().__init__(control_matrix, control_cost, dt, weights.shape[0] - 1)
         self.basis = basis

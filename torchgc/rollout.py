@@ -60,6 +60,30 @@ class Evaluation:
         return float(((states < low) | (states > high)).any(-1).to(states.dtype).mean())
 
 
+def _check_inputs(caller: str, problem: Problem, controller: Controller, starts: Tensor) -> None:
+    """TypeError or ValueError naming the argument unless ``problem`` is a Problem, ``controller`` a callable
+    and ``starts`` a non-empty, finite (B, d) tensor in the problem's dtype and on its device."""
+    if not isinstance(problem, Problem):
+        raise TypeError(f"{caller}: problem must be a torchgc.Problem, got {type(problem).__name__}")
+    if not callable(controller):
+        raise TypeError(
+            f"{caller}: controller must be a callable (t: (B,), x: (B, d)) -> u: (B, m), got {controller!r}"
+        )
+    d = problem.state_dim
+    if not isinstance(starts, Tensor):
+        raise TypeError(f"{caller}: starts must be a (B, {d}) tensor, got {type(starts).__name__}")
+    if starts.ndim != 2 or starts.shape[1] != d or starts.shape[0] == 0:
+        raise ValueError(f"{caller}: starts must have shape (B, {d}) with B >= 1, got {tuple(starts.shape)}")
+    if starts.dtype != problem.dtype or starts.device != problem.device:
+        raise TypeError(
+            f"{caller}: starts are {starts.dtype} on {starts.device} but the problem is {problem.dtype} on "
+            f"{problem.device}; pass starts.to(dtype={problem.dtype}, device='{problem.device}')"
+        )
+    if not torch.isfinite(starts).all():
+        bad = int((~torch.isfinite(starts)).any(1).sum())
+        raise ValueError(f"{caller}: starts must be finite; {bad} of its {starts.shape[0]} rows hold NaN or inf")
+
+
 def rollout(
     problem: Problem,
     controller: Controller,
@@ -70,8 +94,9 @@ def rollout(
 
     With a stochastic problem, ``generator`` seeds the Brownian increments (required, so runs repeat).
     """
-    if starts.ndim != 2 or starts.shape[1] != problem.state_dim:
-        raise ValueError(f"rollout: starts must have shape (B, {problem.state_dim}), got {tuple(starts.shape)}")
+    _check_inputs("rollout", problem, controller, starts)
+    if generator is not None and not isinstance(generator, torch.Generator):
+        raise TypeError(f"rollout: generator must be a torch.Generator or None, got {type(generator).__name__}")
     if problem.stochastic and generator is None:
         raise ValueError("rollout: the problem is stochastic; pass a seeded torch.Generator")
     if problem.n_goals > 1:
@@ -118,9 +143,13 @@ def evaluate(
 
     ``stderr`` is the standard error of the average over the draws (0 for a deterministic problem).
     """
+    _check_inputs("evaluate", problem, controller, starts)
+    for name, value, low in (("samples", samples, 1), ("seed", seed, 0)):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise TypeError(f"evaluate: {name} must be an int, got {type(value).__name__} {value!r}")
+        if value < low:
+            raise ValueError(f"evaluate: {name} must be >= {low}, got {value}")
     S = samples if problem.stochastic else 1
-    if S < 1:
-        raise ValueError(f"evaluate: samples must be >= 1, got {samples}")
     begin = time.perf_counter()
     generator = None
     if problem.stochastic:

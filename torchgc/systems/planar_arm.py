@@ -41,6 +41,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from xml.etree import ElementTree
 
 import torch
 from torch import Tensor
@@ -106,13 +107,17 @@ class Config:
     discount: float | None = None
 
 
-def _urdf_text(urdf: str) -> str:
+def _urdf_bytes(urdf: str) -> bytes:
+    """The file's bytes (an XML declaration may name their encoding: the parser decodes them)."""
     path = Path(urdf)
-    if path.is_file():
-        return path.read_text()
     asset = importlib.resources.files("torchgc") / "assets" / urdf
-    if asset.is_file():
-        return asset.read_text()
+    try:
+        if path.is_file():
+            return path.read_bytes()
+        if asset.is_file():
+            return asset.read_bytes()
+    except OSError as e:
+        raise ValueError(f"problem.urdf: cannot read {urdf!r}: {e.strerror or e}") from None
     shipped = sorted(p.name for p in (importlib.resources.files("torchgc") / "assets").iterdir())
     raise FileNotFoundError(
         f"problem.urdf: {urdf!r} is neither a file nor one of the URDFs shipped in torchgc/assets "
@@ -120,19 +125,84 @@ def _urdf_text(urdf: str) -> str:
     )
 
 
+# The joint types pytorch-kinematics reads (its urdf.JOINT_TYPE_MAP); a chain moves by its revolute ones.
+_JOINT_TYPES = ("fixed", "revolute", "continuous", "prismatic")
+
+
+def _check_urdf(data: bytes, urdf: str, end_link: str) -> None:
+    """ValueError naming the file and what is missing, for what pytorch-kinematics assumes of a URDF without
+    checking it (its own failures are tracebacks from inside its parser): XML whose root is <robot>, links,
+    joints between defined links that form one tree, and a movable joint on the path from the root to
+    ``end_link``."""
+    try:
+        robot = ElementTree.fromstring(data)
+    except ElementTree.ParseError as e:
+        raise ValueError(f"problem.urdf: {urdf!r} is not XML ({e})") from None
+    if robot.tag != "robot":
+        raise ValueError(f"problem.urdf: {urdf!r} is not a URDF: its root element is <{robot.tag}>, not <robot>")
+    links = [link.get("name") for link in robot.findall("link")]
+    if not links:
+        raise ValueError(f"problem.urdf: {urdf!r} defines no <link>")
+    if end_link not in links:
+        raise ValueError(
+            f"problem.end_link: {urdf!r} has no link {end_link!r}; its links: {', '.join(map(str, links))}"
+        )
+    parent_joint = {}  # child link -> (joint name, type, parent link)
+    for joint in robot.findall("joint"):
+        name, kind = joint.get("name"), joint.get("type")
+        ends = [(tag, joint.find(tag)) for tag in ("parent", "child")]
+        missing = [tag for tag, node in ends if node is None or node.get("link") is None]
+        if missing:
+            raise ValueError(f"problem.urdf: {urdf!r}: joint {name!r} has no <{missing[0]} link=...>")
+        parent, child = (node.get("link") for _, node in ends)
+        for link in (parent, child):
+            if link not in links:
+                raise ValueError(f"problem.urdf: {urdf!r}: joint {name!r} names link {link!r}, which is not defined")
+        if kind not in _JOINT_TYPES:
+            raise ValueError(
+                f"problem.urdf: {urdf!r}: joint {name!r} has type {kind!r}; the arm reads {', '.join(_JOINT_TYPES)}"
+            )
+        if child in parent_joint:
+            raise ValueError(
+                f"problem.urdf: {urdf!r}: link {child!r} is the child of two joints ({parent_joint[child][0]!r} "
+                f"and {name!r}); a URDF is a tree"
+            )
+        parent_joint[child] = (name, kind, parent)
+    if not parent_joint:
+        raise ValueError(f"problem.urdf: {urdf!r} has no movable joint: it defines no <joint>")
+    roots = list(dict.fromkeys(p for _, _, p in parent_joint.values() if p not in parent_joint))
+    if len(roots) != 1:
+        found = f"{len(roots)} root links ({', '.join(roots)})" if roots else "no root link (its joints form a cycle)"
+        raise ValueError(f"problem.urdf: {urdf!r} has {found}; its joints must form one tree")
+    path, link = [], end_link  # the joints from end_link up to the root
+    while link in parent_joint and len(path) <= len(parent_joint):
+        name, kind, link = parent_joint[link]
+        path.append(kind)
+    if link != roots[0]:
+        raise ValueError(f"problem.end_link: {end_link!r} is not connected to the root link {roots[0]!r} of {urdf!r}")
+    if all(kind == "fixed" for kind in path):
+        raise ValueError(
+            f"problem.urdf: {urdf!r} has no movable joint between its root link {roots[0]!r} and "
+            f"problem.end_link {end_link!r}"
+        )
+
+
 def load_chain(urdf: str, end_link: str, dtype: torch.dtype = torch.float64, device=None):
     """The serial chain from the URDF's root to ``end_link``, moved to ``dtype`` and ``device``.
 
+    ``urdf`` is a file path or the name of a file shipped in torchgc/assets. A file that is not a URDF, or
+    has no movable joint on the way to ``end_link``, raises ValueError naming the file and what is missing.
     pytorch-kinematics builds float32 chains on the CPU, and a float32 chain given float64 angles raises a
     dtype error, so the chain is moved explicitly.
     """
     import pytorch_kinematics as pk  # a few seconds at import: only the arm pays for it
 
-    text = _urdf_text(urdf)
+    data = _urdf_bytes(urdf)
+    _check_urdf(data, urdf, end_link)
     try:
-        chain = pk.build_serial_chain_from_urdf(text, end_link)
-    except (KeyError, ValueError) as e:
-        raise ValueError(f"problem.end_link: cannot build a serial chain to {end_link!r} from {urdf!r}: {e}") from None
+        chain = pk.build_serial_chain_from_urdf(data, end_link)
+    except Exception as e:  # what is left are its parser's errors on the file's values, e.g. origin xyz="1 x 0"
+        raise ValueError(f"problem.urdf: {urdf!r} is not a valid URDF: {' '.join(str(e).split())}") from None
     return chain.to(dtype=dtype, device=torch.device(device) if device is not None else None)
 
 
@@ -244,7 +314,10 @@ def kinematics(config: Config, dtype: torch.dtype = torch.float64, device=None) 
             f"and {config.goal!r}"
         )
     chain = load_chain(config.urdf, config.end_link, dtype, device)
-    return ArmKinematics(chain, config.n_points, len(config.goal))
+    try:
+        return ArmKinematics(chain, config.n_points, len(config.goal))
+    except ValueError as e:  # a chain the arm cannot use (prismatic joints, zero length): the file is at fault
+        raise ValueError(f"problem.urdf: {config.urdf!r}: {str(e).removeprefix('ArmKinematics: ')}") from None
 
 
 def build(config: Config, dtype=torch.float64, device="cpu") -> Problem:
