@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("overrides", nargs="*", help="dotted config overrides, e.g. solver.ridge=1e-10")
     args = parser.parse_intermixed_args(argv)  # overrides may come before and after the options
     if args.ray_address is not None:
-        from torchgc.experiment.sweep import ray_available
+        from torchgc.experiment.sweep import init_ray, ray_available
 
         if not ray_available():
             print(
@@ -52,11 +52,18 @@ def main(argv: list[str] | None = None) -> int:
                 file=sys.stderr,
             )
             return 2
+        if args.evaluate is None:  # join it first: the sweep's runs and methods.potential_field.ray use it
+            try:
+                init_ray(args.ray_address)
+            except (ConnectionError, ValueError) as e:
+                print(f"error: --ray-address: {' '.join(str(e).split())}", file=sys.stderr)
+                return 2
     if args.sweep and args.evaluate is None:
         return run_sweep(args)
 
     from torchgc.experiment.config import ConfigError, load_config
-    from torchgc.experiment.runner import new_run_dir, reevaluate, run
+    from torchgc.experiment.rundir import creation_error, run_directory
+    from torchgc.experiment.runner import reevaluate, run
     from torchgc.solver import DivergenceError
 
     if args.evaluate is not None:
@@ -81,16 +88,19 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 0 if same else 1
 
-    if args.ray_address is not None:
-        from torchgc.experiment.sweep import init_ray
-
-        init_ray(args.ray_address)  # for the methods that run tasks (methods.potential_field.ray)
+    run_dir = None
     try:
         cfg = load_config(args.config or DEFAULT_CONFIG, args.overrides)
-        run_dir = args.run_dir or new_run_dir(cfg)
+        run_dir = run_directory(cfg, args.run_dir)
         metrics = run(cfg, run_dir, progress=not args.no_progress)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # the run directory could not be made after all (a file system's own refusal)
+        error = creation_error(e, run_dir, args.run_dir is not None) if run_dir is not None else None
+        if error is None:
+            raise
+        print(f"error: {error}", file=sys.stderr)
         return 2
     except DivergenceError as e:
         print(f"error: {e} (no policy was written; see {run_dir}/metrics.json)", file=sys.stderr)

@@ -13,14 +13,25 @@ import json
 import shutil
 import subprocess
 import sys
+import time
 
 import pytest
 import torch
 import yaml
 
 import train
-from torchgc import GradientPolicy, MixtureBasis, Problem, ProblemShapeError, SolverSettings, grid, load_policy
-from torchgc.export import load_exported
+from torchgc import (
+    GradientPolicy,
+    MixtureBasis,
+    Problem,
+    ProblemShapeError,
+    SolverSettings,
+    evaluate,
+    grid,
+    load_policy,
+    rollout,
+)
+from torchgc.export import export_policy, load_exported
 
 from .helpers import ROOT
 
@@ -344,11 +355,22 @@ def test_real_entry_point_exits_2_with_one_line(workspace, tmp_path):
 F64 = dict(dtype=torch.float64)
 
 
-def _policy():
-    basis = MixtureBasis(grid([0.0, 0.0], [1.0, 1.0], [2, 2], **F64), torch.eye(2, **F64))
-    weights = torch.zeros(3, basis.n_features, 2, **F64)
-    eye = torch.eye(2, **F64)
-    return GradientPolicy(basis, weights, lambda x: eye.expand(x.shape[0], 2, 2), eye, 0.1)
+def _policy_arguments(dtype=torch.float64, **changes):
+    """GradientPolicy's arguments for a 2-D state and control on a 2 x 2 basis, 2 steps of 0.1."""
+    basis = MixtureBasis(grid([0.0, 0.0], [1.0, 1.0], [2, 2], dtype=dtype), torch.eye(2, dtype=dtype))
+    eye = torch.eye(2, dtype=dtype)
+    args = dict(
+        basis=basis,
+        weights=torch.zeros(3, basis.n_features, 2, dtype=dtype),
+        control_matrix=lambda x: eye.expand(x.shape[0], 2, 2),
+        control_cost=eye,
+        dt=0.1,
+    )
+    return list({**args, **changes}.values())
+
+
+def _policy(dtype=torch.float64):
+    return GradientPolicy(*_policy_arguments(dtype))
 
 
 def _problem(**changes):
@@ -365,31 +387,68 @@ def _problem(**changes):
     return Problem(**{**args, **changes})
 
 
+def _starts(*rows, **kwargs):
+    return torch.tensor(rows, **{**F64, **kwargs}).reshape(-1, 2)
+
+
+def _evaluate(starts=None, **kwargs):
+    return evaluate(
+        kwargs.pop("problem", _problem()), _policy(), _starts(0.5, 0.5) if starts is None else starts, **kwargs
+    )
+
+
+# (call, exception, message): ValueError for a wrong value, TypeError for a wrong type, naming the argument
 LIBRARY_CASES = [
-    (lambda: grid([0.0], [1.0], [2.7]), "every n must be a whole number"),
-    (lambda: grid([0.0], [1.0], [0]), "every n must be a whole number"),
-    (lambda: grid([], [], []), "non-empty"),
-    (lambda: grid([0.0], [float("nan")], [3]), "finite"),
-    (lambda: grid([0.0], [1.0], [3], dtype=torch.int64), "dtype must be a floating-point"),
-    (lambda: MixtureBasis(grid([0.0], [1.0], [3], **F64), [[1.0]]), "precision must be a floating-point tensor"),
-    (lambda: MixtureBasis(grid([0.0], [1.0], [3], **F64), torch.tensor([[float("nan")]], **F64)), "finite"),
-    (lambda: _policy()(torch.zeros(4, **F64), torch.zeros(4, 3, **F64)), r"x must have shape \(B, 2\)"),
-    (lambda: _policy()(torch.zeros(3, **F64), torch.zeros(4, 2, **F64)), "same batch size"),
-    (lambda: _policy()(torch.zeros(4, **F64), torch.zeros(4, 2)), "x is torch.float32"),
-    (lambda: _policy()(0.5, torch.zeros(4, 2, **F64)), "t must be a tensor"),
-    (lambda: _problem(dt=-0.1), "dt must be a positive"),
-    (lambda: _problem(dt=0.3), "horizon / dt must be an integer"),
-    (lambda: _problem(control_cost=[[1.0]]), "control_cost q must be a floating-point"),
-    (lambda: _problem(discount=float("inf")), "discount"),
-    (lambda: SolverSettings(ridge=float("nan")), "ridge must be a finite number"),
-    (lambda: SolverSettings(hessian_clamp=float("inf")), "hessian_clamp"),
+    (lambda: grid([0.0], [1.0], [2.7]), ValueError, "every n must be a whole number"),
+    (lambda: grid([0.0], [1.0], [0]), ValueError, "every n must be a whole number"),
+    (lambda: grid([], [], []), ValueError, "non-empty"),
+    (lambda: grid([0.0], [float("nan")], [3]), ValueError, "finite"),
+    (lambda: grid([0.0], [1.0], [3], dtype=torch.int64), ValueError, "dtype must be a floating-point"),
+    (lambda: MixtureBasis(grid([0.0], [1.0], [3], **F64), [[1.0]]), ValueError, "precision must be a floating-point"),
+    (lambda: MixtureBasis(grid([0.0], [1.0], [3], **F64), torch.tensor([[float("nan")]], **F64)), ValueError, "finite"),
+    (lambda: _policy()(torch.zeros(4, **F64), torch.zeros(4, 3, **F64)), ValueError, r"x must have shape \(B, 2\)"),
+    (lambda: _policy()(torch.zeros(3, **F64), torch.zeros(4, 2, **F64)), ValueError, "same batch size"),
+    (lambda: _policy()(torch.zeros(4, **F64), torch.zeros(4, 2)), ValueError, "x is torch.float32"),
+    (lambda: _policy()(0.5, torch.zeros(4, 2, **F64)), ValueError, "t must be a tensor"),
+    (lambda: _problem(dt=-0.1), ValueError, "dt must be a positive"),
+    (lambda: _problem(dt=0.3), ValueError, "horizon / dt must be an integer"),
+    (lambda: _problem(control_cost=[[1.0]]), ValueError, "control_cost q must be a floating-point"),
+    (lambda: _problem(discount=float("inf")), ValueError, "discount"),
+    (lambda: SolverSettings(ridge=float("nan")), ValueError, "ridge must be a finite number"),
+    (lambda: SolverSettings(hessian_clamp=float("inf")), ValueError, "hessian_clamp"),
+    # rollout and evaluate: the starts (empty, non-finite, another dtype), the samples, the other arguments
+    (lambda: _evaluate(torch.zeros(0, 2, **F64)), ValueError, r"starts must have shape \(B, 2\) with B >= 1"),
+    (lambda: _evaluate(torch.zeros(3, **F64)), ValueError, r"starts must have shape \(B, 2\)"),
+    (lambda: _evaluate(_starts(0.5, float("nan"))), ValueError, "starts must be finite; 1 of its 1 rows"),
+    (lambda: _evaluate(_starts(0.5, 0.5, float("inf"), 0.0)), ValueError, "starts must be finite; 1 of its 2 rows"),
+    (lambda: _evaluate(_starts(0.5, 0.5, dtype=torch.float32)), TypeError, "starts are torch.float32 .* torch.float64"),
+    (lambda: _evaluate([[0.5, 0.5]]), TypeError, r"starts must be a \(B, 2\) tensor, got list"),
+    (lambda: _evaluate(samples=0), ValueError, "samples must be >= 1"),
+    (lambda: _evaluate(samples=2.5), TypeError, "samples must be an int"),
+    (lambda: _evaluate(seed=-1), ValueError, "seed must be >= 0"),
+    (lambda: _evaluate(problem="lqr"), TypeError, "problem must be a torchgc.Problem"),
+    (lambda: rollout(_problem(), None, _starts(0.5, 0.5)), TypeError, "controller must be a callable"),
+    (lambda: rollout(_problem(), _policy(), _starts(0.5, 0.5), generator=0), TypeError, "generator must be"),
+    # a policy's arguments, checked when it is made (load_policy makes one), not at its first call
+    (lambda: GradientPolicy(*_policy_arguments(control_matrix=None)), TypeError, "control_matrix must be b"),
+    (lambda: GradientPolicy(*_policy_arguments(control_cost=[[1.0]])), TypeError, "control_cost must be a float"),
+    (lambda: GradientPolicy(*_policy_arguments(control_cost=torch.ones(2, **F64))), ValueError, r"shape \(m, m\)"),
+    (lambda: GradientPolicy(*_policy_arguments(dt=0.0)), ValueError, "dt must be a positive finite"),
+    (lambda: GradientPolicy(*_policy_arguments(basis="grid")), TypeError, "basis must be a MixtureBasis"),
 ]
 
 
-@pytest.mark.parametrize("call, message", LIBRARY_CASES, ids=[c[1] for c in LIBRARY_CASES])
-def test_library_checks_its_inputs(call, message):
-    with pytest.raises(ValueError, match=message):
+@pytest.mark.parametrize("call, exception, message", LIBRARY_CASES, ids=[c[2] for c in LIBRARY_CASES])
+def test_library_checks_its_inputs(call, exception, message):
+    with pytest.raises(exception, match=message):
         call()
+
+
+def test_load_policy_checks_control_matrix_at_load(tmp_path):
+    _policy().save(tmp_path / "policy.pt")
+    for control_matrix, shown in ((None, "None"), ("b(x)", "'b\\(x\\)'")):
+        with pytest.raises(TypeError, match=f"GradientPolicy: control_matrix must be b.*got {shown}"):
+            load_policy(tmp_path / "policy.pt", control_matrix)
 
 
 def test_problem_errors_name_the_argument():
@@ -408,3 +467,179 @@ def test_damaged_policy_files_are_value_errors(workspace, tmp_path):
     exported = load_exported(workspace / "earlier" / "policy.pt2")  # the export keeps its own shape guards
     with pytest.raises(Exception):  # noqa: B017 (torch.export raises its own guard errors)
         exported(torch.zeros(4, **F64), torch.zeros(4, 3, **F64))
+
+
+@pytest.mark.parametrize("dtype, other", [(torch.float64, torch.float32), (torch.float32, torch.float64)])
+def test_exported_policy_checks_its_inputs(tmp_path, dtype, other):
+    # the exported program itself checks t's shape and both dtypes (the live policy's Python checks do not
+    # survive torch.export); the guards torch.export writes check x's width and the batch sizes
+    exported = torch.export.load(str(export_policy(_policy(dtype), tmp_path / "policy.pt2", 2))).module()
+    t, x = torch.zeros(4, dtype=dtype), torch.zeros(4, 2, dtype=dtype)
+    assert exported(t, x).shape == (4, 2)
+    cases = [
+        ((t.to(other), x), f"t must be {dtype}"),
+        ((t, x.to(other)), f"x must be {dtype}"),
+        ((t.to(torch.int64), x), f"t must be {dtype}"),
+        ((t[:, None], x), r"t must have shape \(B,\)"),
+        ((t, x[..., None]), r"x must have shape \(B, d\)"),
+    ]
+    for args, message in cases:
+        with pytest.raises(RuntimeError, match=f"exported policy: {message}"):
+            exported(*args)
+
+
+# A planar arm of one joint, whose URDF each case replaces (the errors come before its other keys are used).
+ARM = {
+    "name": "arm",
+    "problem": {
+        "system": "planar_arm",
+        "end_link": "tip",
+        "goal": [1.0, 0.0],
+        "goal_weight": [[1.0, 0.0], [0.0, 1.0]],
+        "control_cost": [[1.0]],
+        "horizon": 0.02,
+        "dt": 0.01,
+    },
+    "solver": {"centres": {"low": [0.0], "high": [1.0], "grid": [3]}, "precision": [[1.0]]},
+    "evaluation": {"starts": {"low": [0.0], "high": [1.0], "grid": [2]}},
+}
+
+
+def _joint(name, kind, parent, child, origin="1 0 0"):
+    return (
+        f'<joint name="{name}" type="{kind}"><parent link="{parent}"/><child link="{child}"/>'
+        f'<origin xyz="{origin}"/><axis xyz="0 0 1"/></joint>'
+    )
+
+
+def _robot(links, *joints):
+    return '<robot name="r">' + "".join(f'<link name="{n}"/>' for n in links) + "".join(joints) + "</robot>"
+
+
+# (URDF text, the key named, what the message says is wrong)
+URDF_CASES = [
+    ("not xml <<", "problem.urdf", "is not XML"),
+    ("", "problem.urdf", "is not XML"),
+    ("<foo/>", "problem.urdf", "its root element is <foo>, not <robot>"),
+    ('<robot name="r"/>', "problem.urdf", "defines no <link>"),
+    (_robot(["tip"]), "problem.urdf", "no movable joint: it defines no <joint>"),
+    (_robot(["base", "tip"], _joint("j", "fixed", "base", "tip")), "problem.urdf", "no movable joint between"),
+    (_robot(["base", "link"], _joint("j", "revolute", "base", "link")), "problem.end_link", "has no link 'tip'"),
+    (_robot(["base", "a", "tip"], _joint("j", "revolute", "base", "a")), "problem.end_link", "not connected"),
+    (
+        _robot(["a", "b", "c", "tip"], _joint("j", "revolute", "a", "b"), _joint("k", "revolute", "c", "tip")),
+        "problem.urdf",
+        "2 root links (a, c)",
+    ),
+    (
+        _robot(["a", "tip"], _joint("j", "revolute", "a", "tip"), _joint("k", "revolute", "tip", "a")),
+        "problem.urdf",
+        "no root link (its joints form a cycle)",
+    ),
+    (
+        _robot(["a", "b", "tip"], _joint("j", "revolute", "a", "tip"), _joint("k", "revolute", "b", "tip")),
+        "problem.urdf",
+        "link 'tip' is the child of two joints",
+    ),
+    (
+        _robot(["base", "tip"], _joint("j", "revolute", "base", "tip"), _joint("k", "revolute", "tip", "hand")),
+        "problem.urdf",
+        "joint 'k' names link 'hand', which is not defined",
+    ),
+    (_robot(["base", "tip"], _joint("j", "spinning", "base", "tip")), "problem.urdf", "has type 'spinning'"),
+    (
+        _robot(["base", "tip"], '<joint name="j" type="revolute"><child link="tip"/></joint>'),
+        "problem.urdf",
+        "no <parent",
+    ),
+    (_robot(["base", "tip"], _joint("j", "revolute", "base", "tip", "1 x 0")), "problem.urdf", "is not a valid URDF"),
+    (_robot(["base", "tip"], _joint("j", "prismatic", "base", "tip")), "problem.urdf", "prismatic joints"),
+    (_robot(["base", "tip"], _joint("j", "revolute", "base", "tip", "0 0 0")), "problem.urdf", "zero length"),
+]
+
+
+@pytest.mark.parametrize("text, key, message", URDF_CASES, ids=[c[2] for c in URDF_CASES])
+def test_broken_urdf_is_one_line_naming_the_file(tmp_path, text, key, message):
+    (tmp_path / "arm.yaml").write_text(yaml.safe_dump(ARM))
+    (tmp_path / "robot.urdf").write_text(text)
+    urdf, run_dir = tmp_path / "robot.urdf", tmp_path / "run"
+    rc, err = _train(["--config", str(tmp_path / "arm.yaml"), "--run-dir", str(run_dir), f"problem.urdf={urdf}"])
+    line = _one_error_line(err)
+    assert rc == 2 and f"config key '{key}'" in line and str(urdf) in line and message in line, line
+    assert not run_dir.exists()
+
+
+def test_urdf_with_an_encoding_declaration_builds(tmp_path):
+    from torchgc.systems.planar_arm import load_chain
+
+    urdf = tmp_path / "robot.urdf"
+    urdf.write_text(
+        '<?xml version="1.0" encoding="utf-8"?>' + _robot(["base", "tip"], _joint("j", "revolute", "base", "tip"))
+    )
+    assert load_chain(str(urdf), "tip").n_joints == 1
+
+
+# Run directories the file system refuses: (argv or overrides with {ws}, what the message says)
+LONG = "n" * 300
+RUN_DIR_CASES = [
+    (["--run-dir", "{ws}/afile/run"], "--run-dir {ws}/afile/run: cannot be created: Not a directory"),
+    (["--run-dir", "{ws}/" + LONG], "File name too long"),
+    (["--run-dir", "{ws}/new/" + LONG], "File name too long"),  # and no parent left behind
+    ([f"name={LONG}"], "shorten config key 'name'"),  # runs/<name>-<time>
+    # a directory the kernel refuses to create in: judged writable beforehand as root, refused by mkdir
+    (["--run-dir", "/proc/self/torchgc-run"], "--run-dir /proc/self/torchgc-run: cannot be created"),
+    (["--sweep", "solver.ridge=1e-10,1e-9", "--run-dir", "{ws}/afile/sweep"], "cannot be created: Not a directory"),
+    (["--sweep", "solver.ridge=1e-10,1e-9", f"name={LONG}"], "shorten config key 'name'"),
+]
+
+
+@pytest.mark.parametrize("argv, message", RUN_DIR_CASES, ids=[" ".join(c[0])[:60] for c in RUN_DIR_CASES])
+def test_run_directory_the_file_system_refuses_is_one_line(workspace, monkeypatch, argv, message):
+    monkeypatch.chdir(workspace)
+    before = sorted(p.name for p in workspace.iterdir())
+    rc, err = _train(["--config", str(workspace / "lq.yaml"), *[a.format(ws=workspace) for a in argv]])
+    assert rc == 2 and message.format(ws=workspace) in _one_error_line(err)
+    assert sorted(p.name for p in workspace.iterdir()) == before  # not even runs/
+
+
+# --sweep values and keys the config refuses: exit 2 before any folder is made, one line naming the key
+SWEEP_CASES = [
+    (["--sweep", "solver.ridge=1e-10,-1"], "--sweep solver.ridge=-1: config key 'solver.ridge'"),
+    (["--sweep", "solver.ridgee=1,2"], "--sweep solver.ridgee=1: config key 'solver.ridgee'"),
+    (["--sweep", "problem.dt=0.02,0.03", "--sweep", "problem.horizon=0.2"], "problem.dt=0.03 problem.horizon=0.2"),
+    (["--sweep", "solver.ridge=1e-10", "--sweep", "solver.ridge=1e-9"], "swept twice"),
+]
+
+
+@pytest.mark.parametrize("argv, message", SWEEP_CASES, ids=[" ".join(c[0]) for c in SWEEP_CASES])
+def test_bad_sweep_is_one_line_before_any_folder(workspace, monkeypatch, argv, message):
+    monkeypatch.chdir(workspace)
+    run_dir = workspace / "sweep"
+    rc, err = _train(["--config", str(workspace / "lq.yaml"), "--run-dir", str(run_dir), *argv])
+    assert rc == 2 and message in _one_error_line(err)
+    assert not run_dir.exists() and not (workspace / "runs").exists()
+
+
+def _closed_port():
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]  # nothing listens once it is closed
+
+
+@pytest.mark.parametrize("sweep", [[], ["--sweep", "solver.ridge=1e-10,1e-9"]], ids=["run", "sweep"])
+def test_unreachable_ray_address_is_one_line_within_seconds(workspace, monkeypatch, sweep):
+    ray = pytest.importorskip("ray")
+    monkeypatch.chdir(workspace)
+    joined = ray.is_initialized()  # an earlier test's local instance is no excuse for a bad address
+    port = _closed_port()
+    for address, message in (
+        (f"127.0.0.1:{port}", f"nothing answers at 127.0.0.1:{port}"),
+        ("nonsense", "'nonsense' is not HOST:PORT"),
+    ):
+        begin = time.perf_counter()
+        rc, err = _train(["--config", str(workspace / "lq.yaml"), "--ray-address", address, *sweep])
+        assert rc == 2 and f"--ray-address: {message}" in _one_error_line(err)
+        assert time.perf_counter() - begin < 10 and ray.is_initialized() == joined
+    assert not (workspace / "runs").exists()

@@ -1,9 +1,11 @@
 """Sweeps (train.py --sweep): the Cartesian product of overrides on a local Ray instance with 2 CPUs and
-serially without Ray; each run equals the same run made alone, and bad values are rows, not crashes."""
+serially without Ray; each run equals the same run made alone, and a run that fails is a row, not a crash
+(bad values and keys are refused before anything is written: test_bad_input.py)."""
 
 import functools
 import json
 import math
+import re
 
 import pytest
 import torch
@@ -13,15 +15,16 @@ from tensorboard.plugins.hparams import metadata
 import train
 from torchgc.baselines.potential_field import search
 from torchgc.experiment import sweep as sweep_module
-from torchgc.experiment.sweep import SweepError, combinations, init_ray, map_runs, split_values
+from torchgc.experiment.sweep import SweepError, combinations, init_ray, map_runs, split_values, write_summary
 
 from .helpers import ROOT, config_problem
 
 OPTIONS = ["--config", str(ROOT / "configs" / "lqr.yaml"), "--no-progress"]
 SHORT = "problem.horizon=0.3"  # 30 steps
 GOOD = "[[4.0,0.0],[0.0,4.0]]"
-SWEEP = ["--sweep", "solver.hessian_clamp=1,10", "--sweep", f"solver.precision={GOOD},[[-1,0],[0,-1]]"]
-OK_ROWS = {0: ["solver.hessian_clamp=1"], 2: ["solver.hessian_clamp=10"]}  # the rows with the good precision
+# 2 x 1 runs: the product's order, and a list-valued key in the HParams table
+SWEEP = ["--sweep", "solver.hessian_clamp=1,10", "--sweep", f"solver.precision={GOOD}"]
+ROWS = {0: ["solver.hessian_clamp=1"], 1: ["solver.hessian_clamp=10"]}
 
 
 def test_values_split_at_commas_outside_brackets():
@@ -51,7 +54,7 @@ def numbers(tree, prefix=""):
 def alone(tmp_path_factory):
     """metrics.json of each good combination made alone by train.py."""
     out = {}
-    for index, overrides in OK_ROWS.items():
+    for index, overrides in ROWS.items():
         run_dir = tmp_path_factory.mktemp("alone") / "run"
         assert train.main([*OPTIONS, "--run-dir", str(run_dir), SHORT, *overrides, f"solver.precision={GOOD}"]) == 0
         out[index] = json.loads((run_dir / "metrics.json").read_text())
@@ -69,21 +72,18 @@ def ray_instance():
 def check_sweep(sweep_dir, alone, engine):
     summary = json.loads((sweep_dir / "sweep.json").read_text())
     rows = summary["rows"]
-    assert summary["engine"] == engine and [r["index"] for r in rows] == [0, 1, 2, 3]
-    assert [r["status"] for r in rows] == ["ok", "invalid", "ok", "invalid"]
-    for r in rows[1::2]:
-        assert "solver" in r["error"] and "positive definite" in r["error"]
+    assert summary["engine"] == engine and [r["index"] for r in rows] == [0, 1]
+    assert [r["status"] for r in rows] == ["ok", "ok"]
     for index, reference in alone.items():
         row = rows[index]
-        assert row["overrides"][0] == OK_ROWS[index][0] and row["error"] is None
+        assert row["overrides"][0] == ROWS[index][0] and row["error"] is None
         metrics = json.loads((sweep_dir / row["run_dir"].split("/")[-1] / "metrics.json").read_text())
         ours, theirs = numbers(metrics), numbers(reference)
         assert ours.keys() == theirs.keys() and len(ours) > 10
         for key, value in theirs.items():
             assert math.isclose(ours[key], value, rel_tol=1e-12, abs_tol=1e-12), key
         assert row["avg_reward"] == {m: v["avg_reward"] for m, v in reference["methods"].items()}
-    table = (sweep_dir / "sweep.md").read_text()
-    assert table.count("| ok |") == 2 and table.count("| invalid |") == 2 and "positive definite" in table
+    assert (sweep_dir / "sweep.md").read_text().count("| ok |") == 2
     # the swept list-valued key is one column of the HParams table
     events = EventAccumulator(str(sweep_dir / rows[0]["run_dir"].split("/")[-1]))
     events.Reload()
@@ -96,15 +96,15 @@ def check_sweep(sweep_dir, alone, engine):
 
 def test_sweep_on_ray_equals_the_runs_made_alone(ray_instance, alone, tmp_path, capsys):
     sweep_dir = tmp_path / "sweep"
-    assert train.main([*OPTIONS, "--run-dir", str(sweep_dir), *SWEEP, SHORT]) == 1  # 1: not every run finished
+    assert train.main([*OPTIONS, "--run-dir", str(sweep_dir), *SWEEP, SHORT]) == 0
     check_sweep(sweep_dir, alone, "ray")
-    assert "invalid" in capsys.readouterr().out
+    assert capsys.readouterr().out.count("| ok |") == 2  # the table is printed
 
 
 def test_sweep_without_ray_runs_serially_with_the_same_outputs(alone, tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(sweep_module, "ray_available", lambda: False)
     sweep_dir = tmp_path / "sweep"
-    assert train.main([*OPTIONS, "--run-dir", str(sweep_dir), *SWEEP, SHORT]) == 1
+    assert train.main([*OPTIONS, "--run-dir", str(sweep_dir), *SWEEP, SHORT]) == 0
     check_sweep(sweep_dir, alone, "serial")
     assert "Ray is not installed" in capsys.readouterr().out
 
@@ -119,6 +119,27 @@ def test_a_diverging_run_is_a_failed_row(tmp_path):
     )
     (row,) = summary["rows"]
     assert row["status"] == "failed" and row["error"].startswith("DivergenceError") and "step" in row["error"]
+    assert len(table_rows(tmp_path / "sweep" / "sweep.md")) == 3  # no finished run: no method columns
+
+
+def table_rows(path):
+    """The cells of each row of the Markdown table in ``path`` (split at unescaped |), checked to be a table:
+    the header, a separator and the rows, all of the same width."""
+    rows = [re.split(r"(?<!\\)\|", line)[1:-1] for line in path.read_text().splitlines() if line.startswith("|")]
+    assert len({len(r) for r in rows}) == 1 and {c.strip() for c in rows[1]} == {"---"}, rows
+    return rows
+
+
+def test_sweep_md_is_a_table_whatever_the_cells_hold(tmp_path):
+    failed = {"overrides": ["problem.A=[[0|1]]"], "run_dir": "s/0-A", "status": "failed", "error": "a | b\nc"}
+    ok = {"overrides": ["x=1"], "run_dir": "s/1-x", "status": "ok", "error": None}
+    ok |= {"avg_reward": {"gc": -1.0, "riccati": -2.0}, "solve_seconds": {"gc": 1.0, "riccati": None}}
+    for rows in ([failed], [failed, ok]):  # without a finished run (no method columns), and with one
+        summary = {"config": "c.yaml", "overrides": [], "sweep": ["x=1"], "engine": "serial", "rows": rows}
+        write_summary(tmp_path, summary)
+        table = table_rows(tmp_path / "sweep.md")
+        assert len(table) == len(rows) + 2 and len(table[0]) == 4 + 2 * len(rows[-1].get("avg_reward", {}))
+        assert table[2][1].strip() == "`problem.A=[[0\\|1]]`" and table[2][-1].strip() == "a \\| b c"
 
 
 def test_potential_field_chunks_on_ray_give_the_serial_numbers(ray_instance):

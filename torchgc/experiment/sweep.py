@@ -4,13 +4,14 @@
 
 Layout: ``runs/<name>-sweep-<time>/`` holds one run directory per combination, ``<index>-<tag>/`` (the
 runner's layout: config.yaml, metrics.json, events, policy), and ``sweep.json`` / ``sweep.md`` with one row
-per run: its overrides, status (ok, failed, invalid), error, the average reward and solve seconds of every
+per run: its overrides, status (ok or failed), error, the average reward and solve seconds of every
 method. ``tensorboard --logdir runs/<name>-sweep-<time>`` shows every finished run's hyperparameters (its
 whole config) against its average rewards in one HParams table.
 
-Every combination's config is loaded and checked before any run starts: a bad value is an ``invalid`` row,
-not a crash. A run that raises (a divergence, a value only the solver rejects) is a ``failed`` row with its
-error; the other runs go on.
+Every combination's config is loaded and checked before any run starts, and before the sweep directory is
+made: a bad value or key stops the sweep with one ConfigError naming the combination and the key. A run that
+raises (a divergence, a value only the solver rejects) is a ``failed`` row with its error; the other runs go
+on.
 
 Parallelism (``map_runs``): each run is a Ray task that declares ``threads`` CPUs (the config key) and runs
 with that many torch threads, so tasks never oversubscribe the cores. Ray starts a local instance on this
@@ -29,6 +30,7 @@ import json
 import math
 import os
 import re
+import socket
 import traceback
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
@@ -37,12 +39,14 @@ from typing import Any, TypeVar
 import torch
 
 from .config import ConfigError, load_config
-from .runner import check_run_dir, new_run_dir, run
+from .rundir import creation_error, run_directory
+from .runner import run
 from .validate import validate
 
 __all__ = [
     "SweepError",
     "ray_available",
+    "check_reachable",
     "init_ray",
     "map_runs",
     "split_values",
@@ -70,7 +74,9 @@ def init_ray(address: str | None = None, num_cpus: int | None = None) -> None:
 
     Ships this process's torchgc package to the workers (Ray's ``py_modules``), so that tasks run the same
     code as the caller; the cluster's nodes need torchgc's dependencies installed. Does nothing when Ray is
-    already initialised (a sweep's runs, a test's instance).
+    already initialised (a sweep's runs, a test's instance). An ``address`` that is not HOST:PORT,
+    ray://HOST:PORT, auto or local raises ValueError; one where nothing answers within seconds (Ray itself
+    retries for minutes), or that Ray refuses, ConnectionError.
     """
     if not ray_available():
         raise ModuleNotFoundError('Ray is not installed; pip install -e ".[ray]"')
@@ -78,6 +84,8 @@ def init_ray(address: str | None = None, num_cpus: int | None = None) -> None:
 
     import torchgc
 
+    if address is not None:
+        check_reachable(address)
     if ray.is_initialized():
         return
     # Ray lowers its workers' priority (nice 15), which starves them on a machine that runs other work; the
@@ -89,6 +97,23 @@ def init_ray(address: str | None = None, num_cpus: int | None = None) -> None:
         include_dashboard=False,
         runtime_env={"py_modules": [str(Path(torchgc.__file__).parent)]},
     )
+
+
+def check_reachable(address: str, timeout: float = 5.0) -> None:
+    """ValueError unless ``address`` is a Ray address (HOST:PORT, ray://HOST:PORT, auto, local);
+    ConnectionError unless something accepts a TCP connection at its HOST:PORT within ``timeout`` seconds."""
+    if address in ("auto", "local"):
+        return
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not host or not port.isdigit():
+        raise ValueError(f"{address!r} is not HOST:PORT (what `ray start --head` prints), ray://HOST:PORT or auto")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
+    except OSError as e:
+        raise ConnectionError(
+            f"nothing answers at {host}:{port} ({e.strerror or e}); start Ray there (`ray start --head`) and pass "
+            "the address it prints"
+        ) from None
 
 
 def _call(fn: Callable[[Item], Result], item: Item, threads: int) -> Result:
@@ -224,26 +249,28 @@ def sweep(
     rows in combination order. ``use_ray`` and ``address`` as in ``map_runs``.
     """
     combos = combinations(specs)
-    base = load_config(config, overrides)  # the base config's own errors are the caller's, not a row's
-    sweep_dir = Path(sweep_dir) if sweep_dir is not None else new_run_dir(base, kind="sweep")
-    check_run_dir(sweep_dir)
-    width = len(str(len(combos) - 1))
-    rows: list[dict[str, Any] | None] = []
-    jobs = []
-    for i, combo in enumerate(combos):
-        run_dir = sweep_dir / f"{i:0{width}d}-{_tag(combo)}"
+    base = load_config(config, overrides)  # the base config's own errors, before any combination's
+    configs = []
+    for combo in combos:
         try:
             cfg = load_config(config, [*overrides, *combo])
             validate(cfg)  # everything checkable without solving, before any run starts
         except ConfigError as e:
-            rows.append({"index": i, "overrides": combo, "run_dir": str(run_dir), "status": "invalid", "error": str(e)})
-            continue
-        rows.append(None)
-        jobs.append({"index": i, "overrides": combo, "run_dir": str(run_dir), "config": cfg})
-    sweep_dir.mkdir(parents=True, exist_ok=True)
+            raise ConfigError(f"--sweep {' '.join(combo)}: {e}") from None
+        configs.append(cfg)
+    given = sweep_dir is not None
+    sweep_dir = run_directory(base, Path(sweep_dir) if given else None, kind="sweep")
+    try:
+        sweep_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise creation_error(e, sweep_dir, given) or e from None
+    width = len(str(len(combos) - 1))
+    jobs = [
+        {"index": i, "overrides": combo, "run_dir": str(sweep_dir / f"{i:0{width}d}-{_tag(combo)}"), "config": cfg}
+        for i, (combo, cfg) in enumerate(zip(combos, configs))
+    ]
     engine = "ray" if len(jobs) > 1 and use_ray is not False and ray_available() else "serial"
-    for done in map_runs(_run_one, jobs, use_ray, [int(j["config"].threads) for j in jobs], address):
-        rows[done["index"]] = done
+    rows = map_runs(_run_one, jobs, use_ray, [int(j["config"].threads) for j in jobs], address)
     summary = {
         "config": str(config),
         "overrides": list(overrides),
@@ -260,28 +287,28 @@ def _number(x: float | None) -> str:
     return "" if x is None else "nan" if isinstance(x, float) and math.isnan(x) else f"{x:.6g}"
 
 
+def _table_row(cells: Sequence[str]) -> str:
+    """One Markdown table row: a cell's ``|`` escaped and its line breaks as spaces, so that it stays one cell."""
+    return "| " + " | ".join(c.replace("|", "\\|").replace("\n", " ") for c in cells) + " |"
+
+
 def write_summary(sweep_dir: str | Path, summary: dict[str, Any]) -> None:
     """sweep.json (everything, tracebacks included) and sweep.md (one table row per run)."""
     sweep_dir = Path(sweep_dir)
     (sweep_dir / "sweep.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
     rows = summary["rows"]
     methods = list(dict.fromkeys(m for r in rows for m in r.get("avg_reward", {})))
+    header = ["run", "overrides", "status", *(f"{m} {what}" for m in methods for what in ("avg reward", "solve s"))]
+    table = [[*header, "error"], ["---"] * (len(header) + 1)]
+    for r in rows:
+        numbers = [_number(r.get(key, {}).get(m)) for m in methods for key in ("avg_reward", "solve_seconds")]
+        overrides = " ".join(f"`{o}`" for o in r["overrides"])
+        table.append([Path(r["run_dir"]).name, overrides, r["status"], *numbers, r["error"] or ""])
     lines = [
         f"# Sweep of {summary['config']}" + (f" with {' '.join(summary['overrides'])}" if summary["overrides"] else ""),
         "",
         f"{len(rows)} runs ({summary['engine']}): " + " x ".join(f"`{s}`" for s in summary["sweep"]),
         "",
-        "| run | overrides | status | " + " | ".join(f"{m} avg reward | {m} solve s" for m in methods) + " | error |",
-        "|---|---|---|" + "---|---|" * len(methods) + "---|",
+        *map(_table_row, table),
     ]
-    for r in rows:
-        cells = [
-            f"{_number(r.get('avg_reward', {}).get(m))} | {_number(r.get('solve_seconds', {}).get(m))}" for m in methods
-        ]
-        error = (r["error"] or "").replace("|", "\\|").replace("\n", " ")
-        lines.append(
-            f"| {Path(r['run_dir']).name} | {' '.join(f'`{o}`' for o in r['overrides'])} | {r['status']} | "
-            + " | ".join(cells)
-            + f" | {error} |"
-        )
     (sweep_dir / "sweep.md").write_text("\n".join(lines) + "\n")
