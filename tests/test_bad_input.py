@@ -406,6 +406,11 @@ LIBRARY_CASES = [
     (lambda: grid([0.0], [1.0], [3], dtype=torch.int64), ValueError, "dtype must be a floating-point"),
     (lambda: MixtureBasis(grid([0.0], [1.0], [3], **F64), [[1.0]]), ValueError, "precision must be a floating-point"),
     (lambda: MixtureBasis(grid([0.0], [1.0], [3], **F64), torch.tensor([[float("nan")]], **F64)), ValueError, "finite"),
+    (
+        lambda: MixtureBasis(grid([0.0], [1.0], [3], **F64), torch.ones(1, 1)),
+        TypeError,
+        "precision is torch.float32 but centres are torch.float64",
+    ),
     (lambda: _policy()(torch.zeros(4, **F64), torch.zeros(4, 3, **F64)), ValueError, r"x must have shape \(B, 2\)"),
     (lambda: _policy()(torch.zeros(3, **F64), torch.zeros(4, 2, **F64)), ValueError, "same batch size"),
     (lambda: _policy()(torch.zeros(4, **F64), torch.zeros(4, 2)), ValueError, "x is torch.float32"),

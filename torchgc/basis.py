@@ -73,13 +73,19 @@ def _check_grid(low: Sequence[float], high: Sequence[float], n: Sequence[int], d
 
 
 def _check_basis(centres: Tensor, precision: Tensor) -> None:
-    """MixtureBasis' arguments: finite floating-point tensors, centres (C, d), precision (d, d) SPD."""
+    """MixtureBasis' arguments: finite floating-point tensors, centres (C, d), precision (d, d) SPD and not in
+    a narrower dtype than the centres (a float32 precision beside float64 centres: TypeError)."""
     for arg, t in (("centres", centres), ("precision", precision)):
         if not isinstance(t, Tensor) or not t.is_floating_point():
             got = f"a {t.dtype} tensor" if isinstance(t, Tensor) else type(t).__name__
             raise ValueError(f"MixtureBasis: {arg} must be a floating-point tensor, got {got}; pass torch.tensor(...)")
         if not torch.isfinite(t).all():
             raise ValueError(f"MixtureBasis: {arg} must be finite")
+    if torch.finfo(precision.dtype).bits < torch.finfo(centres.dtype).bits:  # it would be rounded, unseen
+        raise TypeError(
+            f"MixtureBasis: precision is {precision.dtype} but centres are {centres.dtype}; pass "
+            f"precision.to({centres.dtype})"
+        )
     if centres.ndim != 2 or centres.shape[0] < 1:
         raise ValueError(f"MixtureBasis: centres must have shape (C, d) with C >= 1, got {tuple(centres.shape)}")
     d = centres.shape[1]
