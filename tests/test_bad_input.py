@@ -211,6 +211,8 @@ CONFIG_CASES = [
     ("lq.yaml", ["methods.ilqr.max_iterations=0"], "methods.ilqr.max_iterations"),
     ("lq.yaml", ["methods.ilqr.refine=true", "solver.method=value_collocation"], "methods.ilqr.refine"),
     ("lq.yaml", ["methods.grid_dp.n=[3,3]"], "methods.grid_dp.n"),
+    ("lq.yaml", ["methods.grid_dp.low=[.nan,0.0]"], "methods.grid_dp.low"),
+    ("lq.yaml", ["methods.grid_dp.low=[0.0,0.0]", "methods.grid_dp.high=[1.0,-1e300]"], "methods.grid_dp.high"),
     ("lq.yaml", ["methods.mppi.samples=0"], "methods.mppi.samples"),
     ("lq.yaml", ["methods.mppi.temperature=-1.0"], "methods.mppi.temperature"),
     ("lq.yaml", ["methods.potential_field={}"], "methods.potential_field"),  # b(x) is not the identity

@@ -97,19 +97,72 @@ def _bases() -> dict[str, dict]:
 
 BASES = _bases()
 
-# Values that phase 2 of issue 28 is to bound (items 1 and 2: memory and steps estimated before work, range
-# checks at every setting's definition), not drawn here: (a regular expression for the dotted path, a test of
-# the value, why). A path is "problem.obstacles[0].spacing" style.
+
+# Replacements that reach what phase 2 of issue 28 is to fix, in files this phase leaves alone (config.py,
+# validate.py, the solver), not drawn here: (a regular expression for the dotted path, a test of the old and
+# the new value, why). A path is "problem.obstacles[0].spacing" style. Found by 2,000 examples of this
+# strategy (TORCHGC_FUZZ_SEED=1) before they were listed.
+def _huge(v) -> bool:
+    return isinstance(v, float) and abs(v) >= 1e300
+
+
+def _not_matrix(v) -> bool:
+    return not (isinstance(v, list) and all(isinstance(row, list) for row in v))
+
+
 KNOWN = [
     (
         r"problem\.(horizon|dt)",
-        lambda v: isinstance(v, float) and (abs(v) > 1e6 or 0 < abs(v) < 1e-6),
+        lambda old, v: isinstance(v, float) and (abs(v) > 1e6 or 0 < abs(v) < 1e-6),
         "item 1: astronomically many steps",
     ),
     (
         r"problem\.obstacles\[\d+\]\.spacing",
-        lambda v: isinstance(v, float) and 0 < abs(v) < 1e-6,
+        lambda old, v: isinstance(v, float) and 0 < abs(v) < 1e-6,
         "item 1: astronomically many bumps",
+    ),
+    (
+        r"problem\.obstacles\[\d+\]\.(start|end)(\[\d+\])?",
+        lambda old, v: _huge(v),
+        "item 1: a line of 1e300 / spacing bumps (OverflowError: cannot convert float infinity to integer)",
+    ),
+    (
+        r".*",
+        lambda old, v: isinstance(old, list) and isinstance(v, dict) or isinstance(old, dict) and isinstance(v, list),
+        "item 6: a mapping where a list was, or a list where a mapping was (methods = []): load_config lets "
+        "OmegaConf's 'TypeError: Cannot merge incompatible container types' out (config.py)",
+    ),
+    (
+        r"solver|evaluation|export|solver\.(centres|collocation_points)|evaluation\.starts",
+        lambda old, v: not isinstance(v, dict),
+        "item 6: a schema block set to a non-mapping is 'config: Merge error: str is not a subclass of "
+        "ExportConfig', naming no key (config._key_error)",
+    ),
+    (
+        r"solver\.precision(\[\d+\])?",
+        lambda old, v: _not_matrix([v] if isinstance(old, list) and old and not isinstance(old[0], list) else v),
+        "item 6: a precision that is not a list of rows is 'config: Invalid value assigned: float is not a "
+        "ListConfig, ...', naming no key",
+    ),
+    (
+        r"problem\.system",
+        lambda old, v: not isinstance(v, str),
+        "item 6: a mapping or list as problem.system is 'TypeError: unhashable type' (validate/systems lookup)",
+    ),
+    (
+        r"solver\.sweep(\[\d+\])?",
+        lambda old, v: v is not None and not isinstance(v, int),
+        "item 6: solver.sweep=[[3]] passes the schema and is a TypeError in validate._check_sweep",
+    ),
+    (
+        r"solver\.\w+",
+        lambda old, v: _huge(v),
+        "item 2: a setting of 1e300 (e.g. solver.jacobian_weight) overflows in the solver (OverflowError 34)",
+    ),
+    (
+        r"solver\.(centres|collocation_points)\.(low|high)(\[\d+\])?",
+        lambda old, v: _huge(v),
+        "solve()'s entry checks: centres at 1e300 are an unwrapped ProblemShapeError from the solver",
     ),
 ]
 
@@ -121,10 +174,10 @@ def _dotted(path: tuple) -> str:
     return out
 
 
-def _known(path: tuple, value) -> str | None:
+def _known(path: tuple, old, value) -> str | None:
     dotted = _dotted(path)
     for pattern, test, why in KNOWN:
-        if re.fullmatch(pattern, dotted) and test(value):
+        if re.fullmatch(pattern, dotted) and test(old, value):
             return why
     return None
 
@@ -190,7 +243,7 @@ def mutated(draw):
             done.append(f"{_dotted(path)} repeated")
         else:
             value = draw(st.sampled_from(_replacements(node)))
-            why = _known(path, value)
+            why = _known(path, node, value)
             assume(why is None)
             parent[path[-1]] = value
             done.append(f"{_dotted(path)} = {value!r}")

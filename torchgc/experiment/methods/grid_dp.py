@@ -7,6 +7,7 @@ last in ``methods:``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -39,7 +40,8 @@ def domain(ctx: RunContext, config: Config) -> tuple[list[float], list[float], l
 
 def check_options(ctx: RunContext, problem: Problem, config: Config, key: str = "methods.grid_dp") -> None:
     """The DP's needs: a deterministic 2-D ``problem``, 2 corners and node counts of at least 5 per axis (a
-    not-a-knot cubic spline), margin and iterations >= 0. Errors name the config key ``key``."""
+    not-a-knot cubic spline), margin and iterations >= 0, finite corners with high above low. Errors name the
+    config key ``key``."""
     if problem.state_dim != 2 or problem.stochastic:
         raise ConfigError(
             f"config key '{key}': the grid DP reference needs a deterministic 2-D problem; "
@@ -57,6 +59,12 @@ def check_options(ctx: RunContext, problem: Problem, config: Config, key: str = 
         raise ConfigError(
             f"config keys '{key}.margin' and '{key}.iterations' must be >= 0, "
             f"got {config.margin} and {config.iterations}"
+        )
+    low, high, _ = domain(ctx, config)
+    if not all(math.isfinite(v) for v in (*low, *high)) or not all(h > lo for lo, h in zip(low, high)):
+        raise ConfigError(
+            f"config keys '{key}.low' and '{key}.high' (or '{key}.margin'): the grid's corners must be finite "
+            f"with high above low on both axes, got low {low} and high {high}"
         )
 
 
