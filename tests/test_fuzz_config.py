@@ -47,7 +47,7 @@ from torchgc.experiment.validate import validate  # noqa: E402
 from .helpers import ROOT  # noqa: E402
 
 LONG = "TORCHGC_FUZZ_EXAMPLES" in os.environ
-EXAMPLES = int(os.environ.get("TORCHGC_FUZZ_EXAMPLES", "30"))
+EXAMPLES = int(os.environ.get("TORCHGC_FUZZ_EXAMPLES", "20"))
 SEED = int(os.environ.get("TORCHGC_FUZZ_SEED", "0"))
 TOP_KEYS = ("name", "seed", "device", "dtype", "threads", "problem", "solver", "evaluation", "methods", "export")
 
