@@ -218,6 +218,7 @@ CONFIG_CASES = [
     ("lq.yaml", ["methods.potential_field={}"], "methods.potential_field"),  # b(x) is not the identity
     ("lq.yaml", ["methods.frozen_obstacles={}"], "methods.frozen_obstacles"),
     ("lq.yaml", ["methods.exact={method: riccati, foo: 1}"], "methods.exact.foo"),
+    ("lq.yaml", ["methods.exact={method: {a: 1}}"], "methods.exact.method"),  # not a name: unhashable
     ("lq.yaml", ["name=/somewhere"], "'name'"),
     ("lq.yaml", ["name=../up"], "'name'"),
     ("lq.yaml", ["dtype=float16"], "'dtype'"),

@@ -38,7 +38,7 @@ def method_config(name: str, options: Any) -> tuple[str, Any, Any]:
     options = dict(options or {})
     key = f"methods.{name}" + (".method" if "method" in options else "")
     method = options.pop("method", name)
-    if method not in METHODS:
+    if not isinstance(method, str) or method not in METHODS:  # a mapping or list here is not hashable
         raise ConfigError(f"config key '{key}': unknown method {method!r}; known methods: {', '.join(sorted(METHODS))}")
     module = importlib.import_module(METHODS[method])
     try:
