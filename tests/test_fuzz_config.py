@@ -128,9 +128,12 @@ KNOWN = [
     ),
     (
         r".*",
-        lambda old, v: isinstance(old, list) and isinstance(v, dict) or isinstance(old, dict) and isinstance(v, list),
-        "item 6: a mapping where a list was, or a list where a mapping was (methods = []): load_config lets "
-        "OmegaConf's 'TypeError: Cannot merge incompatible container types' out (config.py)",
+        lambda old, v: (
+            isinstance(old, (list, type(None))) and isinstance(v, dict) or isinstance(old, dict) and isinstance(v, list)
+        ),
+        "item 6: a mapping where a list was (or a null list, problem.C = {}), or a list where a mapping was "
+        "(methods = []): config.load_config and _structured.to_dataclass let OmegaConf's 'TypeError: Cannot "
+        "merge incompatible container types' out",
     ),
     (
         r"solver|evaluation|export|solver\.(centres|collocation_points)|evaluation\.starts",
