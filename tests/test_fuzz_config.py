@@ -159,6 +159,17 @@ KNOWN = [
         "item 6: a mapping or list as problem.system is 'TypeError: unhashable type' (validate/systems lookup)",
     ),
     (
+        r"solver\.reward_smoothing(\[\d+\])?",
+        lambda old, v: (
+            isinstance(v, list)
+            and any(isinstance(x, (list, dict)) for x in v)
+            or not isinstance(old, (list, type(None)))
+            and isinstance(v, (list, dict))
+        ),
+        "item 6: a nested list in solver.reward_smoothing passes the schema's list[float] and is a TypeError in "
+        "rewards.smoothed (via build.solver_problem)",
+    ),
+    (
         r"solver\.sweep(\[\d+\])?",
         lambda old, v: v is not None and not isinstance(v, int),
         "item 6: solver.sweep=[[3]] passes the schema and is a TypeError in validate._check_sweep",
