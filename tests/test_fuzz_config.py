@@ -16,6 +16,9 @@ seconds per run, depend on the config only through the solved policy, and have t
 Profiles: the default is seeded (derandomized) and bounded to stay under 30 s here; TORCHGC_FUZZ_EXAMPLES=N
 (e.g. 2000) runs N examples, and TORCHGC_FUZZ_SEED=S (default 0) another fixed sequence. Values that
 reach what phase 2 of the issue is to bound are not drawn (``KNOWN``).
+
+Measured on 2 shared cores: the default profile, 20 examples, in 10-25 s; TORCHGC_FUZZ_EXAMPLES=2000, 2,000
+passing examples and none failing (and 988 that hypothesis counts invalid, KNOWN's among them) in 270 s.
 """
 
 from __future__ import annotations
