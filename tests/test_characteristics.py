@@ -150,7 +150,7 @@ def test_train_refines_and_exports_the_refined_policy(tmp_path, monkeypatch):
             "evaluation.starts.grid=[4,4]",
             "methods={}",
             "threads=1",
-            "solver.refine={max_sweeps: 2}",
+            "solver.refine={max_sweeps: 2, also_from_zero: true}",
         ],
     )
     run_dir = tmp_path / "run"

@@ -44,11 +44,14 @@ class RefineSettings:
     Args:
         policy: the global policy made from the trajectories: "library" or "gradient" (the module's docstring).
         ridge: the gradient refit's Tikhonov weight, relative to the mean diagonal of each step's normal matrix.
+        also_from_zero: iLQR from zero controls too, beside the warm start by the backward pass, keeping the
+            better return per start (zero controls alone where there is no backward pass).
         characteristics: data starts, exchange and iLQR settings (torchgc.characteristics).
     """
 
     policy: str = "library"
     ridge: float = 1e-10
+    also_from_zero: bool = False
     characteristics: CharacteristicsSettings = field(default_factory=CharacteristicsSettings)
 
     def __post_init__(self) -> None:
@@ -124,11 +127,12 @@ def refine(
     cs = settings.characteristics
     low, high = domain
     starts, spacing = data_starts(low, high, centres_per_axis, basis.n_features, cs.data_per_feature, exclude)
-    zeros = starts.new_zeros(problem.n_steps, starts.shape[0], problem.control_dim)
-    initial = [zeros]
+    initial = []
     if policy is not None:
         noise_free = replace(problem, diffusion=None) if problem.stochastic else problem
-        initial.insert(0, rollout(noise_free, policy, starts).controls)
+        initial.append(rollout(noise_free, policy, starts).controls)
+    if policy is None or settings.also_from_zero:
+        initial.append(starts.new_zeros(problem.n_steps, starts.shape[0], problem.control_dim))
 
     def make(chars: Characteristics) -> FeedbackPolicy:
         if settings.policy == "library":

@@ -82,6 +82,8 @@ class RefineConfig:
     """iLQR's convergence tolerance, relative to 1 + |cost|"""
     ridge: float = 1.0e-10
     """the gradient refit's Tikhonov weight, relative to the mean diagonal of each step's normal matrix"""
+    also_from_zero: bool = False
+    """iLQR from zero controls too, beside the backward pass's warm start (zero alone where there is none)"""
     max_rows: int = 8192
     """the most trajectories the exchange simulates at once"""
 
@@ -324,7 +326,9 @@ def refine_settings(solver: DictConfig) -> RefineSettings | None:
             max_rows=r.max_rows,
             ilqr=ilqr,
         )
-        return RefineSettings(policy=r.policy, ridge=r.ridge, characteristics=characteristics)
+        return RefineSettings(
+            policy=r.policy, ridge=r.ridge, also_from_zero=r.also_from_zero, characteristics=characteristics
+        )
     except ValueError as e:
         names = [f.name for f in dataclasses.fields(RefineConfig)]
         raise settings_error(e, names, "solver.refine") from None
