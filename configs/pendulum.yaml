@@ -27,6 +27,8 @@ solver:
   hessian_clamp: 30.0
   curvature_weight: 0.1
   jacobian_weight: 0.3
+  # Then optimal trajectories from data starts, compared by return, as a trajectory library (docs/method.md 7).
+  refine: {}
 evaluation:
   starts: {low: [-3.141592653589793, -5.0], high: [9.42477796076938, 5.0], grid: [21, 21]}
 methods:

@@ -20,6 +20,8 @@ solver:
   centres: {low: [-3.0, -3.0], high: [9.0, 9.0], grid: [13, 13]}   # = collocation points (the paper's)
   precision: [[0.4, 0.0], [0.0, 0.4]]                              # S = I / 2.5
   # Stabilisation: the library defaults (docs/history.md, settings searches).
+  # Then optimal trajectories from data starts, compared by return, as a trajectory library (docs/method.md 7).
+  refine: {}
 evaluation:
   starts: {low: [-3.0, -3.0], high: [9.0, 9.0], grid: [13, 13]}
 methods:

@@ -139,35 +139,47 @@ class GaussianObstacles:
         """d^2 g / dp_j^2 for points (B, z, w): (B, z, w, w) (g couples no two points).
 
         With r_i = P_i (p - c_i(t)) and bump_i = exp(-(p - c_i)' P_i (p - c_i)):
-        d^2 g / dp^2 = sum_i alpha_i bump_i (2 P_i - 4 r_i r_i') / z. For static obstacles the sum over i is
-        a few products of the (B, z, n) weights with per-obstacle coefficients (r r' expanded in p), as in
-        ``gradient``; moving ones take the direct sum.
+        d^2 g / dp^2 = sum_i alpha_i bump_i (2 P_i - 4 r_i r_i') / z. The sum over i is a few products of the
+        (B, z, n) weights with per-obstacle coefficients (r r' expanded in p and t, r = P p - a - t b with
+        a = P (c - origin), b = P v), as in ``gradient``.
         """
         w, z = points.shape[-1], points.shape[-2]
         weighted = self.bumps(t, points) * self.alphas  # (B, z, n)
-        P = self.precisions
-        if self.moving:
-            r = torch.einsum("nij,bznj->bzni", P, points[..., None, :] - self.centres_at(t)[:, None])
-            H = 2.0 * torch.einsum("bzn,nij->bzij", weighted, P) - 4.0 * torch.einsum(
-                "bzn,bzni,bznj->bzij", weighted, r, r
-            )
-            return H / z
         if not hasattr(self, "_hessian_coefficients"):
-            a = torch.einsum("nij,nj->ni", P, self.centres - self.origin)  # (n, w)
-            n = P.shape[0]
-            quad = torch.einsum("nac,ndb->ncdab", P, P).reshape(n, w**4)  # P p p' P, by vec(p p')
-            cross = torch.einsum("nac,nb->ncab", P, a).reshape(n, w**3)  # (P p) a', by p
-            const = (2.0 * P - 4.0 * a[:, :, None] * a[:, None, :]).reshape(n, w * w)
-            self._hessian_coefficients = (quad, cross, const)
-        quad, cross, const = self._hessian_coefficients
+            self._hessian_coefficients = self._hessian_terms()
+        quad, cross_a, const, cross_b, mixed, square = self._hessian_coefficients
         p = points - self.origin
-        Q = (weighted @ quad).unflatten(-1, (w * w, w * w))  # (B, z, (c, d), (a, b))
         pp = (p[..., :, None] * p[..., None, :]).flatten(-2)
-        X = (weighted @ cross).unflatten(-1, (w, w * w))  # (B, z, c, (a, b))
-        Pp_a = (p[..., None, :] @ X).squeeze(-2).unflatten(-1, (w, w))  # sum_i w_i (P_i p) a_i'
+
+        def by_p(coefficients: Tensor) -> Tensor:  # sum_i w_i (P_i p) c_i' for per-obstacle c_i: (B, z, w, w)
+            X = (weighted @ coefficients).unflatten(-1, (w, w * w))
+            return (p[..., None, :] @ X).squeeze(-2).unflatten(-1, (w, w))
+
+        Q = (weighted @ quad).unflatten(-1, (w * w, w * w))
         H = (weighted @ const).unflatten(-1, (w, w)) - 4.0 * (pp[..., None, :] @ Q).squeeze(-2).unflatten(-1, (w, w))
-        H = H + 4.0 * (Pp_a + Pp_a.mT)
+        Pa = by_p(cross_a)
+        H = H + 4.0 * (Pa + Pa.mT)
+        if self.moving:
+            tt = t[:, None, None, None]
+            Pb = by_p(cross_b)
+            H = H + tt * (4.0 * (Pb + Pb.mT) - (weighted @ mixed).unflatten(-1, (w, w)))
+            H = H - tt**2 * (weighted @ square).unflatten(-1, (w, w))
         return H / z
+
+    def _hessian_terms(self) -> tuple[Tensor, ...]:
+        """Per-obstacle coefficients of ``hessian``: vec(P p p' P) by vec(p p'), (P p) a' and (P p) b' by p,
+        2 P - 4 a a', 4 (a b' + b a') and 4 b b'."""
+        P = self.precisions
+        n, w = P.shape[0], P.shape[1]
+        a = torch.einsum("nij,nj->ni", P, self.centres - self.origin)
+        v = self.velocities if self.moving else torch.zeros_like(a)
+        b = torch.einsum("nij,nj->ni", P, v)
+        quad = torch.einsum("nac,ndb->ncdab", P, P).reshape(n, w**4)
+        cross_a = torch.einsum("nac,nb->ncab", P, a).reshape(n, w**3)
+        cross_b = torch.einsum("nac,nb->ncab", P, b).reshape(n, w**3)
+        outer = lambda x, y: (x[:, :, None] * y[:, None, :]).reshape(n, w * w)  # noqa: E731
+        const = (2.0 * P).reshape(n, w * w) - 4.0 * outer(a, a)
+        return quad, cross_a, const, cross_b, 4.0 * (outer(a, b) + outer(b, a)), 4.0 * outer(b, b)
 
 
 class QuadraticGoal:
