@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import sys
 from pathlib import Path
 
@@ -117,7 +118,10 @@ def _scenarios_table(data: dict) -> str:
         base = methods.get(row["baseline"], {})
         dp = methods.get("grid_dp")
         reached = f", {own['reached_fraction']:.0%} reach the goal" if "reached_fraction" in own else ""
-        gc = f"{num(own['avg_reward'])} ({SCHEMES.get(row['solver_method'], row['solver_method'])}){reached}"
+        scheme = SCHEMES.get(row["solver_method"], row["solver_method"])
+        if "backward_pass" in own:  # solver.refine: the refined policy, beside the backward pass alone
+            scheme += f" + refine ({own['policy']}); backward pass alone {num(own['backward_pass']['avg_reward'])}"
+        gc = f"{num(own['avg_reward'])} ({scheme}){reached}"
         baseline = f"{BASELINES.get(row['baseline'], row['baseline'])} {num(base.get('avg_reward'))}"
         if dp is None:
             optimum = gap = "-"
@@ -135,7 +139,10 @@ def between(text: str, begin: str, end: str, content: str) -> str:
 
 
 def readme_with_table(text: str) -> str:
-    return between(text, BEGIN, END, readme_table())
+    """The README's table; its header names the command and machine, and leaves the commit to docs/results.md."""
+    table = re.sub(r", commit [^.;]*(?=[.;])", "", readme_table())
+    table = re.sub(r"; at commit [0-9a-f]+", "", table)
+    return between(text, BEGIN, END, table)
 
 
 def config_with_keys(text: str) -> str:

@@ -136,6 +136,7 @@ def test_reference_config_reports_the_frozen_and_the_moving_optimum(tmp_path, mo
     few = "{low: -1, high: 0, per_decade: 1, zero: true}"
     overrides = [
         "problem.horizon=0.5",
+        "solver.refine=null",  # the frozen and moving optima; the refine stage has its own runner test
         "evaluation.starts.grid=[4,4]",
         f"methods.potential_field.obstacle_weights={few}",
         f"methods.potential_field.goal_weights={few}",

@@ -59,6 +59,7 @@ def test_run_reports_both_methods_with_the_point_mass_figures(tmp_path, monkeypa
             "problem.horizon=0.3",
             "solver.centres.grid=[7,7]",
             "evaluation.starts.grid=[4,4]",
+            "solver.refine=null",  # the backward pass's figures; the refine stage has its own runner test
             "methods.potential_field.obstacle_weights={low: -1, high: 1, per_decade: 1, zero: true}",
             "methods.potential_field.goal_weights={low: -1, high: 0, per_decade: 1}",
         ],
