@@ -13,20 +13,58 @@ watch them with ``tensorboard --logdir runs``. Config keys: docs/CONFIG.md.
 
 Exit codes: 0 success; 2 a bad config, override, option or run directory (nothing is written: the whole
 config is checked first); 3 a failed solve (the run directory holds config.yaml and metrics.json with
-"status": "failed", the method, the step and the cause, and no policy file); 1 --evaluate found a different
-average reward, or an unexpected error (with its traceback).
+"status": "failed", the method, the step and the cause, and no policy file); 130 / 143 interrupted by SIGINT
+(Ctrl-C) / SIGTERM (one line on stderr; metrics.json says "status": "interrupted" with the stage, method, step
+and seconds reached, and no policy file is left; a sweep's sweep.json likewise); 1 --evaluate found a
+different average reward, or an unexpected error (with its traceback).
 """
 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 from pathlib import Path
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent / "configs" / "point_mass_u.yaml"
 
 
+def _raise_interrupted(signum, frame):
+    from torchgc.experiment.runner import Interrupted
+
+    raise Interrupted(signum)
+
+
+def _interrupt_line(e: KeyboardInterrupt) -> str:
+    """The one line of an interrupted run or sweep, from what runner.run or sweep.sweep recorded."""
+    name = signal.Signals(getattr(e, "signum", signal.SIGINT)).name
+    record, run_dir = getattr(e, "record", None), getattr(e, "run_dir", None)
+    if run_dir is None:
+        return f"error: interrupted ({name}) before any run directory was made; nothing was written"
+    where = ""
+    if record and record.get("stage"):
+        step = f", step {record['step']}" if record.get("step") is not None else ""
+        where = f" in stage {record['stage']} ({record['method']}{step}) after {record['seconds']:.1f} s"
+    return f"error: interrupted ({name}){where}; no policy was written; see {run_dir}"
+
+
 def main(argv: list[str] | None = None) -> int:
+    """The command line; SIGTERM stops it as SIGINT does (exit 143 / 130, see the module docstring)."""
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, _raise_interrupted)
+    try:
+        return _main(argv)
+    except KeyboardInterrupt as e:
+        print(_interrupt_line(e), file=sys.stderr)
+        return 128 + getattr(e, "signum", signal.SIGINT)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _main(argv: list[str] | None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", type=Path, default=None, help=f"YAML config (default: {DEFAULT_CONFIG})")
     parser.add_argument("--run-dir", type=Path, default=None, help="output directory (default: runs/<name>-<time>)")

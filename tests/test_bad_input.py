@@ -10,7 +10,9 @@ import contextlib
 import hashlib
 import io
 import json
+import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -652,3 +654,98 @@ def test_unreachable_ray_address_is_one_line_within_seconds(workspace, monkeypat
         assert rc == 2 and f"--ray-address: {message}" in _one_error_line(err)
         assert time.perf_counter() - begin < 10 and ray.is_initialized() == joined
     assert not (workspace / "runs").exists()
+
+
+def _interrupted_record(run_dir, signum):
+    metrics = _strict_json(run_dir / "metrics.json")
+    assert metrics["status"] == "interrupted", metrics
+    record = metrics["interrupted"]
+    assert record["signal"] == signal.Signals(signum).name and record["seconds"] > 0, record
+    assert not any((run_dir / n).exists() for n in ("policy.pt", "policy.pt2", "policy.onnx"))
+    return record
+
+
+@pytest.mark.parametrize("signum, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["SIGINT", "SIGTERM"])
+def test_signal_mid_solve_is_one_line_and_recorded(workspace, tmp_path, monkeypatch, signum, code):
+    """The signal itself, sent to this process at step 5 of the backward pass: one line, exit 130 / 143,
+    metrics.json "interrupted" with the stage, method, step and seconds, and no policy file."""
+    from torchgc.experiment import runner
+
+    solve_config = runner.solve_config
+
+    def signalled(cfg, problem, basis, points, callback):
+        def at_step(n, info):
+            callback(n, info)
+            if n == problem.n_steps - 5:
+                os.kill(os.getpid(), signum)
+
+        return solve_config(cfg, problem, basis, points, at_step)
+
+    monkeypatch.setattr(runner, "solve_config", signalled)
+    run_dir = tmp_path / "run"
+    rc, err = _train(["--config", str(workspace / "lq.yaml"), "--run-dir", str(run_dir)])
+    line = _one_error_line(err)
+    assert rc == code and f"interrupted ({signal.Signals(signum).name}) in stage solve (clamped, step " in line, err
+    assert str(run_dir) in line
+    record = _interrupted_record(run_dir, signum)
+    assert record["stage"] == "solve" and record["method"] == "clamped" and record["step"] in (4, 5), record
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # train.main put the default back
+
+
+def test_sigterm_stops_the_real_entry_point(workspace, tmp_path):
+    """train.py in a subprocess, signalled while it solves: exit 143, one line, the run recorded."""
+    run_dir = tmp_path / "run"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    argv = [sys.executable, str(ROOT / "train.py"), "--no-progress", "--config", str(workspace / "lq.yaml")]
+    argv += ["--run-dir", str(run_dir), "problem.horizon=20", "problem.dt=0.002"]  # 10,000 steps: 15 s of solve
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path)
+    try:
+        deadline = time.monotonic() + 60
+        while not (run_dir / "config.yaml").exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 143 and "Traceback" not in err, err
+    assert "error: interrupted (SIGTERM) in stage " in _one_error_line(err)
+    assert _interrupted_record(run_dir, signal.SIGTERM)["stage"] in ("setup", "solve")
+
+
+def test_interrupted_sweep_records_its_rows(workspace, monkeypatch):
+    """Ctrl-C in a sweep's second run: exit 130, one line naming the sweep folder, sweep.json "interrupted" with
+    the first run ok, the second interrupted, the third not run."""
+    from torchgc.experiment import runner, sweep
+
+    monkeypatch.chdir(workspace)
+    calls = []
+
+    def second_interrupted(cfg, run_dir, progress=True):
+        calls.append(run_dir)
+        if len(calls) == 2:
+            monkeypatch.setattr(runner, "solve_config", _raise_keyboard_interrupt)
+        return runner.run(cfg, run_dir, progress)
+
+    monkeypatch.setattr(runner, "solve_config", runner.solve_config)  # restored after the test
+    monkeypatch.setattr(sweep, "run", second_interrupted)
+    sweep_dir = workspace / "interrupted-sweep"
+    argv = [
+        "--config",
+        str(workspace / "lq.yaml"),
+        "--run-dir",
+        str(sweep_dir),
+        "--sweep",
+        "solver.ridge=1e-10,1e-9,1e-8",
+    ]
+    monkeypatch.setattr(sweep, "ray_available", lambda: False)
+    rc, err = _train(argv)
+    assert rc == 130 and str(sweep_dir) in _one_error_line(err) and "in stage solve" in err
+    summary = json.loads((sweep_dir / "sweep.json").read_text())
+    assert summary["status"] == "interrupted"
+    assert [r["status"] for r in summary["rows"]] == ["ok", "interrupted", "not run"]
+    assert "interrupted" in (sweep_dir / "sweep.md").read_text()
+
+
+def _raise_keyboard_interrupt(*args, **kwargs):
+    raise KeyboardInterrupt

@@ -4,7 +4,9 @@ Run directory contents: config.yaml (resolved), metrics.json, the tensorboard ev
 (``torchgc.load_policy``), policy.pt2 (and policy.onnx), and one PNG per figure. The config is validated
 before the directory is created (validate.py); a run that fails later keeps config.yaml, the events file
 and metrics.json with status "failed" and its error (method, step, time, cause), and no policy file: those
-are written last. metrics.json is strict JSON (a non-finite number is null).
+are written last. A run stopped by SIGINT or SIGTERM (``Interrupted``; train.py turns SIGTERM into it)
+likewise keeps metrics.json, with status "interrupted", the stage, method, step and seconds reached, and no
+policy file. metrics.json is strict JSON (a non-finite number is null).
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from __future__ import annotations
 import datetime
 import json
 import math
+import signal
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -38,6 +41,7 @@ from .validate import validate
 
 __all__ = [
     "run",
+    "Interrupted",
     "RunState",
     "STAGES",
     "solve_stage",
@@ -62,12 +66,23 @@ def new_run_dir(cfg: DictConfig, root: str | Path = "runs", kind: str = "") -> P
     return path
 
 
-def _solve(cfg: DictConfig, problem, basis, points, progress: bool, writer=None) -> Solution:
+class Interrupted(KeyboardInterrupt):
+    """A run stopped by a signal: SIGTERM as an exception (train.py's handler raises it; SIGINT is Python's own
+    KeyboardInterrupt). ``run`` adds ``record``, what metrics.json says about it, and ``run_dir``."""
+
+    def __init__(self, signum: int = signal.SIGTERM):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _solve(cfg: DictConfig, problem, basis, points, progress: bool, writer=None, state=None) -> Solution:
     bar = tqdm(total=problem.n_steps + 1, desc=f"{cfg.solver.method} backward pass", disable=not progress, leave=False)
 
     def callback(n: int, info: dict[str, float]) -> None:
         bar.update(1)
         bar.set_postfix(residual=f"{info['residual']:.2e}", refresh=False)
+        if state is not None:  # the step an interrupt reports
+            state.step = n
         if writer is not None:
             for key, value in info.items():
                 writer.add_scalar(f"fit/{key}", value, n)
@@ -169,6 +184,27 @@ def _fail(run_dir: Path, metrics: dict[str, Any], method: str, e: Exception) -> 
     _write_json(run_dir / "metrics.json", metrics)
 
 
+def _interrupted(state: RunState, e: KeyboardInterrupt) -> dict[str, Any]:
+    """Record an interrupted run like a failed one: metrics.json with status "interrupted" and where it stopped
+    (stage, method, step when known, seconds since the start, signal); no policy file."""
+    signum = getattr(e, "signum", signal.SIGINT)
+    record = {
+        "signal": signal.Signals(signum).name,
+        "stage": state.stage,
+        "method": state.method,
+        "step": state.step,
+        "seconds": time.perf_counter() - state.begin,
+    }
+    metrics = state.metrics
+    metrics.update(status="interrupted", interrupted=record)
+    metrics.pop("exports", None)
+    run_dir = Path(state.ctx.run_dir)
+    for name in _POLICY_FILES:
+        (run_dir / name).unlink(missing_ok=True)
+    _write_json(run_dir / "metrics.json", metrics)
+    return record
+
+
 @dataclass
 class RunState:
     """What the stages of a run share: the context the methods and figures see, the basis and points of the
@@ -181,6 +217,8 @@ class RunState:
     progress: bool
     begin: float
     method: str
+    stage: str = ""
+    step: int | None = None
 
 
 def solve_stage(state: RunState) -> None:
@@ -188,7 +226,7 @@ def solve_stage(state: RunState) -> None:
     ctx.results under the scheme's method, e.g. gradient_collocation)."""
     ctx, cfg = state.ctx, state.ctx.cfg
     problem = ctx.problem
-    solution = ctx.solution = _solve(cfg, problem, state.basis, state.points, state.progress, ctx.writer)
+    solution = ctx.solution = _solve(cfg, problem, state.basis, state.points, state.progress, ctx.writer, state)
     ev = evaluate(problem, solution.policy, ctx.starts, ctx.samples, ctx.seed)
     _check_rollout(state.method, problem, ev, _EXTRAPOLATION)
     ctx.results[own_method(cfg)] = MethodResult(
@@ -374,23 +412,27 @@ def run(cfg: DictConfig, run_dir: str | Path, progress: bool = True) -> dict[str
     torch.set_num_threads(cfg.threads)
     checked = validate(cfg)
     ctx = checked.context
-    run_dir.mkdir(parents=True, exist_ok=True)
-    OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)
-
-    writer = ctx.writer = SummaryWriter(str(run_dir))
-    ctx.run_dir = run_dir
-    writer.add_text("config", "```yaml\n" + OmegaConf.to_yaml(cfg, resolve=True) + "```")
     metrics: dict[str, Any] = {"name": cfg.name, "system": cfg.problem.system, "status": "ok", "methods": {}}
-    state = RunState(ctx, checked.basis, checked.points, metrics, progress, begin, cfg.solver.method)
+    state = RunState(ctx, checked.basis, checked.points, metrics, progress, begin, cfg.solver.method, "setup")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    ctx.run_dir = run_dir
     try:
-        for _, stage in STAGES:
-            stage(state)
-        return metrics
-    except Exception as e:
-        _fail(run_dir, metrics, state.method, e)
+        OmegaConf.save(cfg, run_dir / "config.yaml", resolve=True)
+        writer = ctx.writer = SummaryWriter(str(run_dir))
+        try:
+            writer.add_text("config", "```yaml\n" + OmegaConf.to_yaml(cfg, resolve=True) + "```")
+            for name, stage in STAGES:
+                state.stage, state.step = name, None
+                stage(state)
+            return metrics
+        except Exception as e:
+            _fail(run_dir, metrics, state.method, e)
+            raise
+        finally:
+            writer.close()
+    except KeyboardInterrupt as e:  # SIGINT, or SIGTERM as Interrupted
+        e.record, e.run_dir = _interrupted(state, e), run_dir
         raise
-    finally:
-        writer.close()
 
 
 def _flatten(tree: Any, prefix: str = "") -> dict[str, Any]:
@@ -425,6 +467,8 @@ def reevaluate(run_dir: str | Path) -> tuple[float, float]:
     """
     run_dir = Path(run_dir)
     cfg, recorded = _read_run(run_dir)
+    if recorded.get("status") == "interrupted":
+        raise ConfigError(f"{run_dir}: the run was interrupted; it has no policy to evaluate")
     if recorded.get("status") != "ok":
         error = recorded.get("error") or {}
         raise ConfigError(

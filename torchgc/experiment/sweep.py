@@ -11,7 +11,9 @@ whole config) against its average rewards in one HParams table.
 Every combination's config is loaded and checked before any run starts, and before the sweep directory is
 made: a bad value or key stops the sweep with one ConfigError naming the combination and the key. A run that
 raises (a divergence, a value only the solver rejects) is a ``failed`` row with its error; the other runs go
-on.
+on. An interrupt (SIGINT, or SIGTERM via train.py) stops the sweep: sweep.json and sweep.md are written with
+status "interrupted" and a row per run as its metrics.json left it (ok, failed, interrupted or "not run"),
+and the interrupt is raised again.
 
 Parallelism (``map_runs``): each run is a Ray task that declares ``threads`` CPUs (the config key) and runs
 with that many torch threads, so tasks never oversubscribe the cores. Ray starts a local instance on this
@@ -270,17 +272,43 @@ def sweep(
         for i, (combo, cfg) in enumerate(zip(combos, configs))
     ]
     engine = "ray" if len(jobs) > 1 and use_ray is not False and ray_available() else "serial"
-    rows = map_runs(_run_one, jobs, use_ray, [int(j["config"].threads) for j in jobs], address)
     summary = {
         "config": str(config),
         "overrides": list(overrides),
         "sweep": list(specs),
         "engine": engine,
         "sweep_dir": str(sweep_dir),
-        "rows": rows,
+        "status": "finished",
     }
+    try:
+        summary["rows"] = map_runs(_run_one, jobs, use_ray, [int(j["config"].threads) for j in jobs], address)
+    except KeyboardInterrupt as e:  # what each run's directory says, then the interrupt goes on
+        summary.update(status="interrupted", rows=[_row_on_disk(job) for job in jobs])
+        write_summary(sweep_dir, summary)
+        done = sum(r["status"] != "not run" for r in summary["rows"])
+        e.record, e.run_dir = getattr(e, "record", None) or {"runs_started": done}, sweep_dir
+        raise
     write_summary(sweep_dir, summary)
     return summary
+
+
+def _row_on_disk(job: dict[str, Any]) -> dict[str, Any]:
+    """A run's row from its metrics.json (an interrupted sweep's rows): its status, error and figures, or
+    status "not run" when it has none."""
+    row = {k: job[k] for k in ("index", "overrides", "run_dir")}
+    try:
+        metrics = json.loads((Path(job["run_dir"]) / "metrics.json").read_text())
+    except (OSError, ValueError):
+        return {**row, "status": "not run", "error": None}
+    status = metrics.get("status")
+    if status == "ok":
+        return {**row, **_row_metrics(metrics), "status": "ok", "error": None}
+    detail = metrics.get("error") or metrics.get("interrupted") or {}
+    return {
+        **row,
+        "status": str(status),
+        "error": detail.get("cause") or (f"stopped in stage {detail.get('stage')}" if detail else None),
+    }
 
 
 def _number(x: float | None) -> str:
@@ -307,7 +335,10 @@ def write_summary(sweep_dir: str | Path, summary: dict[str, Any]) -> None:
     lines = [
         f"# Sweep of {summary['config']}" + (f" with {' '.join(summary['overrides'])}" if summary["overrides"] else ""),
         "",
-        f"{len(rows)} runs ({summary['engine']}): " + " x ".join(f"`{s}`" for s in summary["sweep"]),
+        f"{len(rows)} runs ({summary['engine']}"
+        + (", interrupted" if summary.get("status") == "interrupted" else "")
+        + "): "
+        + " x ".join(f"`{s}`" for s in summary["sweep"]),
         "",
         *map(_table_row, table),
     ]
