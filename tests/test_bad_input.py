@@ -111,6 +111,7 @@ FILES = {
     "pm_alpha.yaml": _with(POINT_MASS, ("problem", "obstacles", 0, "alpha"), -1.0),
     "pm_multiple.yaml": _with(POINT_MASS, ("problem", "obstacles", 0, "spacing"), 0.3),
     "pm_goal.yaml": _with(POINT_MASS, ("problem", "goal"), [3.0, 0.0, 0.0]),
+    "pm_bumps.yaml": _with(POINT_MASS, ("problem", "obstacles", 0, "spacing"), 1e-9),
 }
 
 
@@ -246,6 +247,21 @@ CONFIG_CASES = [
     ("pendulum.yaml", ["problem.length=-1"], "problem.length"),
     ("pendulum.yaml", ["problem.control_cost=-1"], "problem.control_cost"),
     ("pendulum.yaml", ["problem.angle_weight=-1"], "problem.angle_weight"),
+    # bounds before work (bounds.py): the estimate from the config's sizes, nothing allocated
+    ("lq.yaml", ["problem.horizon=1e12"], "'problem.horizon', 'problem.dt': 1e+12 / 0.02 = 5e+13 steps, more than"),
+    ("lq.yaml", ["problem.dt=1e-300"], "max_steps"),
+    ("lq.yaml", ["solver.centres.grid=[100000,100000]"], "'solver.centres.grid': the solve's design"),
+    ("lq.yaml", ["evaluation.samples=1000000000"], "'evaluation.samples'"),
+    ("lq.yaml", ["max_memory_gb=1e-6"], "more than max_memory_gb = 1e-06"),
+    ("lq.yaml", ["max_memory_gb=-1"], "'max_memory_gb'"),
+    ("lq.yaml", ["max_steps=0"], "'max_steps'"),
+    ("pm.yaml", ["methods.grid_dp.n=[100000,100000]"], "'methods.grid_dp.n'"),
+    ("pm_bumps.yaml", [], "'problem.obstacles[0].spacing'"),
+    # degenerate geometry
+    ("lq.yaml", ["solver.centres.high=[-2.0,2.0]"], "'solver.centres.high[0]': must be above"),
+    ("lq.yaml", ["solver.centres.low=[-2.0,3.0]"], "'solver.centres.high[1]'"),
+    ("lq.yaml", ["evaluation.starts.high=[1.0,-1.0]"], "'evaluation.starts.high[1]'"),
+    ("lq.yaml", ["solver.method=rusanov", "solver.centres.grid=[1,5]"], "centres.grid': solver.method 'rusanov'"),
 ]
 
 
@@ -314,6 +330,7 @@ SOLVE_FAILURES = [
             "problem.Qf=[[0.0,0.0],[0.0,1.0]]",
             "evaluation.starts.low=[1.7e308,0.0]",
             "evaluation.starts.high=[1.7e308,0.0]",
+            "evaluation.starts.grid=[1,1]",  # one start: a box of zero extent with more is refused
         ],
         1,
         "non-finite",

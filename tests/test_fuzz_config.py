@@ -115,27 +115,6 @@ def _not_matrix(v) -> bool:
 
 KNOWN = [
     (
-        r"solver\.(centres|collocation_points)\.grid(\[\d+\])?",
-        lambda old, v: v == 1 or isinstance(v, list) and 1 in v,
-        "item 1: one centre or point per axis where the rows need two (the lax_friedrichs stencil, "
-        "neighbour_agreement) passes validate and is a ProblemShapeError/ValueError traceback from the solver",
-    ),
-    (
-        r"problem\.(horizon|dt)",
-        lambda old, v: isinstance(v, float) and (abs(v) > 1e6 or 0 < abs(v) < 1e-6),
-        "item 1: astronomically many steps",
-    ),
-    (
-        r"problem\.obstacles\[\d+\]\.spacing",
-        lambda old, v: isinstance(v, float) and 0 < abs(v) < 1e-6,
-        "item 1: astronomically many bumps",
-    ),
-    (
-        r"problem\.obstacles\[\d+\]\.(start|end)(\[\d+\])?",
-        lambda old, v: _huge(v),
-        "item 1: a line of 1e300 / spacing bumps (OverflowError: cannot convert float infinity to integer)",
-    ),
-    (
         r".*",
         lambda old, v: (
             isinstance(old, (list, type(None))) and isinstance(v, dict) or isinstance(old, dict) and isinstance(v, list)

@@ -150,6 +150,8 @@ class RunConfig:
     device: str = "cpu"
     dtype: str = "float64"
     threads: int = 1
+    max_memory_gb: Optional[float] = None  # noqa: UP045 -- the estimated allocation's cap (bounds.py); null: 0.8 x memory
+    max_steps: int = 10_000_000  # the most time steps (problem.horizon / problem.dt) a run may take
     problem: dict[str, Any] = MISSING
     solver: SolverConfig = field(default_factory=SolverConfig)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)

@@ -20,6 +20,7 @@ from .._structured import SchemaError
 from ..basis import MixtureBasis
 from ..problem import ProblemShapeError
 from ..systems import build_problem, system_config, system_module
+from .bounds import check_bounds
 from .build import basis_and_points, config_grid, solver_problem
 from .config import ConfigError, device, refine_settings, solver_options, torch_dtype
 from .context import RunContext
@@ -97,6 +98,7 @@ def validate(cfg: DictConfig) -> Validated:
             f"config key 'name': {cfg.name!r} is not a plain name (letters, digits, '.', '_', '-'; no '/'): "
             "it names the folder runs/<name>-<time>; pass a path with --run-dir instead"
         )
+    check_bounds(cfg)  # sizes, step count and geometry, before anything is built
     dtype, dev = torch_dtype(cfg), device(cfg)
     sys_cfg, problem = _build(cfg, dtype, dev)
     d = problem.state_dim
