@@ -257,6 +257,18 @@ CONFIG_CASES = [
     ("lq.yaml", ["max_steps=0"], "'max_steps'"),
     ("pm.yaml", ["methods.grid_dp.n=[100000,100000]"], "'methods.grid_dp.n'"),
     ("pm_bumps.yaml", [], "'problem.obstacles[0].spacing'"),
+    # containers of the wrong kind: what the key expects, never OmegaConf's merge error
+    ("lq.yaml", ["solver=abc"], "config key 'solver': expects a mapping of SolverConfig keys, got 'abc'"),
+    ("lq.yaml", ["export=1"], "config key 'export': expects a mapping"),
+    ("lq.yaml", ["evaluation.starts=[1]"], "config key 'evaluation.starts': expects a mapping"),
+    ("lq.yaml", ["solver.precision=1.0"], "config key 'solver.precision': expects a list of lists of numbers"),
+    ("lq.yaml", ["methods=[]"], "config key 'methods': expects a mapping, got a list"),
+    ("lq.yaml", ["problem.system={a: 1}"], "config key 'problem.system': expects a system name"),
+    ("lq.yaml", ["problem.A=[0,1]"], "config key 'problem.A[0]': expects a list of numbers"),
+    ("lq.yaml", ["problem.A=[[0,1]]"], "'problem.A': must be square"),
+    ("lq.yaml", ["solver.resolutions=[[3]]"], "config key 'solver.resolutions[0]': expects a whole number"),
+    ("lq.yaml", ["solver.reward_smoothing=[[0.1]]"], "config key 'solver.reward_smoothing[0]': expects a number"),
+    ("lq.yaml", ["solver.centres.grid={a: 1}"], "config key 'solver.centres.grid': expects a list of whole numbers"),
     # degenerate geometry
     ("lq.yaml", ["solver.centres.high=[-2.0,2.0]"], "'solver.centres.high[0]': must be above"),
     ("lq.yaml", ["solver.centres.low=[-2.0,3.0]"], "'solver.centres.high[1]'"),

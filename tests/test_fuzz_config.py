@@ -68,8 +68,8 @@ def _tiny(cfg: dict) -> dict:
     s["centres"]["grid"] = [3] * len(s["centres"]["grid"])
     if s.get("collocation_points"):
         s["collocation_points"]["grid"] = [2] * len(s["collocation_points"]["grid"])
-    if s.get("sweep"):
-        s["sweep"] = [3]
+    if s.get("resolutions"):
+        s["resolutions"] = [3]
     e["starts"]["grid"] = [min(g, 2) for g in e["starts"]["grid"]]
     e["samples"] = 2
     cfg["threads"] = 1
@@ -114,48 +114,6 @@ def _not_matrix(v) -> bool:
 
 
 KNOWN = [
-    (
-        r".*",
-        lambda old, v: (
-            isinstance(old, (list, type(None))) and isinstance(v, dict) or isinstance(old, dict) and isinstance(v, list)
-        ),
-        "item 6: a mapping where a list was (or a null list, problem.C = {}), or a list where a mapping was "
-        "(methods = []): config.load_config and _structured.to_dataclass let OmegaConf's 'TypeError: Cannot "
-        "merge incompatible container types' out",
-    ),
-    (
-        r"solver|evaluation|export|solver\.(centres|collocation_points)|evaluation\.starts",
-        lambda old, v: not isinstance(v, dict),
-        "item 6: a schema block set to a non-mapping is 'config: Merge error: str is not a subclass of "
-        "ExportConfig', naming no key (config._key_error)",
-    ),
-    (
-        r"solver\.precision(\[\d+\])?",
-        lambda old, v: _not_matrix([v] if isinstance(old, list) and old and not isinstance(old[0], list) else v),
-        "item 6: a precision that is not a list of rows is 'config: Invalid value assigned: float is not a "
-        "ListConfig, ...', naming no key",
-    ),
-    (
-        r"problem\.system",
-        lambda old, v: not isinstance(v, str),
-        "item 6: a mapping or list as problem.system is 'TypeError: unhashable type' (validate/systems lookup)",
-    ),
-    (
-        r"solver\.reward_smoothing(\[\d+\])?",
-        lambda old, v: (
-            isinstance(v, list)
-            and any(isinstance(x, (list, dict)) for x in v)
-            or not isinstance(old, (list, type(None)))
-            and isinstance(v, (list, dict))
-        ),
-        "item 6: a nested list in solver.reward_smoothing passes the schema's list[float] and is a TypeError in "
-        "rewards.smoothed (via build.solver_problem)",
-    ),
-    (
-        r"solver\.sweep(\[\d+\])?",
-        lambda old, v: v is not None and not isinstance(v, int),
-        "item 6: solver.sweep=[[3]] passes the schema and is a TypeError in validate._check_sweep",
-    ),
     (
         r"solver\.\w+",
         lambda old, v: _huge(v),

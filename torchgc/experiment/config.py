@@ -28,6 +28,7 @@ import yaml
 from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from .._structured import SchemaError, check_shape
 from ..baselines.ilqr import ILQRSettings
 from ..characteristics import CharacteristicsSettings
 from ..fit import FitOptions
@@ -165,6 +166,17 @@ def _key_error(e: OmegaConfBaseException) -> ConfigError:
     return ConfigError(f"config key {key!r}: {msg}" if key else f"config: {msg}")
 
 
+def _check_layer(layer: DictConfig | dict, schema: type = None, key: str = "") -> None:
+    """A layer (a file, an override) checked against the schema's container shapes before it is merged: a
+    mapping where a list or a number belongs, or the reverse, is a ConfigError naming the full key and what it
+    expects, never OmegaConf's merge error."""
+    value = OmegaConf.to_container(layer, resolve=False) if isinstance(layer, (DictConfig, ListConfig)) else layer
+    try:
+        check_shape(value, schema or RunConfig, key)
+    except SchemaError as e:
+        raise ConfigError(f"config key {e.key!r}: {e.message}") from None
+
+
 def _read_with_parents(path: Path, seen: tuple[Path, ...] = ()) -> list[DictConfig]:
     """The YAML at ``path`` preceded by the file its ``extends:`` key names (relative to it), recursively."""
     if path.is_dir():
@@ -230,6 +242,8 @@ def load_config(path: str | Path | None, overrides: list[str] = (), base: DictCo
             layers.append(base)
         if path is not None:
             layers += _read_with_parents(Path(path))
+        for layer in layers[1:]:
+            _check_layer(layer)
         cfg = OmegaConf.merge(*layers)
         for item in overrides:
             key = item.split("=", 1)[0].strip()
@@ -237,7 +251,9 @@ def load_config(path: str | Path | None, overrides: list[str] = (), base: DictCo
                 if _empties_a_mapping(cfg, key, item.split("=", 1)[1]):
                     OmegaConf.update(cfg, key, {}, merge=False)
                     continue
-                cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([item]))
+                layer = OmegaConf.from_dotlist([item])
+                _check_layer(layer)
+                cfg = OmegaConf.merge(cfg, layer)
             except yaml.YAMLError as e:
                 problem = getattr(e, "problem", None) or str(e).splitlines()[0]
                 raise ConfigError(f"config key {key!r}: the override's value is not valid YAML ({problem})") from None
@@ -254,6 +270,11 @@ def load_config(path: str | Path | None, overrides: list[str] = (), base: DictCo
         raise ConfigError(f"config key 'problem': must be a mapping (system: ..., and its keys), got {cfg.problem!r}")
     if "system" not in cfg.problem:
         raise ConfigError("config key 'problem.system' is missing: name a system (see torchgc.systems.SYSTEMS)")
+    if not isinstance(cfg.problem.system, str):
+        raise ConfigError(
+            f"config key 'problem.system': expects a system name (a string, see torchgc.systems.SYSTEMS), got "
+            f"{OmegaConf.to_container(cfg.problem)['system']!r}"
+        )
     if cfg.dtype not in ("float32", "float64"):
         raise ConfigError(f"config key 'dtype': must be float32 or float64, got {cfg.dtype!r}")
     try:
@@ -286,6 +307,7 @@ def _typed_solver(solver: DictConfig) -> DictConfig:
                 f"config key 'solver.{key}': solver.method {method!r} does not read it (its options: "
                 f"{', '.join(options)}).{hint}"
             )
+    _check_layer(solver, schema, "solver")
     try:
         return OmegaConf.merge(OmegaConf.structured(schema), OmegaConf.to_container(solver))
     except OmegaConfBaseException as e:

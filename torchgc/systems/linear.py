@@ -41,6 +41,8 @@ def matrices(config: Config, dtype=torch.float64, device="cpu") -> dict[str, tor
     f = dict(dtype=dtype, device=device)
     A = matrix("problem.A", config.A, **f)
     d = A.shape[0]
+    if A.shape != (d, d):  # its rows set the state dimension d
+        raise ValueError(f"problem.A must be square (d x d, d the state dimension), got shape {tuple(A.shape)}")
     A = matrix("problem.A", config.A, (d, d), **f)
     B = matrix("problem.B", config.B, (d, None), **f)
     m = B.shape[1]
