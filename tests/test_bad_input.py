@@ -269,6 +269,15 @@ CONFIG_CASES = [
     ("lq.yaml", ["solver.resolutions=[[3]]"], "config key 'solver.resolutions[0]': expects a whole number"),
     ("lq.yaml", ["solver.reward_smoothing=[[0.1]]"], "config key 'solver.reward_smoothing[0]': expects a number"),
     ("lq.yaml", ["solver.centres.grid={a: 1}"], "config key 'solver.centres.grid': expects a list of whole numbers"),
+    # ranges written at the settings' definitions (ranged): signs, sizes, whole numbers
+    ("lq.yaml", ["solver.hessian_clamp=-1"], "'solver.hessian_clamp': ClampedOptions: hessian_clamp must be"),
+    ("lq.yaml", ["solver.jacobian_weight=1e300"], "'solver.jacobian_weight'"),
+    ("lq.yaml", ["solver.method=rusanov", "solver.refinement=0"], "'solver.refinement'"),
+    ("lq.yaml", ["seed=-1"], "config key 'seed': must be a whole number >= 0"),
+    ("lq.yaml", ["threads=0"], "config key 'threads'"),
+    ("lq.yaml", ["evaluation.seed=-3"], "config key 'evaluation.seed'"),
+    ("lq.yaml", ["evaluation.samples=0"], "config key 'evaluation.samples'"),
+    ("lq.yaml", ["solver.centres.low=[-1e300,-2.0]"], "config key 'solver.centres': linear: state_reward"),
     # degenerate geometry
     ("lq.yaml", ["solver.centres.high=[-2.0,2.0]"], "'solver.centres.high[0]': must be above"),
     ("lq.yaml", ["solver.centres.low=[-2.0,3.0]"], "'solver.centres.high[1]'"),

@@ -12,7 +12,57 @@ from typing import Any
 import torch
 from torch import Tensor
 
-__all__ = ["matrix", "vector", "scalar"]
+__all__ = ["matrix", "vector", "scalar", "ranged", "range_error", "check_ranges"]
+
+# The cap on a weight's size: its square (the normal matrix) must stay a float, with room (1e300 overflows).
+MAX_WEIGHT = 1e12
+
+
+def ranged(
+    default: Any,
+    low: float | None = None,
+    strict: bool = True,
+    high: float | None = None,
+    optional: bool = False,
+    integer: bool = False,
+) -> Any:
+    """A dataclass field with its range as metadata, written once at the setting's definition: a finite number
+    above ``low`` (at least, unless ``strict``; None: any), at most ``high``, a whole number where ``integer``,
+    or None where ``optional``. ``check_ranges`` (an options class's ``__post_init__``, the config's loader)
+    reads it."""
+    import dataclasses
+
+    rule = {"low": low, "strict": strict, "high": high, "optional": optional, "integer": integer}
+    return dataclasses.field(default=default, metadata={"range": rule})
+
+
+def range_error(value: Any, low=None, strict=True, high=None, optional=False, integer=False) -> str | None:
+    """What is wrong with ``value`` under a ``ranged`` rule ("must be a finite number > 0, got -1"), or None."""
+    if optional and value is None:
+        return None
+    kind = "a whole number" if integer else "a finite number"
+    bad = isinstance(value, bool) or not isinstance(value, int if integer else (int, float))
+    bad = bad or not math.isfinite(value)
+    if not bad and low is not None:
+        bad = value <= low if strict else value < low
+    if bad or (high is not None and value > high):
+        bounds = [] if low is None else [f"{'>' if strict else '>='} {low:g}"]
+        bounds += [] if high is None else [f"<= {high:g}"]
+        want = " ".join([kind, " and ".join(bounds), "or None" if optional else ""]).split()
+        return f"must be {' '.join(want)}, got {value!r}"
+    return None
+
+
+def check_ranges(obj: Any) -> None:
+    """ValueError "<Class>: <field> must be ..." for the first field of dataclass instance ``obj`` outside its
+    ``ranged`` rule."""
+    import dataclasses
+
+    for f in dataclasses.fields(obj):
+        rule = f.metadata.get("range")
+        message = None if rule is None else range_error(getattr(obj, f.name), **rule)
+        if message is not None:
+            raise ValueError(f"{type(obj).__name__}: {f.name} {message}")
 
 
 def _shape_text(shape: tuple[int | None, ...]) -> str:

@@ -19,11 +19,12 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from ._checks import MAX_WEIGHT, check_ranges, ranged
 from ._rounding import drop_negligible_, drop_negligible_gram_
 from .linear_solvers import SparseRidgeSolver
 from .sparse import quiet_csr
 
-__all__ = ["DivergenceError", "FitOptions", "check_number", "FixedMatrix", "Design"]
+__all__ = ["DivergenceError", "FitOptions", "check_number", "ranged", "MAX_WEIGHT", "FixedMatrix", "Design"]
 
 
 class DivergenceError(RuntimeError):
@@ -64,19 +65,18 @@ def check_number(
 
 @dataclass(frozen=True)
 class FitOptions:
-    """What the backward loop and every fit read; each scheme's options dataclass adds its own fields."""
+    """What the backward loop and every fit read; each scheme's options dataclass adds its own fields. Each
+    numeric field's range is written at its definition (``ranged``) and checked here for every subclass."""
 
-    ridge: float = 1e-12
+    ridge: float = ranged(1e-12, 0.0, strict=False, high=1.0)
     """Tikhonov regularisation of each fit, relative to the largest eigenvalue of the normal matrix"""
-    max_growth: float = 1e6
+    max_growth: float = ranged(1e6, 1.0)
     """divergence when the weight norm exceeds this multiple of the larger norm of the first two fits"""
-    max_residual: float = 0.9
+    max_residual: float = ranged(0.9, 0.0)
     """a failed fit when the relative residual of its target rows exceeds this"""
 
     def __post_init__(self) -> None:
-        check_number(self, "ridge", 0.0, strict=False)
-        check_number(self, "max_growth", 1.0)
-        check_number(self, "max_residual", 0.0)
+        check_ranges(self)
 
 
 # Below this many right-hand-side columns a dense FixedMatrix is applied from its transpose (FixedMatrix).

@@ -38,7 +38,7 @@ from torch import Tensor
 from . import sparse
 from .basis import MixtureBasis
 from .derivatives import distinct_derivatives, jet
-from .fit import Design, DivergenceError, FitOptions, FixedMatrix, check_number
+from .fit import MAX_WEIGHT, Design, DivergenceError, FitOptions, FixedMatrix, ranged
 from .hjb import HamiltonianGradient, HJBTerms, RewardJets, clamp_hessian
 from .linear_solvers import LINEAR_SOLVERS, use_sparse
 from .numerical_hamiltonian import StencilHamiltonian, refined_grid
@@ -82,26 +82,21 @@ def substep_counts(numbers: Tensor, cfl: float, n: int, dt: float, method: str, 
 class ClampedOptions(FitOptions):
     """The clamped scheme's options (and FitOptions')."""
 
-    jacobian_weight: float = 0.5
+    jacobian_weight: float = ranged(0.5, 0.0, high=MAX_WEIGHT)
     """weight of the Jacobian rows against the value rows"""
-    curvature_weight: float = 0.15
+    curvature_weight: float = ranged(0.15, 0.0, strict=False, high=MAX_WEIGHT)
     """weight of the rows that pull the fitted field's second derivatives to 0 (0: none)"""
-    agreement_weight: float = 0.02
+    agreement_weight: float = ranged(0.02, 0.0, strict=False, high=MAX_WEIGHT)
     """weight of the rows that pull neighbouring local models together at their midpoints (0: none)"""
-    hessian_clamp: float | None = 5.0
+    hessian_clamp: float | None = ranged(5.0, 0.0, strict=False, optional=True)
     """upper bound on the eigenvalues of the target value Hessian (hjb.clamp_hessian; None: no clamp)"""
-    cfl: float = 1.0
+    cfl: float = ranged(1.0, 0.0, high=1.0)
     """the largest stiffness number dt max rho(J_f) of one sub-step, in (0, 1]; a step above it is sub-stepped"""
     linear_solver: str = "auto"
     """dense (Cholesky of the normal matrix), sparse (a sparse Cholesky; a truncated basis), or auto"""
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        check_number(self, "jacobian_weight", 0.0)
-        check_number(self, "curvature_weight", 0.0, strict=False)
-        check_number(self, "agreement_weight", 0.0, strict=False)
-        check_number(self, "hessian_clamp", None, optional=True)
-        check_number(self, "cfl", 0.0, high=1.0)
         if self.linear_solver not in LINEAR_SOLVERS:
             raise ValueError(
                 f"ClampedOptions: linear_solver must be one of {', '.join(LINEAR_SOLVERS)}, got {self.linear_solver!r}"
@@ -313,19 +308,12 @@ def spectral_radius(J: Tensor) -> Tensor:
 class RusanovOptions(FitOptions):
     """The Rusanov scheme's options (and FitOptions')."""
 
-    agreement_weight: float = 0.02
+    agreement_weight: float = ranged(0.02, 0.0, strict=False, high=MAX_WEIGHT)
     """weight of the rows that pull neighbouring local models together at their midpoints (0: none)"""
-    refinement: int = 2
+    refinement: int = ranged(2, 1, strict=False, integer=True)
     """value rows per centre spacing and axis: the stencil spacing is the collocation spacing / refinement"""
-    cfl: float = 1.0
+    cfl: float = ranged(1.0, 0.0, high=1.0)
     """the largest CFL number dt sum_j alpha_j / delta_j of one sub-step, in (0, 1]; a larger step is sub-stepped"""
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        check_number(self, "agreement_weight", 0.0, strict=False)
-        check_number(self, "cfl", 0.0, high=1.0)
-        if isinstance(self.refinement, bool) or not isinstance(self.refinement, int) or self.refinement < 1:
-            raise ValueError(f"RusanovOptions: refinement must be an integer >= 1, got {self.refinement!r}")
 
 
 class RusanovScheme:

@@ -33,7 +33,7 @@ from torch import Tensor
 from ._rounding import drop_negligible_
 from .basis import MixtureBasis
 from .derivatives import jet
-from .fit import Design, FitOptions, check_number
+from .fit import MAX_WEIGHT, Design, FitOptions, ranged
 from .hjb import HJBTerms, clamp_hessian
 from .policy import ValuePolicy
 from .problem import Problem
@@ -50,30 +50,20 @@ __all__ = [
 class ValueCollocationOptions(FitOptions):
     """The value_collocation scheme's options (and FitOptions')."""
 
-    curvature_weight: float = 0.15
+    curvature_weight: float = ranged(0.15, 0.0, strict=False, high=MAX_WEIGHT)
     """weight of the rows that pull the fitted value's third derivatives to 0 (0: none)"""
-    agreement_weight: float = 0.02
+    agreement_weight: float = ranged(0.02, 0.0, strict=False, high=MAX_WEIGHT)
     """weight of the rows that pull neighbouring local models together at their midpoints (0: none)"""
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        check_number(self, "curvature_weight", 0.0, strict=False)
-        check_number(self, "agreement_weight", 0.0, strict=False)
 
 
 @dataclass(frozen=True)
 class ValueCollocationDerivativesOptions(ValueCollocationOptions):
     """The value_collocation_derivatives scheme's options (and ValueCollocationOptions')."""
 
-    jacobian_weight: float = 0.5
+    jacobian_weight: float = ranged(0.5, 0.0, high=MAX_WEIGHT)
     """weight of the Hessian rows against the value and gradient rows"""
-    hessian_clamp: float | None = 5.0
+    hessian_clamp: float | None = ranged(5.0, 0.0, strict=False, optional=True)
     """upper bound on the eigenvalues of the target value Hessian (hjb.clamp_hessian; None: no clamp)"""
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        check_number(self, "jacobian_weight", 0.0)
-        check_number(self, "hessian_clamp", None, optional=True)
 
 
 def _unique_triples(d: int) -> Tensor:

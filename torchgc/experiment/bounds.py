@@ -69,13 +69,9 @@ def _gb(n_bytes: float) -> str:
 def check_bounds(cfg: DictConfig) -> None:
     """ConfigError for a degenerate geometry, too many steps, or an estimated allocation above max_memory_gb."""
     c = OmegaConf.to_container(cfg, resolve=True)
-    limit = c.get("max_memory_gb")
+    limit = c.get("max_memory_gb")  # both in range: load_config checked them
     limit_gb = default_memory_gb() if limit is None else limit
-    if not isinstance(limit_gb, (int, float)) or isinstance(limit_gb, bool) or not limit_gb > 0:
-        raise ConfigError(f"config key 'max_memory_gb': must be a number > 0 (or null: 0.8 x memory), got {limit!r}")
     max_steps = c.get("max_steps")
-    if type(max_steps) is not int or max_steps < 1:
-        raise ConfigError(f"config key 'max_steps': must be a whole number >= 1, got {max_steps!r}")
     s, p, e = c["solver"], c["problem"], c["evaluation"]
     _check_box("solver.centres", s.get("centres"), strict=True)
     _check_box("solver.collocation_points", s.get("collocation_points"), strict=True)

@@ -28,6 +28,7 @@ import yaml
 from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from .._checks import range_error, ranged
 from .._structured import SchemaError, check_shape
 from ..baselines.ilqr import ILQRSettings
 from ..characteristics import CharacteristicsSettings
@@ -135,8 +136,8 @@ def solver_schema(method: str) -> type:
 @dataclass
 class EvaluationConfig:
     starts: GridConfig = MISSING
-    samples: int = 64
-    seed: int = 0
+    samples: int = ranged(64, 1, strict=False, integer=True)
+    seed: int = ranged(0, 0, strict=False, integer=True)
 
 
 @dataclass
@@ -147,12 +148,13 @@ class ExportConfig:
 @dataclass
 class RunConfig:
     name: str = "run"
-    seed: int = 0
+    seed: int = ranged(0, 0, strict=False, integer=True)
     device: str = "cpu"
     dtype: str = "float64"
-    threads: int = 1
-    max_memory_gb: Optional[float] = None  # noqa: UP045 -- the estimated allocation's cap (bounds.py); null: 0.8 x memory
-    max_steps: int = 10_000_000  # the most time steps (problem.horizon / problem.dt) a run may take
+    threads: int = ranged(1, 1, strict=False, integer=True)
+    # the estimated allocation's cap (bounds.py); null: 0.8 x this machine's memory
+    max_memory_gb: Optional[float] = ranged(None, 0.0, optional=True)  # noqa: UP045
+    max_steps: int = ranged(10_000_000, 1, strict=False, integer=True)  # the most steps horizon / dt
     problem: dict[str, Any] = MISSING
     solver: SolverConfig = field(default_factory=SolverConfig)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
@@ -285,9 +287,23 @@ def load_config(path: str | Path | None, overrides: list[str] = (), base: DictCo
         g = OmegaConf.select(cfg, key)
         if g is not None and not (len(g.low) == len(g.high) == len(g.grid)):
             raise ConfigError(f"config key {key!r}: low, high and grid must have the same length")
-    if cfg.threads < 1:
-        raise ConfigError(f"config key 'threads': must be >= 1, got {cfg.threads}")
+    _check_ranges(cfg)
     return cfg
+
+
+# The blocks whose numeric fields carry their ranges (``ranged``; the solver's are its scheme's options').
+_RANGED = {"": RunConfig, "evaluation.": EvaluationConfig}
+
+
+def _check_ranges(cfg: DictConfig) -> None:
+    """Every ``ranged`` field of the run's own blocks within its range; ConfigError naming the key."""
+    for prefix, schema in _RANGED.items():
+        for f in dataclasses.fields(schema):
+            rule = f.metadata.get("range")
+            key = f"{prefix}{f.name}"
+            message = None if rule is None else range_error(OmegaConf.select(cfg, key), **rule)
+            if message is not None:
+                raise ConfigError(f"config key {key!r}: {message}")
 
 
 def _typed_solver(solver: DictConfig) -> DictConfig:

@@ -115,6 +115,11 @@ def validate(cfg: DictConfig) -> Validated:
         problem.check(starts)
     except ProblemShapeError as e:
         raise ConfigError(f"config block 'problem': {e} (evaluated at evaluation.starts)") from None
+    try:  # the solve evaluates the problem at its collocation points: e.g. a box out to 1e300 overflows there
+        problem.check(points)
+    except ProblemShapeError as e:
+        key = "solver.collocation_points" if cfg.solver.collocation_points is not None else "solver.centres"
+        raise ConfigError(f"config key {key!r}: {e} (at its points: a box within the problem's range?)") from None
     solver_options(cfg.solver)  # the values of the scheme's options (load_config checked their names and types)
     refine = refine_settings(cfg.solver)
     if refine is not None and refine.policy == "gradient" and basis.degree != 1:
@@ -124,8 +129,6 @@ def validate(cfg: DictConfig) -> Validated:
         )
     solver_problem(cfg, problem)  # the reward filter's standard deviations fit the state dimension
     _check_resolutions(cfg, dtype, dev)
-    if cfg.evaluation.samples < 1:
-        raise ConfigError(f"config key 'evaluation.samples': must be >= 1, got {cfg.evaluation.samples}")
     if cfg.export.onnx and importlib.util.find_spec("onnxscript") is None:
         raise ConfigError("config key 'export.onnx': needs the onnx extra: pip install -e '.[onnx]'")
     ctx = RunContext(cfg, problem, sys_cfg, starts, cfg.evaluation.samples, cfg.evaluation.seed)
