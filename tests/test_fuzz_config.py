@@ -220,7 +220,6 @@ def _check(cfg: dict, folder: Path) -> None:
     policies = [n for n in ("policy.pt", "policy.pt2", "policy.onnx") if (run_dir / n).exists()]
     if rc == 0:
         metrics = json.loads((run_dir / "metrics.json").read_text())
-        # stderr may hold a progress bar: runner._sweep's ignores --no-progress (a phase-2 fix in runner.py)
         assert metrics["status"] == "ok" and "error" not in err and "Traceback" not in err, err
         return
     assert rc in (2, 3), f"exit {rc}: {err}"

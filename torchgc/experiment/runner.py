@@ -100,9 +100,9 @@ def _summaries(cfg: DictConfig, sys_cfg: Any, problem, result: MethodResult) -> 
         result.metrics.update(summarize(sys_cfg, problem, result.evaluation))
 
 
-def _resolutions(ctx: RunContext, dtype, dev) -> list[dict[str, Any]]:
+def _resolutions(ctx: RunContext, dtype, dev, progress: bool = True) -> list[dict[str, Any]]:
     rows = []
-    for n in tqdm(list(ctx.cfg.solver.resolutions), desc="resolutions"):
+    for n in tqdm(list(ctx.cfg.solver.resolutions), desc="resolutions", disable=not progress):
         basis, points = basis_and_points(ctx.cfg, dtype, dev, n)
         row: dict[str, Any] = {"grid": [n] * ctx.problem.state_dim}
         try:
@@ -352,7 +352,8 @@ def log_stage(state: RunState) -> None:
             "at": solution.collocation_points[top].tolist(),
         }
     if cfg.solver.resolutions:
-        ctx.resolutions = metrics["resolutions"] = _resolutions(ctx, ctx.problem.dtype, ctx.problem.device)
+        problem = ctx.problem
+        ctx.resolutions = metrics["resolutions"] = _resolutions(ctx, problem.dtype, problem.device, state.progress)
 
 
 def figures_stage(state: RunState) -> None:
