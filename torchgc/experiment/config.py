@@ -302,8 +302,8 @@ def _check_ranges(cfg: DictConfig) -> None:
             rule = f.metadata.get("range")
             key = f"{prefix}{f.name}"
             message = None if rule is None else range_error(OmegaConf.select(cfg, key), **rule)
-            if message is not None:
-                raise ConfigError(f"config key {key!r}: {message}")
+            if message is not None:  # in the config's words: null, not None
+                raise ConfigError(f"config key {key!r}: {message.replace(' or None,', ' or null,')}")
 
 
 def _typed_solver(solver: DictConfig) -> DictConfig:
