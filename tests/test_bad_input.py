@@ -10,7 +10,9 @@ import contextlib
 import hashlib
 import io
 import json
+import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -109,6 +111,7 @@ FILES = {
     "pm_alpha.yaml": _with(POINT_MASS, ("problem", "obstacles", 0, "alpha"), -1.0),
     "pm_multiple.yaml": _with(POINT_MASS, ("problem", "obstacles", 0, "spacing"), 0.3),
     "pm_goal.yaml": _with(POINT_MASS, ("problem", "goal"), [3.0, 0.0, 0.0]),
+    "pm_bumps.yaml": _with(POINT_MASS, ("problem", "obstacles", 0, "spacing"), 1e-9),
 }
 
 
@@ -244,6 +247,42 @@ CONFIG_CASES = [
     ("pendulum.yaml", ["problem.length=-1"], "problem.length"),
     ("pendulum.yaml", ["problem.control_cost=-1"], "problem.control_cost"),
     ("pendulum.yaml", ["problem.angle_weight=-1"], "problem.angle_weight"),
+    # bounds before work (bounds.py): the estimate from the config's sizes, nothing allocated
+    ("lq.yaml", ["problem.horizon=1e12"], "'problem.horizon', 'problem.dt': 1e+12 / 0.02 = 5e+13 steps, more than"),
+    ("lq.yaml", ["problem.dt=1e-300"], "max_steps"),
+    ("lq.yaml", ["solver.centres.grid=[100000,100000]"], "'solver.centres.grid': the solve's design"),
+    ("lq.yaml", ["evaluation.samples=1000000000"], "'evaluation.samples'"),
+    ("lq.yaml", ["max_memory_gb=1e-6"], "more than max_memory_gb = 1e-06"),
+    ("lq.yaml", ["max_memory_gb=-1"], "'max_memory_gb'"),
+    ("lq.yaml", ["max_steps=0"], "'max_steps'"),
+    ("pm.yaml", ["methods.grid_dp.n=[100000,100000]"], "'methods.grid_dp.n'"),
+    ("pm_bumps.yaml", [], "'problem.obstacles[0].spacing'"),
+    # containers of the wrong kind: what the key expects, never OmegaConf's merge error
+    ("lq.yaml", ["solver=abc"], "config key 'solver': expects a mapping of SolverConfig keys, got 'abc'"),
+    ("lq.yaml", ["export=1"], "config key 'export': expects a mapping"),
+    ("lq.yaml", ["evaluation.starts=[1]"], "config key 'evaluation.starts': expects a mapping"),
+    ("lq.yaml", ["solver.precision=1.0"], "config key 'solver.precision': expects a list of lists of numbers"),
+    ("lq.yaml", ["methods=[]"], "config key 'methods': expects a mapping, got a list"),
+    ("lq.yaml", ["problem.system={a: 1}"], "config key 'problem.system': expects a system name"),
+    ("lq.yaml", ["problem.A=[0,1]"], "config key 'problem.A[0]': expects a list of numbers"),
+    ("lq.yaml", ["problem.A=[[0,1]]"], "'problem.A': must be square"),
+    ("lq.yaml", ["solver.resolutions=[[3]]"], "config key 'solver.resolutions[0]': expects a whole number"),
+    ("lq.yaml", ["solver.reward_smoothing=[[0.1]]"], "config key 'solver.reward_smoothing[0]': expects a number"),
+    ("lq.yaml", ["solver.centres.grid={a: 1}"], "config key 'solver.centres.grid': expects a list of whole numbers"),
+    # ranges written at the settings' definitions (ranged): signs, sizes, whole numbers
+    ("lq.yaml", ["solver.hessian_clamp=-1"], "'solver.hessian_clamp': ClampedOptions: hessian_clamp must be"),
+    ("lq.yaml", ["solver.jacobian_weight=1e300"], "'solver.jacobian_weight'"),
+    ("lq.yaml", ["solver.method=rusanov", "solver.refinement=0"], "'solver.refinement'"),
+    ("lq.yaml", ["seed=-1"], "config key 'seed': must be a whole number >= 0"),
+    ("lq.yaml", ["threads=0"], "config key 'threads'"),
+    ("lq.yaml", ["evaluation.seed=-3"], "config key 'evaluation.seed'"),
+    ("lq.yaml", ["evaluation.samples=0"], "config key 'evaluation.samples'"),
+    ("lq.yaml", ["solver.centres.low=[-1e300,-2.0]"], "config key 'solver.centres': linear: state_reward"),
+    # degenerate geometry
+    ("lq.yaml", ["solver.centres.high=[-2.0,2.0]"], "'solver.centres.high[0]': must be above"),
+    ("lq.yaml", ["solver.centres.low=[-2.0,3.0]"], "'solver.centres.high[1]'"),
+    ("lq.yaml", ["evaluation.starts.high=[1.0,-1.0]"], "'evaluation.starts.high[1]'"),
+    ("lq.yaml", ["solver.method=rusanov", "solver.centres.grid=[1,5]"], "centres.grid': solver.method 'rusanov'"),
 ]
 
 
@@ -312,6 +351,7 @@ SOLVE_FAILURES = [
             "problem.Qf=[[0.0,0.0],[0.0,1.0]]",
             "evaluation.starts.low=[1.7e308,0.0]",
             "evaluation.starts.high=[1.7e308,0.0]",
+            "evaluation.starts.grid=[1,1]",  # one start: a box of zero extent with more is refused
         ],
         1,
         "non-finite",
@@ -652,3 +692,98 @@ def test_unreachable_ray_address_is_one_line_within_seconds(workspace, monkeypat
         assert rc == 2 and f"--ray-address: {message}" in _one_error_line(err)
         assert time.perf_counter() - begin < 10 and ray.is_initialized() == joined
     assert not (workspace / "runs").exists()
+
+
+def _interrupted_record(run_dir, signum):
+    metrics = _strict_json(run_dir / "metrics.json")
+    assert metrics["status"] == "interrupted", metrics
+    record = metrics["interrupted"]
+    assert record["signal"] == signal.Signals(signum).name and record["seconds"] > 0, record
+    assert not any((run_dir / n).exists() for n in ("policy.pt", "policy.pt2", "policy.onnx"))
+    return record
+
+
+@pytest.mark.parametrize("signum, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["SIGINT", "SIGTERM"])
+def test_signal_mid_solve_is_one_line_and_recorded(workspace, tmp_path, monkeypatch, signum, code):
+    """The signal itself, sent to this process at step 5 of the backward pass: one line, exit 130 / 143,
+    metrics.json "interrupted" with the stage, method, step and seconds, and no policy file."""
+    from torchgc.experiment import runner
+
+    solve_config = runner.solve_config
+
+    def signalled(cfg, problem, basis, points, callback):
+        def at_step(n, info):
+            callback(n, info)
+            if n == problem.n_steps - 5:
+                os.kill(os.getpid(), signum)
+
+        return solve_config(cfg, problem, basis, points, at_step)
+
+    monkeypatch.setattr(runner, "solve_config", signalled)
+    run_dir = tmp_path / "run"
+    rc, err = _train(["--config", str(workspace / "lq.yaml"), "--run-dir", str(run_dir)])
+    line = _one_error_line(err)
+    assert rc == code and f"interrupted ({signal.Signals(signum).name}) in stage solve (clamped, step " in line, err
+    assert str(run_dir) in line
+    record = _interrupted_record(run_dir, signum)
+    assert record["stage"] == "solve" and record["method"] == "clamped" and record["step"] in (4, 5), record
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # train.main put the default back
+
+
+def test_sigterm_stops_the_real_entry_point(workspace, tmp_path):
+    """train.py in a subprocess, signalled while it solves: exit 143, one line, the run recorded."""
+    run_dir = tmp_path / "run"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    argv = [sys.executable, str(ROOT / "train.py"), "--no-progress", "--config", str(workspace / "lq.yaml")]
+    argv += ["--run-dir", str(run_dir), "problem.horizon=20", "problem.dt=0.002"]  # 10,000 steps: 15 s of solve
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path)
+    try:
+        deadline = time.monotonic() + 60
+        while not (run_dir / "config.yaml").exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 143 and "Traceback" not in err, err
+    assert "error: interrupted (SIGTERM) in stage " in _one_error_line(err)
+    assert _interrupted_record(run_dir, signal.SIGTERM)["stage"] in ("setup", "solve")
+
+
+def test_interrupted_sweep_records_its_rows(workspace, monkeypatch):
+    """Ctrl-C in a sweep's second run: exit 130, one line naming the sweep folder, sweep.json "interrupted" with
+    the first run ok, the second interrupted, the third not run."""
+    from torchgc.experiment import runner, sweep
+
+    monkeypatch.chdir(workspace)
+    calls = []
+
+    def second_interrupted(cfg, run_dir, progress=True):
+        calls.append(run_dir)
+        if len(calls) == 2:
+            monkeypatch.setattr(runner, "solve_config", _raise_keyboard_interrupt)
+        return runner.run(cfg, run_dir, progress)
+
+    monkeypatch.setattr(runner, "solve_config", runner.solve_config)  # restored after the test
+    monkeypatch.setattr(sweep, "run", second_interrupted)
+    sweep_dir = workspace / "interrupted-sweep"
+    argv = [
+        "--config",
+        str(workspace / "lq.yaml"),
+        "--run-dir",
+        str(sweep_dir),
+        "--sweep",
+        "solver.ridge=1e-10,1e-9,1e-8",
+    ]
+    monkeypatch.setattr(sweep, "ray_available", lambda: False)
+    rc, err = _train(argv)
+    assert rc == 130 and str(sweep_dir) in _one_error_line(err) and "in stage solve" in err
+    summary = json.loads((sweep_dir / "sweep.json").read_text())
+    assert summary["status"] == "interrupted"
+    assert [r["status"] for r in summary["rows"]] == ["ok", "interrupted", "not run"]
+    assert "interrupted" in (sweep_dir / "sweep.md").read_text()
+
+
+def _raise_keyboard_interrupt(*args, **kwargs):
+    raise KeyboardInterrupt

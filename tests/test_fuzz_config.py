@@ -14,11 +14,12 @@ and never raise (a traceback). The run's figures and torch.export are replaced b
 seconds per run, depend on the config only through the solved policy, and have their own tests.
 
 Profiles: the default is seeded (derandomized) and bounded to stay under 30 s here; TORCHGC_FUZZ_EXAMPLES=N
-(e.g. 2000) runs N examples, and TORCHGC_FUZZ_SEED=S (default 0) another fixed sequence. Values that
-reach what phase 2 of the issue is to bound are not drawn (``KNOWN``).
+(e.g. 2000) runs N examples, and TORCHGC_FUZZ_SEED=S (default 0) another fixed sequence. A class of
+failure still to fix would be listed in ``KNOWN`` and not drawn; none is.
 
 Measured on 2 shared cores: the default profile, 20 examples, in 10-25 s; TORCHGC_FUZZ_EXAMPLES=2000, 2,000
-passing examples and none failing (and 988 that hypothesis counts invalid, KNOWN's among them) in 270 s.
+passing examples and none failing (and 988 that hypothesis counts invalid) in 270 s, with phase 1's KNOWN
+classes left out; phase 2 (none left out): 300 examples of TORCHGC_FUZZ_SEED=1 in 50 s, 250 of seed 2.
 """
 
 from __future__ import annotations
@@ -68,8 +69,8 @@ def _tiny(cfg: dict) -> dict:
     s["centres"]["grid"] = [3] * len(s["centres"]["grid"])
     if s.get("collocation_points"):
         s["collocation_points"]["grid"] = [2] * len(s["collocation_points"]["grid"])
-    if s.get("sweep"):
-        s["sweep"] = [3]
+    if s.get("resolutions"):
+        s["resolutions"] = [3]
     e["starts"]["grid"] = [min(g, 2) for g in e["starts"]["grid"]]
     e["samples"] = 2
     cfg["threads"] = 1
@@ -101,93 +102,11 @@ def _bases() -> dict[str, dict]:
 BASES = _bases()
 
 
-# Replacements that reach what phase 2 of issue 28 is to fix, in files this phase leaves alone (config.py,
-# validate.py, the solver), not drawn here: (a regular expression for the dotted path, a test of the old and
-# the new value, why). A path is "problem.obstacles[0].spacing" style. Found by 2,000 examples of this
-# strategy (TORCHGC_FUZZ_SEED=1) before they were listed.
-def _huge(v) -> bool:
-    return isinstance(v, float) and abs(v) >= 1e300
-
-
-def _not_matrix(v) -> bool:
-    return not (isinstance(v, list) and all(isinstance(row, list) for row in v))
-
-
-KNOWN = [
-    (
-        r"solver\.(centres|collocation_points)\.grid(\[\d+\])?",
-        lambda old, v: v == 1 or isinstance(v, list) and 1 in v,
-        "item 1: one centre or point per axis where the rows need two (the lax_friedrichs stencil, "
-        "neighbour_agreement) passes validate and is a ProblemShapeError/ValueError traceback from the solver",
-    ),
-    (
-        r"problem\.(horizon|dt)",
-        lambda old, v: isinstance(v, float) and (abs(v) > 1e6 or 0 < abs(v) < 1e-6),
-        "item 1: astronomically many steps",
-    ),
-    (
-        r"problem\.obstacles\[\d+\]\.spacing",
-        lambda old, v: isinstance(v, float) and 0 < abs(v) < 1e-6,
-        "item 1: astronomically many bumps",
-    ),
-    (
-        r"problem\.obstacles\[\d+\]\.(start|end)(\[\d+\])?",
-        lambda old, v: _huge(v),
-        "item 1: a line of 1e300 / spacing bumps (OverflowError: cannot convert float infinity to integer)",
-    ),
-    (
-        r".*",
-        lambda old, v: (
-            isinstance(old, (list, type(None))) and isinstance(v, dict) or isinstance(old, dict) and isinstance(v, list)
-        ),
-        "item 6: a mapping where a list was (or a null list, problem.C = {}), or a list where a mapping was "
-        "(methods = []): config.load_config and _structured.to_dataclass let OmegaConf's 'TypeError: Cannot "
-        "merge incompatible container types' out",
-    ),
-    (
-        r"solver|evaluation|export|solver\.(centres|collocation_points)|evaluation\.starts",
-        lambda old, v: not isinstance(v, dict),
-        "item 6: a schema block set to a non-mapping is 'config: Merge error: str is not a subclass of "
-        "ExportConfig', naming no key (config._key_error)",
-    ),
-    (
-        r"solver\.precision(\[\d+\])?",
-        lambda old, v: _not_matrix([v] if isinstance(old, list) and old and not isinstance(old[0], list) else v),
-        "item 6: a precision that is not a list of rows is 'config: Invalid value assigned: float is not a "
-        "ListConfig, ...', naming no key",
-    ),
-    (
-        r"problem\.system",
-        lambda old, v: not isinstance(v, str),
-        "item 6: a mapping or list as problem.system is 'TypeError: unhashable type' (validate/systems lookup)",
-    ),
-    (
-        r"solver\.reward_smoothing(\[\d+\])?",
-        lambda old, v: (
-            isinstance(v, list)
-            and any(isinstance(x, (list, dict)) for x in v)
-            or not isinstance(old, (list, type(None)))
-            and isinstance(v, (list, dict))
-        ),
-        "item 6: a nested list in solver.reward_smoothing passes the schema's list[float] and is a TypeError in "
-        "rewards.smoothed (via build.solver_problem)",
-    ),
-    (
-        r"solver\.sweep(\[\d+\])?",
-        lambda old, v: v is not None and not isinstance(v, int),
-        "item 6: solver.sweep=[[3]] passes the schema and is a TypeError in validate._check_sweep",
-    ),
-    (
-        r"solver\.\w+",
-        lambda old, v: _huge(v),
-        "item 2: a setting of 1e300 (e.g. solver.jacobian_weight) overflows in the solver (OverflowError 34)",
-    ),
-    (
-        r"solver\.(centres|collocation_points)\.(low|high)(\[\d+\])?",
-        lambda old, v: _huge(v),
-        "solve()'s entry checks: centres at 1e300 are an unwrapped ProblemShapeError from the solver",
-    ),
-]
+# Replacements not drawn, each a class of failure still to fix: (a regular expression for the dotted path, a
+# test of the old and the new value, why). A path is "problem.obstacles[0].spacing" style. Phase 1 listed ten
+# classes (found by 2,000 examples, TORCHGC_FUZZ_SEED=1); phase 2 closed them all (bounds.py, the config's
+# container-shape and range checks), so none is left out.
+KNOWN: list = []
 
 
 def _dotted(path: tuple) -> str:
@@ -301,7 +220,6 @@ def _check(cfg: dict, folder: Path) -> None:
     policies = [n for n in ("policy.pt", "policy.pt2", "policy.onnx") if (run_dir / n).exists()]
     if rc == 0:
         metrics = json.loads((run_dir / "metrics.json").read_text())
-        # stderr may hold a progress bar: runner._sweep's ignores --no-progress (a phase-2 fix in runner.py)
         assert metrics["status"] == "ok" and "error" not in err and "Traceback" not in err, err
         return
     assert rc in (2, 3), f"exit {rc}: {err}"

@@ -28,6 +28,8 @@ import yaml
 from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from .._checks import range_error, ranged
+from .._structured import SchemaError, check_shape
 from ..baselines.ilqr import ILQRSettings
 from ..characteristics import CharacteristicsSettings
 from ..fit import FitOptions
@@ -136,8 +138,8 @@ def solver_schema(method: str) -> type:
 @dataclass
 class EvaluationConfig:
     starts: GridConfig = MISSING
-    samples: int = 64
-    seed: int = 0
+    samples: int = ranged(64, 1, strict=False, integer=True)
+    seed: int = ranged(0, 0, strict=False, integer=True)
 
 
 @dataclass
@@ -148,10 +150,13 @@ class ExportConfig:
 @dataclass
 class RunConfig:
     name: str = "run"
-    seed: int = 0
+    seed: int = ranged(0, 0, strict=False, integer=True)
     device: str = "cpu"
     dtype: str = "float64"
-    threads: int = 1
+    threads: int = ranged(1, 1, strict=False, integer=True)
+    # the estimated allocation's cap (bounds.py); null: 0.8 x this machine's memory
+    max_memory_gb: Optional[float] = ranged(None, 0.0, optional=True)  # noqa: UP045
+    max_steps: int = ranged(10_000_000, 1, strict=False, integer=True)  # the most steps horizon / dt
     problem: dict[str, Any] = MISSING
     solver: SolverConfig = field(default_factory=SolverConfig)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
@@ -163,6 +168,17 @@ def _key_error(e: OmegaConfBaseException) -> ConfigError:
     key = getattr(e, "full_key", None)
     msg = str(e).split("\n")[0]
     return ConfigError(f"config key {key!r}: {msg}" if key else f"config: {msg}")
+
+
+def _check_layer(layer: DictConfig | dict, schema: type = None, key: str = "") -> None:
+    """A layer (a file, an override) checked against the schema's container shapes before it is merged: a
+    mapping where a list or a number belongs, or the reverse, is a ConfigError naming the full key and what it
+    expects, never OmegaConf's merge error."""
+    value = OmegaConf.to_container(layer, resolve=False) if isinstance(layer, (DictConfig, ListConfig)) else layer
+    try:
+        check_shape(value, schema or RunConfig, key)
+    except SchemaError as e:
+        raise ConfigError(f"config key {e.key!r}: {e.message}") from None
 
 
 def _read_with_parents(path: Path, seen: tuple[Path, ...] = ()) -> list[DictConfig]:
@@ -230,6 +246,8 @@ def load_config(path: str | Path | None, overrides: list[str] = (), base: DictCo
             layers.append(base)
         if path is not None:
             layers += _read_with_parents(Path(path))
+        for layer in layers[1:]:
+            _check_layer(layer)
         cfg = OmegaConf.merge(*layers)
         for item in overrides:
             key = item.split("=", 1)[0].strip()
@@ -237,7 +255,9 @@ def load_config(path: str | Path | None, overrides: list[str] = (), base: DictCo
                 if _empties_a_mapping(cfg, key, item.split("=", 1)[1]):
                     OmegaConf.update(cfg, key, {}, merge=False)
                     continue
-                cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([item]))
+                layer = OmegaConf.from_dotlist([item])
+                _check_layer(layer)
+                cfg = OmegaConf.merge(cfg, layer)
             except yaml.YAMLError as e:
                 problem = getattr(e, "problem", None) or str(e).splitlines()[0]
                 raise ConfigError(f"config key {key!r}: the override's value is not valid YAML ({problem})") from None
@@ -254,6 +274,11 @@ def load_config(path: str | Path | None, overrides: list[str] = (), base: DictCo
         raise ConfigError(f"config key 'problem': must be a mapping (system: ..., and its keys), got {cfg.problem!r}")
     if "system" not in cfg.problem:
         raise ConfigError("config key 'problem.system' is missing: name a system (see torchgc.systems.SYSTEMS)")
+    if not isinstance(cfg.problem.system, str):
+        raise ConfigError(
+            f"config key 'problem.system': expects a system name (a string, see torchgc.systems.SYSTEMS), got "
+            f"{OmegaConf.to_container(cfg.problem)['system']!r}"
+        )
     if cfg.dtype not in ("float32", "float64"):
         raise ConfigError(f"config key 'dtype': must be float32 or float64, got {cfg.dtype!r}")
     try:
@@ -264,9 +289,23 @@ def load_config(path: str | Path | None, overrides: list[str] = (), base: DictCo
         g = OmegaConf.select(cfg, key)
         if g is not None and not (len(g.low) == len(g.high) == len(g.grid)):
             raise ConfigError(f"config key {key!r}: low, high and grid must have the same length")
-    if cfg.threads < 1:
-        raise ConfigError(f"config key 'threads': must be >= 1, got {cfg.threads}")
+    _check_ranges(cfg)
     return cfg
+
+
+# The blocks whose numeric fields carry their ranges (``ranged``; the solver's are its scheme's options').
+_RANGED = {"": RunConfig, "evaluation.": EvaluationConfig}
+
+
+def _check_ranges(cfg: DictConfig) -> None:
+    """Every ``ranged`` field of the run's own blocks within its range; ConfigError naming the key."""
+    for prefix, schema in _RANGED.items():
+        for f in dataclasses.fields(schema):
+            rule = f.metadata.get("range")
+            key = f"{prefix}{f.name}"
+            message = None if rule is None else range_error(OmegaConf.select(cfg, key), **rule)
+            if message is not None:  # in the config's words: null, not None
+                raise ConfigError(f"config key {key!r}: {message.replace(' or None,', ' or null,')}")
 
 
 def _typed_solver(solver: DictConfig) -> DictConfig:
@@ -286,6 +325,7 @@ def _typed_solver(solver: DictConfig) -> DictConfig:
                 f"config key 'solver.{key}': solver.method {method!r} does not read it (its options: "
                 f"{', '.join(options)}).{hint}"
             )
+    _check_layer(solver, schema, "solver")
     try:
         return OmegaConf.merge(OmegaConf.structured(schema), OmegaConf.to_container(solver))
     except OmegaConfBaseException as e:
