@@ -181,3 +181,9 @@ def test_refine_config_errors_name_the_key():
         validate(load_config(base, ["solver.refine={max_iterations: 0}"]))
     with pytest.raises(ConfigError, match=r"solver\.refine"):
         load_config(base, ["solver.refine={neighbors: 3}"])
+
+
+def test_a_refinement_too_large_for_the_machine_is_refused_before_work():
+    # the cart-pole's 9^4 basis asks for about 49,000 data starts: refused by the bounds, naming the keys
+    with pytest.raises(ConfigError, match=r"solver\.refine\.data_per_feature.*refinement's iLQR"):
+        validate(load_config(ROOT / "configs" / "cartpole.yaml", ["solver.refine={}", "max_memory_gb=20"]))
