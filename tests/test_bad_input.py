@@ -721,13 +721,14 @@ def test_signal_mid_solve_is_one_line_and_recorded(workspace, tmp_path, monkeypa
 
     monkeypatch.setattr(runner, "solve_config", signalled)
     run_dir = tmp_path / "run"
+    before = signal.getsignal(signal.SIGTERM)  # SIG_DFL, or what an earlier test's library (Ray) installed
     rc, err = _train(["--config", str(workspace / "lq.yaml"), "--run-dir", str(run_dir)])
     line = _one_error_line(err)
     assert rc == code and f"interrupted ({signal.Signals(signum).name}) in stage solve (clamped, step " in line, err
     assert str(run_dir) in line
     record = _interrupted_record(run_dir, signum)
     assert record["stage"] == "solve" and record["method"] == "clamped" and record["step"] in (4, 5), record
-    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # train.main put the default back
+    assert signal.getsignal(signal.SIGTERM) is before  # train.main put the previous handler back
 
 
 def test_sigterm_stops_the_real_entry_point(workspace, tmp_path):
