@@ -90,11 +90,6 @@ class Characteristics:
     def starts(self) -> Tensor:
         return self.states[0]
 
-    def take(self, idx: Tensor) -> Characteristics:
-        return Characteristics(
-            self.states[:, idx], self.controls[:, idx], self.gains[:, idx], self.returns[idx], self.spacing
-        )
-
 
 def data_starts(
     low: Tensor, high: Tensor, counts: list[int], n_features: int, per_feature: float, exclude: Tensor | None = None
