@@ -4,7 +4,7 @@ its baseline and against the grid-DP optimum, measured in one process at one com
     python benchmarks/scenarios.py [--configs lqr point_mass_u ...] [--figure docs/scenario_a.png]
 
 Each config runs as ``python train.py --config configs/NAME.yaml`` does, with ``methods.grid_dp`` added last
-(121^2 nodes, its gap to every earlier method) for the 2-D configs whose ``methods`` lack it; C runs on
+(121^2 nodes, its gap to every earlier method) for the deterministic 2-D configs whose ``methods`` lack it; C runs on
 ``pendulum_reference.yaml`` (the DP grid widened to |thetadot| <= 9) and A2 on ``point_mass_moving_reference``.
 Writes ``benchmarks/results/scenarios.json``: the machine, torch, the commit, and per config every method's
 metrics.json entry; ``benchmarks/report.py`` turns it into the README's table and docs/results.md. With
@@ -53,7 +53,7 @@ def scenario(label: str, work: Path, figure: Path | None) -> dict:
     config, name, baseline = SCENARIOS[label]
     cfg = load_config(ROOT / "configs" / f"{config}.yaml")
     overrides = []
-    if "grid_dp" not in cfg.methods and len(cfg.solver.centres.grid) == 2:
+    if "grid_dp" not in cfg.methods and len(cfg.solver.centres.grid) == 2 and cfg.problem.get("diffusion") is None:
         overrides.append("methods.grid_dp={}")
     cfg = load_config(ROOT / "configs" / f"{config}.yaml", overrides)
     run_dir = work / label
@@ -94,7 +94,7 @@ def main() -> None:
             row = scenario(label, Path(work), args.figure)
             print(json.dumps({k: v.get("avg_reward") for k, v in row["methods"].items()}), flush=True)
             report["scenarios"].append(row)
-    args.out.write_text(json.dumps(report, indent=1, allow_nan=False) + "\n")
+            args.out.write_text(json.dumps(report, indent=1, allow_nan=False) + "\n")  # after each, kept if cut off
     print(f"wrote {args.out}")
 
 
