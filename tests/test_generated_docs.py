@@ -26,8 +26,15 @@ def test_readme_table_matches_the_results_files(report):
     readme = (ROOT / "README.md").read_text()
     assert report.readme_with_table(readme) == readme, "run python benchmarks/report.py"
     table = readme[readme.index(report.BEGIN) : readme.index(report.END)]
-    for s in report.load("convergence")["scenarios"]:  # each scenario's optimum is in the table as measured
-        assert report.num(s["reference"]) in table
+    if (report.RESULTS / "scenarios.json").is_file():  # each scenario's run: its own result and the optimum
+        for row in report.load("scenarios")["scenarios"]:
+            methods = row["methods"]
+            assert report.num(methods["gradient_collocation"]["avg_reward"]) in table
+            if "grid_dp" in methods:
+                assert report.num(methods["grid_dp"]["avg_reward"]) in table
+    else:
+        for s in report.load("convergence")["scenarios"]:  # each scenario's optimum is in the table as measured
+            assert report.num(s["reference"]) in table
 
 
 def test_results_md_is_generated_from_the_results_files(report):
