@@ -31,9 +31,8 @@ from dataclasses import dataclass, field, replace
 import torch
 from torch import Tensor
 
-from .baselines.ilqr import ILQRSettings, TrackingController, ilqr
-from .derivatives import jet
-from .problem import Problem
+from .baselines.ilqr import ILQRSettings, TrackingController, ilqr, step_jacobian
+from .problem import Problem, time_grid
 from .rollout import rollout
 
 __all__ = ["CharacteristicsSettings", "Characteristics", "data_starts", "optimal_characteristics", "costates"]
@@ -121,22 +120,21 @@ def data_starts(
     return points, spacing
 
 
+def _discount_ratios(problem: Problem) -> Tensor:
+    """gamma_n = w_{n+1} / w_n for n < N, (N,)."""
+    w = problem.discount_factor(time_grid(problem))
+    return w[1:] / w[:-1]
+
+
 def costates(problem: Problem, states: Tensor, controls: Tensor) -> Tensor:
     """lambda (N+1, B, d): the gradient of each trajectory's return-to-go at every step with respect to its state,
     controls held fixed, in the current-value convention (the module's docstring)."""
     N, B, d = states.shape[0] - 1, states.shape[1], states.shape[2]
-    m, dt = controls.shape[-1], problem.dt
     x = states[:-1].reshape(N * B, d)
-    u = controls.reshape(N * B, m)
-    t = (torch.arange(N, dtype=states.dtype, device=states.device) * dt).repeat_interleave(B)
-
-    def step(y: Tensor) -> Tensor:
-        return y + dt * (problem.drift(y) + (problem.control_matrix(y) @ u.unsqueeze(-1)).squeeze(-1))
-
-    fx = jet(step, x, 1)[1].reshape(N, B, d, d)
-    gx = (dt * problem.state_reward_grad(t, x)).reshape(N, B, d)
-    w = problem.discount_factor(torch.arange(N + 1, dtype=states.dtype, device=states.device) * dt)
-    gamma = w[1:] / w[:-1]
+    fx = step_jacobian(problem, x, controls.reshape(N * B, -1)).reshape(N, B, d, d)
+    t = time_grid(problem)[:-1].repeat_interleave(B)
+    gx = (problem.dt * problem.state_reward_grad(t, x)).reshape(N, B, d)
+    gamma = _discount_ratios(problem)
     lam = states.new_empty(N + 1, B, d)
     lam[N] = problem.terminal_reward_grad(states[N])
     for n in range(N - 1, -1, -1):
@@ -148,11 +146,9 @@ def gradient_targets(problem: Problem, chars: Characteristics) -> Tensor:
     """(N+1, B, d): what p_n should be at x_n so that u = q^-1 b' p reproduces the trajectory's optimal control:
     gamma_n lambda_{n+1} for n < N, lambda_N at the end (the module's docstring)."""
     lam = costates(problem, chars.states, chars.controls)
-    N = lam.shape[0] - 1
-    w = problem.discount_factor(torch.arange(N + 1, dtype=lam.dtype, device=lam.device) * problem.dt)
     target = torch.empty_like(lam)
-    target[:N] = (w[1:] / w[:-1])[:, None, None] * lam[1:]
-    target[N] = lam[N]
+    target[:-1] = _discount_ratios(problem)[:, None, None] * lam[1:]
+    target[-1] = lam[-1]
     return target
 
 

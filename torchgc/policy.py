@@ -311,7 +311,6 @@ class TrajectoryLibraryPolicy(FeedbackPolicy):
                 raise ValueError(f"TrajectoryLibraryPolicy: {name} has non-finite entries")
         super().__init__(control_matrix, control_cost, dt, N)
         self.system = system
-        self.register_buffer("scaled_states", states / spacing)  # (N+1, J, d) in spacing units
         self.register_buffer("states", states)
         self.register_buffer("controls", controls)
         self.register_buffer("gains", gains)
@@ -329,7 +328,7 @@ class TrajectoryLibraryPolicy(FeedbackPolicy):
         """u (B, m) for t (B,) and x (B, d)."""
         self._check_inputs(t, x)
         n = self.step_index(t).clamp_max(self.n_steps - 1)  # t = T has no control step; hold the last one
-        dist = ((self.scaled_states[n] - (x * self.scale)[:, None, :]) ** 2).sum(-1)  # (B, J)
+        dist = (((self.states[n] - x[:, None, :]) * self.scale) ** 2).sum(-1)  # (B, J), in spacing units
         j = dist.argmin(1)
         dx = x - self.states[n, j]
         return self.controls[n, j] + (self.gains[n, j] @ dx.unsqueeze(-1)).squeeze(-1)
@@ -337,7 +336,7 @@ class TrajectoryLibraryPolicy(FeedbackPolicy):
     def control_at_step(self, n: int, x: Tensor) -> Tensor:
         """``forward`` at t = n dt: one step's library for the whole batch (rollout's hot path)."""
         n = min(max(n, 0), self.n_steps - 1)
-        j = torch.cdist(x * self.scale, self.scaled_states[n]).argmin(1)
+        j = torch.cdist(x * self.scale, self.states[n] * self.scale).argmin(1)
         dx = x - self.states[n, j]
         return self.controls[n, j] + (self.gains[n, j] @ dx.unsqueeze(-1)).squeeze(-1)
 

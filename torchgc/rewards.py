@@ -92,6 +92,7 @@ class GaussianObstacles:
             columns += [-2.0 * Pv, 2.0 * (c * Pv).sum(-1, keepdim=True), (velocities * Pv).sum(-1, keepdim=True)]
         # Negated, so the exponent is one product with no extra pass over the (B, z, n) array.
         self.neg_coefficients = -torch.cat(columns, dim=1).mT.contiguous()  # (F, n)
+        self.hessian_coefficients = self._hessian_terms()
 
     @property
     def moving(self) -> bool:
@@ -145,9 +146,7 @@ class GaussianObstacles:
         """
         w, z = points.shape[-1], points.shape[-2]
         weighted = self.bumps(t, points) * self.alphas  # (B, z, n)
-        if not hasattr(self, "_hessian_coefficients"):
-            self._hessian_coefficients = self._hessian_terms()
-        quad, cross_a, const, cross_b, mixed, square = self._hessian_coefficients
+        quad, cross_a, const, cross_b, mixed, square = self.hessian_coefficients
         p = points - self.origin
         pp = (p[..., :, None] * p[..., None, :]).flatten(-2)
 

@@ -48,7 +48,7 @@ from ..policy import FeedbackPolicy
 from ..problem import Problem
 from ..rollout import rollout
 
-__all__ = ["ILQRSettings", "ILQRResult", "TrackingController", "ilqr"]
+__all__ = ["ILQRSettings", "ILQRResult", "TrackingController", "ilqr", "step_jacobian"]
 
 
 @dataclass(frozen=True)
@@ -174,6 +174,16 @@ class _Derivatives(NamedTuple):
     w: Tensor  # (N, B, 1)
 
 
+def step_jacobian(problem: Problem, x: Tensor, u: Tensor) -> Tensor:
+    """f_x (B, d, d) of the Euler step f(x, u) = x + dt (a(x) + b(x) u) at the rows x (B, d), u (B, m)."""
+    dt = problem.dt
+
+    def step(y: Tensor) -> Tensor:
+        return y + dt * (problem.drift(y) + (problem.control_matrix(y) @ u.unsqueeze(-1)).squeeze(-1))
+
+    return jet(step, x, 1)[1]
+
+
 def _derivatives(problem: Problem, X: Tensor, U: Tensor) -> _Derivatives:
     """fx, fu, lx, lxx along the trajectory and the terminal cost's gradient and Hessian.
 
@@ -189,13 +199,10 @@ def _derivatives(problem: Problem, X: Tensor, U: Tensor) -> _Derivatives:
     t = (torch.arange(N, dtype=X.dtype, device=X.device) * dt).repeat_interleave(B)
     w = problem.discount_factor(t)[:, None]
 
-    def step(y: Tensor) -> Tensor:
-        return y + dt * (problem.drift(y) + (problem.control_matrix(y) @ u.unsqueeze(-1)).squeeze(-1))
-
     def state_gradient(y: Tensor) -> Tensor:
         return problem.state_reward_grad(t.repeat(y.shape[0] // t.shape[0]), y)
 
-    fx = jet(step, x, 1)[1]
+    fx = step_jacobian(problem, x, u)
     fu = dt * problem.control_matrix(x)
     lx = -w * dt * state_gradient(x)
     H = problem.state_reward_hess(t, x)
