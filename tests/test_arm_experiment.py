@@ -17,6 +17,7 @@ def test_arm_run_writes_contacts_figures_and_resolutions(tmp_path, monkeypatch):
         "solver.centres.grid=[7,7]",
         "evaluation.starts.grid=[3,3]",
         "solver.resolutions=[5,7]",
+        "methods.potential_field.ray=false",  # the search's Ray tasks: test_sweep.py
     ]
     cfg = load_config(ROOT / "configs" / "arm_2dof_potential_field_search.yaml", tiny)
     _, drawn = run_capturing_figures(cfg, run_dir, monkeypatch)

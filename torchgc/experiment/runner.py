@@ -12,9 +12,11 @@ policy file. metrics.json is strict JSON (a non-finite number is null).
 from __future__ import annotations
 
 import datetime
+import io
 import json
 import math
 import signal
+import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -24,6 +26,7 @@ from typing import Any
 import torch
 import yaml
 from omegaconf import DictConfig, OmegaConf
+from tensorboard.compat.proto.summary_pb2 import Summary
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
@@ -356,12 +359,26 @@ def log_stage(state: RunState) -> None:
         ctx.resolutions = metrics["resolutions"] = _resolutions(ctx, problem.dtype, problem.device, state.progress)
 
 
+def _write_figure(writer: SummaryWriter, run_dir: Path, name: str, fig: Any) -> None:
+    """``name``.png in the run directory and the same PNG as tensorboard image ``fig/name``: the figure is
+    rendered once (``add_figure`` would render it a second time)."""
+    import matplotlib.pyplot as plt
+
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=110)
+    plt.close(fig)
+    png = buffer.getvalue()
+    (run_dir / f"{name}.png").write_bytes(png)
+    width, height = struct.unpack(">II", png[16:24])  # the PNG header's IHDR chunk
+    image = Summary.Image(height=height, width=width, colorspace=4, encoded_image_string=png)
+    writer._get_file_writer().add_summary(Summary(value=[Summary.Value(tag=f"fig/{name}", image=image)]))
+
+
 def figures_stage(state: RunState) -> None:
     """Stage "figures": every figure as a PNG in the run directory and in tensorboard, then the HParams row."""
     ctx, cfg, writer = state.ctx, state.ctx.cfg, state.ctx.writer
     for name, fig in run_figures(ctx, ctx.results).items():
-        fig.savefig(Path(ctx.run_dir) / f"{name}.png", dpi=110)
-        writer.add_figure(f"fig/{name}", fig, close=True)
+        _write_figure(writer, Path(ctx.run_dir), name, fig)
     # lists (grids, matrices) as their text, so that a sweep over them shows in the HParams table
     flat = {
         k: v if isinstance(v, (int, float, str, bool)) else str(v)
