@@ -51,6 +51,9 @@ class CharacteristicsSettings:
         max_sweeps: the most exchange sweeps; the exchange stops earlier when no start improves.
         improvement: an exchange counts when it raises a start's return by more than this times 1 + |return|.
         max_rows: the most trajectories simulated at once by the exchange's candidate rollouts.
+        round_iterations: the most iLQR iterations a start runs per round; one still running then continues in
+            the next round's batch, beside that round's exchanges, so that a few slow starts do not cost a
+            round of small-batch iterations each (its optimisation still ends at ``ilqr.max_iterations``).
         ilqr: the iLQR settings of every optimisation (its tolerance is relative to 1 + |J|).
     """
 
@@ -59,6 +62,7 @@ class CharacteristicsSettings:
     max_sweeps: int = 30
     improvement: float = 1e-6
     max_rows: int = 8192
+    round_iterations: int = 20
     ilqr: ILQRSettings = field(default_factory=lambda: ILQRSettings(max_iterations=100, tolerance=1e-6))
 
     def __post_init__(self) -> None:
@@ -68,6 +72,8 @@ class CharacteristicsSettings:
             raise ValueError(f"neighbours must be >= 1 or None (3^d - 1), got {self.neighbours}")
         if self.max_sweeps < 0 or self.max_rows < 1:
             raise ValueError(f"max_sweeps must be >= 0 and max_rows >= 1, got {self.max_sweeps}, {self.max_rows}")
+        if self.round_iterations < 1:
+            raise ValueError(f"round_iterations must be >= 1, got {self.round_iterations}")
         if not self.improvement >= 0:
             raise ValueError(f"improvement must be >= 0, got {self.improvement}")
 
@@ -154,23 +160,26 @@ def gradient_targets(problem: Problem, chars: Characteristics) -> Tensor:
 
 def _optimise(
     problem: Problem, starts: Tensor, initial: Tensor, spacing: Tensor, settings: ILQRSettings
-) -> Characteristics:
+) -> tuple[Characteristics, Tensor]:
+    """iLQR from ``initial``: the trajectories and a (B,) flag, still running (neither converged nor given up
+    at the regularisation's cap)."""
     r = ilqr(problem, starts, settings, initial)
     # The gains of the last backward pass belong to the trajectory before the last step: a final derivative
     # pass would cost as much as an iteration, and the difference is below the convergence tolerance.
-    return Characteristics(r.states, r.controls, r.gains, -r.cost, spacing)
+    running = ~r.converged & (r.regularisation <= settings.mu_max)
+    return Characteristics(r.states, r.controls, r.gains, -r.cost, spacing), running
 
 
 def _keep_better(chars: Characteristics, other: Characteristics, idx: Tensor, margin: Tensor) -> Tensor:
-    """Replace trajectories ``idx`` by ``other``'s where it returns more by ``margin``; returns the replaced
-    indices."""
+    """Replace trajectories ``idx`` by ``other``'s where it returns more by ``margin``; returns the positions
+    in ``idx`` (and ``other``) that replaced theirs."""
     better = other.returns > chars.returns[idx] + margin[idx]
     hit, src = idx[better], torch.nonzero(better).squeeze(1)
     chars.states[:, hit] = other.states[:, src]
     chars.controls[:, hit] = other.controls[:, src]
     chars.gains[:, hit] = other.gains[:, src]
     chars.returns[hit] = other.returns[src]
-    return hit
+    return src
 
 
 def _neighbours(starts: Tensor, spacing: Tensor, k: int) -> tuple[Tensor, Tensor]:
@@ -196,14 +205,22 @@ def optimal_characteristics(
     callback: Callable[[dict[str, float], Characteristics], None] | None = None,
 ) -> Characteristics:
     """Locally optimal trajectories from ``starts`` (B, d): iLQR from each of ``initial_controls`` (each
-    (N, B, m)), the best return kept per start, then the neighbour exchange until no start improves (or
-    ``settings.max_sweeps``). ``callback`` gets each round's record and the trajectories as they are then."""
+    (N, B, m)), the best return kept per start, then the neighbour exchange until no start improves or runs
+    (or ``settings.max_sweeps``). ``callback`` gets each round's record and the trajectories as they are then.
+
+    Each round gives a start at most ``settings.round_iterations`` iterations; one whose optimisation is still
+    running continues from its trajectory in the next round's batch (a start that takes a neighbour's offer
+    begins a new optimisation from it instead)."""
     settings = settings or CharacteristicsSettings()
     if problem.stochastic:  # trajectories are planned on the noise-free dynamics
         problem = replace(problem, diffusion=None)
     if not initial_controls:
         raise ValueError("optimal_characteristics: give at least one initialisation (zeros, say)")
+    B, device = starts.shape[0], starts.device
+    per_round = replace(settings.ilqr, max_iterations=min(settings.round_iterations, settings.ilqr.max_iterations))
     rounds: list[dict[str, float]] = []
+    running = torch.zeros(B, dtype=torch.bool, device=device)  # the start's optimisation goes on next round
+    used = torch.zeros(B, dtype=torch.long, device=device)  # iterations its optimisation has run
 
     def record(kind: str, improved: int, begin: float, chars: Characteristics) -> None:
         rounds.append(
@@ -211,34 +228,46 @@ def optimal_characteristics(
                 "round": kind,
                 "data_avg_reward": float(chars.returns.mean()),
                 "improved": improved,
+                "running": int(running.sum()),
                 "seconds": time.perf_counter() - begin,
             }
         )
         if callback is not None:
             callback(rounds[-1], chars)
 
+    def started(idx: Tensor, still: Tensor) -> None:
+        """Optimisations begun at ``idx`` ran one round; ``still``: they go on."""
+        used[idx] = per_round.max_iterations
+        running[idx] = still & (used[idx] < settings.ilqr.max_iterations)
+
     chars = None
+    everyone = torch.arange(B, device=device)
     for init in initial_controls:
         begin = time.perf_counter()
-        found = _optimise(problem, starts, init, spacing, settings.ilqr)
+        found, still = _optimise(problem, starts, init, spacing, per_round)
         if chars is None:
-            chars, improved = found, starts.shape[0]
+            chars, improved = found, B
+            started(everyone, still)
         else:
             margin = settings.improvement * (1 + chars.returns.abs())
-            improved = _keep_better(chars, found, torch.arange(starts.shape[0], device=starts.device), margin).numel()
+            kept = _keep_better(chars, found, everyone, margin)
+            improved = kept.numel()
+            started(everyone[kept], still[kept])
         record("initialisation", improved, begin, chars)
 
     k = 3 ** starts.shape[1] - 1 if settings.neighbours is None else settings.neighbours
     i, j = _neighbours(starts, spacing, k)
-    changed = torch.ones(starts.shape[0], dtype=torch.bool, device=starts.device)
+    changed = torch.ones(B, dtype=torch.bool, device=device)
     for _ in range(settings.max_sweeps):
+        if not (changed.any() or running.any()):
+            break
         begin = time.perf_counter()
         # Only pairs whose source changed in the last round can offer something new.
         live = changed[j]
         ci, cj = i[live], j[live]
         best = chars.returns.clone()
         best_src = torch.full_like(changed, -1, dtype=torch.long)
-        for rows in torch.arange(ci.numel(), device=starts.device).split(settings.max_rows):
+        for rows in torch.arange(ci.numel(), device=device).split(settings.max_rows):
             a, b = ci[rows], cj[rows]
             tracking = TrackingController(problem, chars.controls[:, b], chars.states[:, b], chars.gains[:, b])
             ret = rollout(problem, tracking, chars.states[0, a]).returns
@@ -248,17 +277,30 @@ def optimal_characteristics(
             best_src[a[winner]] = rows[winner]
             best = top
         margin = settings.improvement * (1 + chars.returns.abs())
-        candidates = torch.nonzero(best > chars.returns + margin).squeeze(1)
+        offered = best > chars.returns + margin
+        candidates = torch.nonzero(offered).squeeze(1)
+        going_on = torch.nonzero(running & ~offered).squeeze(1)
         changed = torch.zeros_like(changed)
-        if candidates.numel():
+        if candidates.numel() or going_on.numel():
             pairs = best_src[candidates]
             a, b = ci[pairs], cj[pairs]
             tracking = TrackingController(problem, chars.controls[:, b], chars.states[:, b], chars.gains[:, b])
-            initial = rollout(problem, tracking, chars.states[0, a]).controls
-            found = _optimise(problem, chars.states[0, a], initial, spacing, settings.ilqr)
-            changed[_keep_better(chars, found, candidates, margin)] = True
+            initial = torch.cat(
+                [rollout(problem, tracking, chars.states[0, a]).controls, chars.controls[:, going_on]], 1
+            )
+            batch = torch.cat([candidates, going_on])
+            found, still = _optimise(problem, starts[batch], initial, spacing, per_round)
+            before = chars.returns[batch].clone()
+            running[batch] = False
+            # an offer replaces the start's trajectory when its optimum returns more; an optimisation that goes on
+            # never returns less than before (iLQR accepts decreasing costs only), so it always replaces
+            kept = _keep_better(chars, found, batch, torch.where(offered, margin, -torch.inf))
+            offers = kept[kept < candidates.numel()]
+            started(batch[offers], still[offers])
+            goes_on = kept[kept >= candidates.numel()]
+            used[batch[goes_on]] += per_round.max_iterations
+            running[batch[goes_on]] = still[goes_on] & (used[batch[goes_on]] < settings.ilqr.max_iterations)
+            changed[batch[kept]] = chars.returns[batch[kept]] > before[kept] + margin[batch[kept]]
         record("exchange", int(changed.sum()), begin, chars)
-        if not changed.any():
-            break
     chars.rounds = rounds
     return chars

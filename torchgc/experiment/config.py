@@ -80,6 +80,8 @@ class RefineConfig:
     """an exchange counts when it raises a start's return by more than this times 1 + |return|"""
     max_iterations: int = 100
     """iLQR's most iterations per optimisation"""
+    round_iterations: int = 20
+    """the most iLQR iterations per start in one round; a start still running goes on in the next round's batch"""
     tolerance: float = 1.0e-6
     """iLQR's convergence tolerance, relative to 1 + |cost|"""
     ridge: float = 1.0e-10
@@ -364,6 +366,7 @@ def refine_settings(solver: DictConfig) -> RefineSettings | None:
             max_sweeps=r.max_sweeps,
             improvement=r.improvement,
             max_rows=r.max_rows,
+            round_iterations=r.round_iterations,
             ilqr=ilqr,
         )
         return RefineSettings(
