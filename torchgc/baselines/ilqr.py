@@ -53,28 +53,25 @@ __all__ = ["ILQRSettings", "ILQRResult", "TrackingController", "ilqr", "step_jac
 
 @dataclass(frozen=True)
 class ILQRSettings:
-    """Settings of ``ilqr``.
-
-    Args:
-        max_iterations: the most backward/forward passes per start.
-        tolerance: a start has converged when the predicted or the achieved cost decrease of an iteration is
-            below ``tolerance * (1 + |J|)``.
-        line_search_steps: alpha tries 1, 1/2, ..., 2^-(steps-1), all simulated in one batch.
-        armijo: the accepted alpha must achieve at least this fraction of the predicted decrease.
-        mu_initial: the starting regularisation; 0, so that a linear-quadratic problem is solved exactly.
-        mu_min: a regularisation reduced below this becomes 0.
-        mu_max: a start whose regularisation would exceed this stops (not converged).
-        mu_factor: the regularisation is multiplied by it after a failure and divided by it after a success.
-    """
+    """Settings of ``ilqr``; mu is the Levenberg-Marquardt regularisation of each start."""
 
     max_iterations: int = 100
+    """the most backward/forward passes per start; >= 1"""
     tolerance: float = 1e-7
+    """a start has converged when the predicted or the achieved cost decrease of an iteration is below tolerance
+    (1 + |J|); > 0"""
     line_search_steps: int = 10
+    """alpha tries 1, 1/2, ..., 2^-(steps-1), all simulated in one batch; >= 1"""
     armijo: float = 1e-4
+    """the accepted alpha must achieve at least this fraction of the predicted decrease; in (0, 1)"""
     mu_initial: float = 0.0
+    """the starting mu, >= 0; 0, so that a linear-quadratic problem is solved exactly"""
     mu_min: float = 1e-6
+    """a mu reduced below this becomes 0; in (0, mu_max)"""
     mu_max: float = 1e10
+    """a start whose mu would exceed this stops (not converged)"""
     mu_factor: float = 10.0
+    """mu is multiplied by it after a failure and divided by it after a success; > 1"""
 
     def __post_init__(self) -> None:
         if self.max_iterations < 1 or self.line_search_steps < 1:

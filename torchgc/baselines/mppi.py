@@ -43,20 +43,18 @@ __all__ = ["MPPISettings", "MPPIController"]
 
 @dataclass(frozen=True)
 class MPPISettings:
-    """Settings of ``MPPIController``.
-
-    Args:
-        samples: K, control sequences sampled per update (shared by every row).
-        temperature: lambda, in units of the reward: a sample whose cost is lambda worse weighs e^-1 as much.
-            It also sets the control noise, Sigma = lambda q^{-1} / dt.
-        plan_horizon: the plan length H dt in seconds (rounded to steps), or None for the problem's horizon.
-        seed: seeds the samples (with the step index).
-    """
+    """Settings of ``MPPIController``."""
 
     samples: int = 256
+    """K, control sequences sampled per update (shared by every row); >= 1"""
     temperature: float = 0.01
+    """lambda > 0, in units of the reward: a sample whose cost is lambda worse weighs e^-1 as much; it also sets
+    the control noise by the path-integral condition Sigma = lambda q^-1 / dt"""
     plan_horizon: float | None = None
+    """the plan length H dt in seconds (rounded to steps), > 0; None (`null`): every plan reaches the problem's
+    horizon (a plan that ends earlier ends on the terminal reward)"""
     seed: int = 0
+    """seeds the samples (with the step index)"""
 
     def __post_init__(self) -> None:
         if self.samples < 1:

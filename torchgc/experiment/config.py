@@ -3,7 +3,8 @@
 A config file may start from another with ``extends: other.yaml`` (a path relative to it); its own keys
 then override the other's (lists are replaced, not merged).
 
-Every key is documented in docs/CONFIG.md. A typo or a wrong type fails with the full key path, e.g.
+Every key is documented in docs/CONFIG.md, whose key tables are made from the one-line docstring under each
+field (``config_markdown``). A typo or a wrong type fails with the full key path, e.g.
 ``Key 'gird' not in 'GridConfig' ... full_key: solver.centres.gird``. The solver block holds SolverConfig's keys
 and the options of the scheme its ``method`` names (``torchgc.solver.SCHEMES[method].Options``); a key that
 scheme does not read is an error naming it.
@@ -15,6 +16,7 @@ import ast
 import dataclasses
 import difflib
 import functools
+import importlib
 import inspect
 import re
 import textwrap
@@ -29,7 +31,7 @@ from omegaconf import MISSING, DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from .._checks import range_error, ranged
-from .._structured import SchemaError, check_shape
+from .._structured import SchemaError, _list_item_type, _optional, check_shape
 from ..baselines.ilqr import ILQRSettings
 from ..characteristics import CharacteristicsSettings
 from ..fit import FitOptions
@@ -45,7 +47,11 @@ __all__ = [
     "load_config",
     "solver_options",
     "own_method",
+    "copied_fields",
+    "field_docs",
+    "keys_markdown",
     "solver_keys_markdown",
+    "config_markdown",
 ]
 
 
@@ -58,8 +64,11 @@ class GridConfig:
     """``meshgrid(linspace(low_i, high_i, grid_i))`` flattened row-major (docs/scenarios.md conventions)."""
 
     low: list[float] = MISSING
+    """the lower corner, one finite entry per state dimension"""
     high: list[float] = MISSING
+    """the upper corner, one finite entry per state dimension"""
     grid: list[int] = MISSING
+    """points per axis, whole counts >= 1"""
 
 
 @dataclass
@@ -129,39 +138,75 @@ class SolverConfig:
 def solver_schema(method: str) -> type:
     """The solver block's schema under ``solver.method: method``: SolverConfig's keys and the fields of the
     scheme's options (one source of truth for their names, types and defaults)."""
-    options = SCHEMES[method].Options
-    hints = typing.get_type_hints(options)
-    fields = [(f.name, hints[f.name], field(default=f.default)) for f in dataclasses.fields(options)]
-    return dataclasses.make_dataclass("SolverConfig", fields, bases=(SolverConfig,))
+    return dataclasses.make_dataclass("SolverConfig", copied_fields(SCHEMES[method].Options), bases=(SolverConfig,))
+
+
+def copied_fields(*classes: type) -> list[tuple[str, Any, dataclasses.Field]]:
+    """The fields of dataclasses ``classes`` as ``dataclasses.make_dataclass`` specs, so that a schema made of
+    them keeps one source for their names, types and defaults; each carries its docstring as the metadata
+    ``doc`` (``field_docs`` reads it: a made class has no source)."""
+    specs = []
+    for cls in classes:
+        hints, docs = typing.get_type_hints(cls), field_docs(cls)
+        for f in dataclasses.fields(cls):
+            metadata = {**f.metadata, "doc": docs.get(f.name, "")}
+            specs.append(
+                (f.name, hints[f.name], field(default=f.default, default_factory=f.default_factory, metadata=metadata))
+            )
+    return specs
 
 
 @dataclass
 class EvaluationConfig:
+    """The keys of `evaluation`: where every method is rolled out and how often."""
+
     starts: GridConfig = MISSING
+    """grid of start states; the average reward is the mean over it"""
     samples: int = ranged(64, 1, strict=False, integer=True)
+    """Monte-Carlo draws per start for a stochastic problem (ignored otherwise); >= 1"""
     seed: int = ranged(0, 0, strict=False, integer=True)
+    """seed of the Brownian increments"""
 
 
 @dataclass
 class ExportConfig:
+    """The keys of `export`: policy files written beside the run's own."""
+
     onnx: bool = False
+    """also write `policy.onnx` (needs the `onnx` extra)"""
 
 
 @dataclass
 class RunConfig:
+    """The top level of a run's config."""
+
     name: str = "run"
+    """run name, a plain name (letters, digits, `.`, `_`, `-`); the run directory is `runs/<name>-<timestamp>`
+    unless `--run-dir` is given (paths go there)"""
     seed: int = ranged(0, 0, strict=False, integer=True)
+    """torch seed"""
     device: str = "cpu"
+    """`cpu`, `cuda`, `cuda:0`, ...; everything (problem, basis, rollout) lives there"""
     dtype: str = "float64"
+    """`float64` or `float32`"""
     threads: int = ranged(1, 1, strict=False, integer=True)
-    # the estimated allocation's cap (bounds.py); null: 0.8 x this machine's memory
+    """torch CPU threads (small tensors run faster on one thread)"""
     max_memory_gb: Optional[float] = ranged(None, 0.0, optional=True)  # noqa: UP045
-    max_steps: int = ranged(10_000_000, 1, strict=False, integer=True)  # the most steps horizon / dt
+    """the cap on what the run is estimated to allocate (the solve's design and normal matrix, trajectories, the
+    DP grid, potential-field chunks, obstacle bumps), checked from the config's sizes before any work (bounds.py);
+    `null`: 0.8 x this machine's memory"""
+    max_steps: int = ranged(10_000_000, 1, strict=False, integer=True)
+    """the most time steps `problem.horizon / problem.dt` a run may take"""
     problem: dict[str, Any] = MISSING
+    """the system and its parameters (`problem` below)"""
     solver: SolverConfig = field(default_factory=SolverConfig)
+    """the backward pass (`solver` below)"""
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+    """the start grid and Monte-Carlo draws (`evaluation` below)"""
     methods: dict[str, Any] = field(default_factory=dict)
+    """further methods to evaluate beside the solver, `name: {options}` (`methods` below)"""
     export: ExportConfig = field(default_factory=ExportConfig)
+    """exported policy files (`export` below)"""
 
 
 def _key_error(e: OmegaConfBaseException) -> ConfigError:
@@ -391,12 +436,13 @@ def device(cfg: DictConfig) -> torch.device:
     return dev
 
 
-# ---- docs/CONFIG.md's solver section, from the dataclasses' field docstrings --------------------------------
+# ---- docs/CONFIG.md's key tables, from the dataclasses' field docstrings ------------------------------------
 
 
 def field_docs(cls: type) -> dict[str, str]:
-    """The one-line docstring under each field of dataclass ``cls`` and of its bases, by field name."""
-    docs: dict[str, str] = {}
+    """The one-line docstring under each field of dataclass ``cls`` and of its bases (or a copied field's
+    metadata ``doc``, ``copied_fields``), by field name."""
+    docs = {f.name: f.metadata["doc"] for f in dataclasses.fields(cls) if f.metadata.get("doc")}
     for klass in reversed(cls.__mro__):
         if not dataclasses.is_dataclass(klass) or klass.__module__ == "types":
             continue
@@ -416,33 +462,104 @@ def field_docs(cls: type) -> dict[str, str]:
     return docs
 
 
+def _yaml(value: Any) -> str:
+    """A default as a config writes it (flow YAML)."""
+    if dataclasses.is_dataclass(value):
+        value = dataclasses.asdict(value)
+    if value is None or isinstance(value, bool):
+        return "null" if value is None else str(value).lower()
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k}: {_yaml(v)}" for k, v in value.items()) + "}"
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_yaml(v) for v in value) + "]"
+    return repr(value) if isinstance(value, (int, float)) else str(value)
+
+
 def _default(f: dataclasses.Field) -> str:
     if f.default is MISSING or (f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING):
         return "required"
-    value = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-    if isinstance(value, bool) or value is None:
-        return f"`{'null' if value is None else str(value).lower()}`"
-    return f"`{value!r}`" if isinstance(value, (int, float)) else f"`{value}`"
+    if dataclasses.is_dataclass(f.default_factory):  # a block at its own defaults: its table says them
+        return ""
+    return f"`{_yaml(f.default if f.default is not dataclasses.MISSING else f.default_factory())}`"
 
 
-def _rows(cls: type, names: list[str] | None = None) -> list[str]:
+def keys_markdown(cls: type, key: str, title: str | None = None, names: list[str] | None = None) -> str:
+    """docs/CONFIG.md's table of the keys ``key.<field>`` of dataclass ``cls`` (those in ``names``; default all):
+    key, default and the field's one-line docstring, headed by ``title`` (default: the key) and the class.
+    ValueError naming the field where a docstring is missing, so that the doc cannot lose a key's meaning."""
     docs = field_docs(cls)
-    out = ["| key | default | meaning |", "|---|---|---|"]
+    head = f"{title or f'`{key}`'} (`{cls.__module__}.{cls.__qualname__}`):"
+    rows = []
     for f in dataclasses.fields(cls):
         if names is None or f.name in names:
-            out.append(f"| `{f.name}` | {_default(f)} | {docs.get(f.name, '')} |")
+            if not docs.get(f.name):
+                raise ValueError(f"{cls.__module__}.{cls.__qualname__}.{f.name} has no one-line docstring")
+            meaning = docs[f.name].replace("|", r"\|")  # a bar inside a cell would end it
+            rows.append(f"| `{f.name}` | {_default(f)} | {meaning} |")
+    if not rows:
+        return f"{head} no keys.\n"
+    return "\n".join([head, "", "| key | default | meaning |", "|---|---|---|", *rows]) + "\n"
+
+
+def _nested(cls: type) -> dict[type, list[str]]:
+    """The dataclasses the fields of ``cls`` hold, each with the key suffixes of its fields: ``.name``, or
+    ``.name[i]`` for a list."""
+    out: dict[type, list[str]] = {}
+    for name, hint in typing.get_type_hints(cls).items():
+        item, inner = _list_item_type(hint), _optional(hint)[0]
+        if item is not None:
+            out.setdefault(item, []).append(f".{name}[i]")
+        elif dataclasses.is_dataclass(inner):
+            out.setdefault(inner, []).append(f".{name}")
     return out
 
 
-def solver_keys_markdown() -> str:
-    """docs/CONFIG.md's generated solver section: SolverConfig's keys, the keys every scheme reads (FitOptions)
-    and each scheme's own, one line each from the fields' docstrings."""
-    lines = ["The block's own keys (`SolverConfig`):", "", *_rows(SolverConfig), ""]
-    lines += ["`solver.refine` (`RefineConfig`):", "", *_rows(RefineConfig), ""]
-    lines += ["Every scheme's options (`torchgc.fit.FitOptions`):", "", *_rows(FitOptions), ""]
+def block_markdown(cls: type, key: str, title: str | None = None, seen: set[type] | None = None) -> str:
+    """``keys_markdown`` of ``cls`` followed by the tables of the blocks its fields hold (recursively), each
+    dataclass once in ``seen`` (a block documented earlier is named in its field's docstring instead)."""
+    seen = set() if seen is None else seen
+    seen.add(cls)
+    parts = [keys_markdown(cls, key, title)]
+    for inner, suffixes in _nested(cls).items():
+        if inner not in seen:
+            keys = ", ".join(f"`{key}{suffix}`" for suffix in suffixes)
+            parts.append(block_markdown(inner, key + suffixes[0], keys, seen))
+    return "\n".join(parts)
+
+
+def solver_keys_markdown(seen: set[type] | None = None) -> str:
+    """docs/CONFIG.md's generated solver section: SolverConfig's keys (and its blocks'), the keys every scheme
+    reads (FitOptions) and each scheme's own, one line each from the fields' docstrings."""
+    parts = [block_markdown(SolverConfig, "solver", "The block's own keys", seen)]
+    parts.append(keys_markdown(FitOptions, "solver", "Every scheme's options"))
     common = {f.name for f in dataclasses.fields(FitOptions)}
     for name, scheme in SCHEMES.items():
         own = [f.name for f in dataclasses.fields(scheme.Options) if f.name not in common]
-        lines += [f"`solver.method: {name}` also reads (`{scheme.Options.__module__}.{scheme.Options.__name__}`):", ""]
-        lines += [*_rows(scheme.Options, own), ""]
-    return "\n".join(lines)
+        parts.append(keys_markdown(scheme.Options, "solver", f"`solver.method: {name}` also reads", own))
+    return "\n".join(parts)
+
+
+def config_markdown() -> dict[str, str]:
+    """Every generated section of docs/CONFIG.md by name, in the doc's order: the grid block, the top level,
+    then RunConfig's blocks (``problem`` and ``methods`` one section per system and method), each dataclass's
+    table once."""
+    from ..systems import SYSTEMS, system_module  # imported here: the methods import this module
+    from .methods import METHODS
+
+    seen: set[type] = set()
+    sections = {"grid keys": block_markdown(GridConfig, "grid", "A grid", seen)}
+    sections["top-level keys"] = keys_markdown(RunConfig, "", "The top-level keys")
+    for block, hint in typing.get_type_hints(RunConfig).items():
+        if block == "problem":
+            for name in SYSTEMS:
+                title = f"`problem.system: {name}` reads"
+                sections[f"problem keys of {name}"] = block_markdown(system_module(name).Config, "problem", title, seen)
+        elif block == "methods":
+            for name, module in METHODS.items():
+                config = importlib.import_module(module).Config
+                sections[f"methods.{name} keys"] = block_markdown(config, f"methods.{name}", seen=seen)
+        elif block == "solver":
+            sections["solver keys"] = solver_keys_markdown(seen)
+        elif dataclasses.is_dataclass(hint):
+            sections[f"{block} keys"] = block_markdown(hint, block, seen=seen)
+    return sections

@@ -1,6 +1,7 @@
 """Ready-made problems, found by name: a config's ``problem.system`` key maps to one entry of SYSTEMS.
 
-Each entry is a module with ``Config`` (a dataclass: the keys of the config's ``problem`` block) and
+Each entry is a module with ``Config`` (a dataclass: the keys of the config's ``problem`` block, each with a
+one-line docstring under it, from which docs/CONFIG.md's tables are made) and
 ``build(config, dtype, device) -> Problem``, and optionally ``well_posed(config)``: what a run demands beyond
 a valid problem (ValueError naming the key otherwise).
 """

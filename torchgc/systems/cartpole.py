@@ -41,22 +41,42 @@ UPRIGHT_SPEED = 1.0  # rad/s
 
 @dataclass
 class Config:
-    cart_mass: float = 1.0  # m_c
-    pole_mass: float = 0.1  # m_p, a point mass at the tip
-    length: float = 0.5  # l
-    gravity: float = 9.81  # g
-    control_cost: float = 0.1  # q: cost 1/2 q f^2
-    track: float = 2.4  # |x| <= track
-    wall_offset: float = 0.1  # the wall bumps' centres lie at +-(track + wall_offset)
+    """The ``problem:`` block of a cart-pole config (theta = 0 upright; the control is the force on the cart)."""
+
+    cart_mass: float = 1.0
+    """m_c, > 0"""
+    pole_mass: float = 0.1
+    """m_p, a point mass at the tip of the pole, > 0"""
+    length: float = 0.5
+    """l, > 0"""
+    gravity: float = 9.81
+    """g"""
+    control_cost: float = 0.1
+    """q, > 0: the cost 1/2 q f^2"""
+    track: float = 2.4
+    """the track |x| <= track, > 0, held by a smooth wall in the state reward"""
+    wall_offset: float = 0.1
+    """the wall bumps' centres lie at +-(track + wall_offset)"""
     wall_width: float = 0.2
+    """the state reward -wall_weight [exp(-((x + track + wall_offset)/wall_width)^2) + exp(-((x - track -
+    wall_offset)/wall_width)^2)]"""
     wall_weight: float = 100.0
-    position_weight: float = 1.0  # w_x
-    angle_weight: float = 10.0  # w_theta
-    velocity_weight: float = 1.0  # w_xdot
-    angular_velocity_weight: float = 1.0  # w_thetadot
+    """the walls' weight in that reward, per second"""
+    position_weight: float = 1.0
+    """w_x >= 0: the terminal reward -position_weight x^2 - 2 angle_weight (1 - cos theta) - velocity_weight
+    xdot^2 - angular_velocity_weight thetadot^2, periodic in theta"""
+    angle_weight: float = 10.0
+    """w_theta >= 0: 2 (1 - cos theta) is theta^2 near upright, and hanging still costs 4 angle_weight"""
+    velocity_weight: float = 1.0
+    """w_xdot >= 0"""
+    angular_velocity_weight: float = 1.0
+    """w_thetadot >= 0"""
     horizon: float = 3.0
+    """T, seconds"""
     dt: float = 0.01
+    """the time step; T/dt must be an integer"""
     discount: float | None = None
+    """the discount time constant tau (rewards weighted by e^(-t/tau)), > 0; `null`: no discounting"""
 
 
 def build(config: Config, dtype=torch.float64, device="cpu") -> Problem:

@@ -18,16 +18,28 @@ Matrix = list[list[float]]
 
 @dataclass
 class Config:
+    """The ``problem:`` block of a linear-quadratic config."""
+
     A: Matrix
+    """d x d, the drift A x (its rows set the state dimension d)"""
     B: Matrix
+    """d x m, the control matrix"""
     Q: Matrix
+    """d x d, the state reward -1/2 x'Qx; symmetric, and positive semidefinite in a run"""
     R: Matrix
+    """m x m, the control cost q (cost 1/2 u'Ru), symmetric positive definite"""
     Qf: Matrix
+    """d x d, the terminal reward -1/2 x'Qf x; symmetric, and positive semidefinite in a run"""
     C: Matrix | None = None
+    """d x k additive noise, or `null`"""
     G: list[Matrix] | None = None
+    """d x d matrices G_i of state-dependent noise, the noise columns G_i x beside `C`'s; `null` or `[]`: none"""
     horizon: float = 1.0
+    """T, seconds"""
     dt: float = 0.01
+    """the time step; T/dt must be an integer"""
     discount: float | None = None
+    """the discount time constant tau (rewards weighted by e^(-t/tau)), > 0; `null`: no discounting"""
 
 
 def matrices(config: Config, dtype=torch.float64, device="cpu") -> dict[str, torch.Tensor]:

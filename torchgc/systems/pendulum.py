@@ -28,18 +28,32 @@ from ..problem import Problem
 
 @dataclass
 class Config:
-    inertia: float = 1.0  # M
-    mass: float = 1.0  # m
-    length: float = 1.0  # l
-    gravity: float = 9.81  # g
-    friction: float = 0.4  # nu
-    control_cost: float = 1.0  # q
+    """The ``problem:`` block of a pendulum config; the defaults are scenario C's."""
+
+    inertia: float = 1.0
+    """M, > 0"""
+    mass: float = 1.0
+    """m, > 0"""
+    length: float = 1.0
+    """l, > 0"""
+    gravity: float = 9.81
+    """g, >= 0"""
+    friction: float = 0.4
+    """nu, the viscous friction, >= 0"""
+    control_cost: float = 1.0
+    """q, > 0: the cost 1/2 q tau^2"""
     goal_angle: float = math.pi
-    angle_weight: float = 5.0  # w_theta
-    speed_weight: float = 1.0  # w_speed
+    """the terminal reward's target angle (pi: upright)"""
+    angle_weight: float = 5.0
+    """w_theta >= 0: the terminal reward -angle_weight (goal_angle - theta)^2 (not periodic in theta)"""
+    speed_weight: float = 1.0
+    """w_speed >= 0: the terminal reward -speed_weight thetadot^2"""
     horizon: float = 2.0
+    """T, seconds"""
     dt: float = 0.01
+    """the time step; T/dt must be an integer"""
     discount: float | None = None
+    """the discount time constant tau (rewards weighted by e^(-t/tau)), > 0; `null`: no discounting"""
 
 
 def build(config: Config, dtype=torch.float64, device="cpu") -> Problem:

@@ -80,10 +80,15 @@ class JointLimits:
     """
 
     low: list[float]
+    """each joint's lower limit, <= `high`"""
     high: list[float]
+    """each joint's upper limit"""
     offset: float = 0.2
+    """the bumps' centres lie at low - offset and high + offset"""
     width: float = 0.15
+    """the bumps' width, > 0"""
     weight: float = 50.0
+    """the bumps' weight, >= 0"""
 
 
 @dataclass
@@ -95,16 +100,28 @@ class Config:
     """
 
     goal: list[float]
+    """x*, the end effector's goal in world coordinates (1 to 3 entries: the world dimension)"""
     goal_weight: Matrix
+    """Lambda, symmetric positive semidefinite: the terminal reward -(psi-x*)'Lambda(psi-x*) of the end effector
+    psi"""
     control_cost: Matrix
+    """q, d x d over the joint velocities, symmetric positive definite"""
     obstacles: list[ObstacleLine] = field(default_factory=list)
+    """as `point_mass`'s (`problem.obstacles[i]`), in world coordinates, felt at the `n_points` world points"""
     joint_limits: JointLimits | None = None
+    """virtual obstacles just outside each joint's range (`problem.joint_limits` below); `null`: none"""
     urdf: str = "planar_arm_2dof.urdf"
+    """a path, or the name of a file in torchgc/assets"""
     end_link: str = "end_effector"
+    """the link whose frame origin is the end effector psi; the chain runs from the URDF's root to it"""
     n_points: int = 500
+    """segment centres evenly spaced by arc length along the links: the obstacles' world points; >= 1"""
     horizon: float = 2.0
+    """T, seconds"""
     dt: float = 0.01
+    """the time step; T/dt must be an integer"""
     discount: float | None = None
+    """the discount time constant tau (rewards weighted by e^(-t/tau)), > 0; `null`: no discounting"""
 
 
 def _urdf_bytes(urdf: str) -> bytes:

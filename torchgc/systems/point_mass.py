@@ -22,23 +22,39 @@ class ObstacleLine:
     same ``alpha`` and ``covariance``, moving with ``velocity`` (null: static)."""
 
     start: list[float]
+    """the first bump's centre mu, in world coordinates (`len(goal)` entries)"""
     alpha: float
+    """each bump's weight, > 0: the state reward -alpha exp(-(x-mu)' covariance^-1 (x-mu))"""
     covariance: Matrix
+    """each bump's covariance, symmetric positive definite, `len(goal)` x `len(goal)`"""
     end: list[float] | None = None
+    """the last bump's centre (included); `null`: a single bump at `start`"""
     spacing: float = 0.25
+    """the distance between neighbouring bumps along the line, > 0"""
     velocity: list[float] | None = None
+    """the constant velocity of every bump of the line; `null`: static"""
 
 
 @dataclass
 class Config:
+    """The ``problem:`` block of a point-mass config: dx = u dt (+ c dB), state = position."""
+
     goal: list[float]
+    """x*, the goal position; its length is the state dimension d"""
     goal_weight: Matrix
+    """Lambda, d x d symmetric positive semidefinite: the terminal reward -(x-x*)'Lambda(x-x*)"""
     control_cost: Matrix
+    """q, d x d symmetric positive definite: the cost 1/2 u'qu"""
     obstacles: list[ObstacleLine] = field(default_factory=list)
+    """lines of Gaussian bumps (`problem.obstacles[i]` below)"""
     diffusion: Matrix | None = None
+    """c, a d x k matrix of additive noise, or `null`"""
     horizon: float = 5.0
+    """T, seconds"""
     dt: float = 0.01
+    """the time step; T/dt must be an integer"""
     discount: float | None = None
+    """the discount time constant tau (rewards weighted by e^(-t/tau)), > 0; `null`: no discounting"""
 
 
 def obstacles(config: Config, dtype=torch.float64, device="cpu") -> GaussianObstacles | None:

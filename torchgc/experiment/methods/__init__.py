@@ -1,6 +1,7 @@
 """Methods reported beside the main solution, found by name from a config's ``methods:`` mapping.
 
-Each entry is a module with ``Config`` (a dataclass: the keys of ``methods.<name>:``) and
+Each entry is a module with ``Config`` (a dataclass: the keys of ``methods.<name>:``, each with a one-line
+docstring under it, from which docs/CONFIG.md's tables are made) and
 ``run(ctx: RunContext, config) -> MethodResult``, and optionally ``check(ctx, config)``: what can be checked
 before the solve (``ctx.solution`` is still None), so that a bad entry stops the run before any work.
 An entry whose options hold ``method: <registered name>`` runs that method under its own name, so that one

@@ -21,8 +21,13 @@ from . import grid_dp
 
 @dataclass
 class Config:
-    solver: str = "main"  # "main" (the run's solver) or "grid_dp"
-    grid_dp: grid_dp.Config = field(default_factory=grid_dp.Config)  # used with solver: grid_dp
+    """The keys of ``methods.frozen_obstacles``."""
+
+    solver: str = "main"
+    """`main` (the run's own solver, basis and points) or `grid_dp` (the grid DP reference, an optimal policy that
+    ignores the motion)"""
+    grid_dp: grid_dp.Config = field(default_factory=grid_dp.Config)
+    """that reference's keys (as `methods.grid_dp`'s), read with `solver: grid_dp`"""
 
 
 def check(ctx: RunContext, config: Config) -> None:

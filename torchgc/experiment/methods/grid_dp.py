@@ -21,11 +21,18 @@ from ..context import MethodResult, RunContext
 
 @dataclass
 class Config:
-    n: list[int] | None = None  # nodes per axis; default [121, 121]
-    low: list[float] | None = None  # grid corners; default: the start grid padded by margin
+    """The keys of ``methods.grid_dp``."""
+
+    n: list[int] | None = None
+    """nodes per axis, at least 5 (a not-a-knot cubic spline); `null`: [121, 121]"""
+    low: list[float] | None = None
+    """the grid's lower corner, finite; `null`: the start grid's, padded by `margin`"""
     high: list[float] | None = None
-    margin: float = 0.1  # padding on each side, as a fraction of the start grid's extent
-    iterations: int = 3  # fixed-point refinements of the best candidate control
+    """the grid's upper corner, finite and above `low`; `null`: the start grid's, padded by `margin`"""
+    margin: float = 0.1
+    """padding on each side, as a fraction of the start grid's extent; >= 0"""
+    iterations: int = 3
+    """fixed-point refinements of the best candidate control; >= 0"""
 
 
 def domain(ctx: RunContext, config: Config) -> tuple[list[float], list[float], list[int]]:

@@ -13,21 +13,30 @@ hence a bound the true optimum is at least as good as), and each method's gap to
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import field
+from dataclasses import dataclass
 
 import torch
 
 from ...baselines.ilqr import ILQRSettings, ilqr
 from ...rollout import evaluate
-from ..config import ConfigError, own_method, settings_error
+from ..config import ConfigError, copied_fields, own_method, settings_error
 from ..context import MethodResult, RunContext
 
-# The options are ILQRSettings' fields (one source of names and defaults) plus the headline controller.
-Config = dataclasses.make_dataclass(
-    "Config",
-    [("headline", str, field(default="open_loop")), ("refine", bool, field(default=False))]
-    + [(f.name, f.type, field(default=f.default)) for f in dataclasses.fields(ILQRSettings)],
-)
+
+@dataclass
+class Replay:
+    """The method's own keys; ILQRSettings' fields join them in Config."""
+
+    headline: str = "open_loop"
+    """which replay is `avg_reward`: `open_loop` (the planned controls) or `feedback` (the tracking law u = u_n +
+    K_n (x - x_n)); both are reported"""
+    refine: bool = False
+    """`true`: also iLQR from gradient collocation's controls (a gradient-collocation scheme only), reporting the
+    best known return per start and each method's gap to it"""
+
+
+# The options: Replay's and ILQRSettings' fields (one source of names, defaults and docstrings).
+Config = dataclasses.make_dataclass("Config", copied_fields(Replay, ILQRSettings), namespace={"__module__": __name__})
 
 _CONTROLLERS = ("open_loop", "feedback")
 

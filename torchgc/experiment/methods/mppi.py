@@ -8,17 +8,14 @@ MPPI plans while it is simulated, so it has no separate solve: ``solve_seconds``
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import field
 
 from ...baselines.mppi import MPPIController, MPPISettings
 from ...rollout import evaluate
-from ..config import ConfigError, settings_error
+from ..config import ConfigError, copied_fields, settings_error
 from ..context import MethodResult, RunContext
 
-# The options are MPPISettings' fields (one source of names and defaults).
-Config = dataclasses.make_dataclass(
-    "Config", [(f.name, f.type, field(default=f.default)) for f in dataclasses.fields(MPPISettings)]
-)
+# The options are MPPISettings' fields (one source of names, defaults and docstrings).
+Config = dataclasses.make_dataclass("Config", copied_fields(MPPISettings), namespace={"__module__": __name__})
 
 
 def _settings(config) -> MPPISettings:

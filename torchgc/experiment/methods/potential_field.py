@@ -21,22 +21,33 @@ class WeightGrid:
     """{0 if zero} U {10^(k / per_decade): k = low..high}."""
 
     low: int
+    """the smallest exponent k"""
     high: int
+    """the largest exponent k"""
     per_decade: int = 4
+    """exponents per decade: the weights 10^(k / per_decade)"""
     zero: bool = False
+    """also the weight 0"""
 
 
 @dataclass
 class Config:
+    """The keys of ``methods.potential_field``: the grids of (w_o, w_g) searched, and how the search runs."""
+
     obstacle_weights: WeightGrid = field(default_factory=lambda: WeightGrid(-12, 8, 4, zero=True))
+    """the obstacle weights w_o searched (scenario A's by default)"""
     goal_weights: WeightGrid = field(default_factory=lambda: WeightGrid(-12, 4, 4))
-    max_rows: int = 4096  # trajectories simulated at once: chunks of whole weight pairs
-    # Monte-Carlo draws per start in the search of a stochastic problem (null: evaluation.samples); the winner
-    # is always reported with evaluation.samples.
+    """the goal weights w_g searched (scenario A's by default)"""
+    max_rows: int = 4096
+    """trajectories simulated at once: chunks of whole weight pairs; >= 1"""
     search_samples: int | None = None
-    # Simulate the chunks as Ray tasks (experiment.sweep.map_runs; in this process when Ray is not installed):
-    # for searches that take minutes, since starting Ray takes seconds.
+    """Monte-Carlo draws per start in the search of a stochastic problem, >= 1 (the search costs as many
+    evaluations as there are weight pairs); `null`: `evaluation.samples`, with which the winner is always
+    reported"""
     ray: bool = False
+    """`true`: each chunk is a Ray task (experiment.sweep.map_runs), on a local instance or the cluster of
+    `train.py --ray-address`, with the same numbers; in this process when Ray is not installed. Ray's start-up
+    takes seconds: it pays for searches that take minutes (the arm's full search)"""
 
 
 def _grids(ctx: RunContext, config: Config) -> list:

@@ -14,7 +14,7 @@ from ..context import MethodResult, RunContext
 
 @dataclass
 class Config:
-    pass
+    """``methods.riccati`` has no keys."""
 
 
 def check(ctx: RunContext, config: Config) -> None:
