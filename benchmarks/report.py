@@ -269,63 +269,105 @@ def convergence_section() -> list[str]:
 
 
 def speed_section() -> list[str]:
-    data = load("speed")
-    m = data["measured"]
-    out = [
-        "## Speed: the dense and the sparse backward pass",
-        "",
-        header(data, "python benchmarks/speed.py --sections scaling", m["scaling"]["commit"]),
-        "",
-        "A kinematic point mass, n x n centres = collocation points, 20 steps, one thread; peak memory above the",
-        "process's level after a warm-up solve.",
-        "",
-        "| d | n | K | solver | tol | setup s | ms/step | peak GB |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    for r in data["scaling"]:
-        out.append(
-            f"| {r['d']} | {r['n']} | {r['K']} | {r['solver']} | {r.get('tol', 0.0):g} | "
-            f"{num(r.get('setup_seconds'), 3)} | {num(r.get('step_ms'), 3)} | {num(r.get('peak_gb'), 3)} |"
-        )
-    a = data["scenario_a"]
-    out += [
-        "",
-        header(data, "python benchmarks/speed.py --sections scenario_a", m["scenario_a"]["commit"]),
-        "",
-        "Scenario A's solve (K = 507, dense, float64, one thread, best of 3 after a warm-up): "
-        f"{a['solve_seconds']:.3f} s (setup {a['setup_seconds']:.3f} s); the first solve in a process "
-        f"{a['first_solve']:.3f} s.",
-        "",
-        header(data, "python benchmarks/speed.py --sections truncation", m["truncation"]["commit"]),
-        "",
-        "| truncation tol | solver | window | policy error | avg reward | solve s |",
-        "|---|---|---|---|---|---|",
-    ]
-    for r in data["truncation"]:
-        out.append(
-            f"| {r['tol']:g} | {r['solver']} | {r['window']} | {r['policy_error']:.2g} | {num(r['avg_reward'], 6)} | "
-            f"{num(r['solve_seconds'], 3)} |"
-        )
-    out += [
-        "",
-        header(data, "python benchmarks/speed.py --sections grid_dp", m["grid_dp"]["commit"]),
-        "",
-        "GC against the grid DP at a ladder of nodes per axis: match is the coarsest DP at least as good as GC.",
-        "",
-        "| scenario | GC: grid, solve s, avg reward | match: DP nodes, solve s, avg reward | DP s / GC s | "
-        "DP 121^2: solve s, avg reward | DP s / GC s |",
-        "|---|---|---|---|---|---|",
-    ]
-    for r in data["grid_dp"]:
-        dp = {d["nodes"]: d for d in r["dp"]}
-        match, finest = dp.get(r["match_nodes"]), dp[r["finest_nodes"]]
-        gc = f"{r['gc_grid'][0]}^2, {r['gc_solve_seconds']:.3g}, {num(r['gc_avg_reward'])}"
-        matched = f"{r['match_nodes']}^2, {match['solve_seconds']:.3g}, {num(match['avg_reward'])}" if match else "none"
-        out.append(
-            f"| {r['scenario']} {r['config']} | {gc} | {matched} | {num(r['match_ratio'], 3)} | "
-            f"{finest['solve_seconds']:.3g}, {num(finest['avg_reward'])} | {num(r['finest_ratio'], 3)} |"
-        )
-    return out + [""]
+    return ["## Speed: the dense and the sparse backward pass", "", *speed_tables(load("speed"))]
+
+
+def speed_tables(data: dict) -> list[str]:
+    """The tables of a speed results file (benchmarks/speed.py), for each section it holds: docs/results.md's
+    speed section and speed.py's own speed.md are both this."""
+    measured = data.get("measured", {})
+
+    def head(section: str) -> list[str]:
+        m = measured.get(section, {})
+        return [header(data, f"python benchmarks/speed.py --sections {section}", m.get("commit", m.get("note"))), ""]
+
+    out = []
+    if "scaling" in data:
+        out += [
+            *head("scaling"),
+            "A kinematic point mass, n^d centres = collocation points, 20 steps, one thread. Peak GB: the resident",
+            "set (CPU) above the process's level after imports and a warm-up solve (0 where it stayed below it), or",
+            "the CUDA allocator's peak.",
+            "",
+            "| d | n | K | solver | tol | S h^2 | window | setup s | ms/step | peak GB | max residual |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for r in data["scaling"]:
+            if "skipped" in r or "error" in r:
+                why = r.get("skipped") or r.get("error")
+                out.append(f"| {r['d']} | {r['n']} | {r['K']} | {r['solver']} | | | | not run: {why} | | | |")
+                continue
+            out.append(
+                f"| {r['d']} | {r['n']} | {r['K']} | {r['solver']} | {r['tol']:g} | {r['sh2']:g} | {r['window']} | "
+                f"{num(r['setup_seconds'], 3)} | {num(r['step_ms'], 3)} | {num(r['peak_gb'], 3)} | "
+                f"{r['max_residual']:.2e} |"
+            )
+        out.append("")
+    if "scenario_a" in data:
+        a = data["scenario_a"]
+        out += [
+            *head("scenario_a"),
+            "Scenario A's solve (configs/point_mass_u.yaml as it is: K = 507, dense, float64, one thread, best of 3",
+            f"after a warm-up): {a['solve_seconds']:.3f} s (setup {a['setup_seconds']:.3f} s); the first solve in a "
+            f"process {a['first_solve']:.3f} s.",
+            "",
+        ]
+    if "truncation" in data:
+        out += [
+            *head("truncation"),
+            "The truncation tolerance on scenario A (13x13 centres, S = I/2.5, 500 steps); the policy error is",
+            "relative to the dense basis's at the starts.",
+            "",
+            "| truncation tol | solver | window | policy error | avg reward | solve s | setup s |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for r in data["truncation"]:
+            out.append(
+                f"| {r['tol']:g} | {r['solver']} | {r['window']} | {r['policy_error']:.2g} | {num(r['avg_reward'], 6)} "
+                f"| {num(r['solve_seconds'], 3)} | {num(r['setup_seconds'], 3)} |"
+            )
+        out.append("")
+    if "grid_dp" in data:
+        out += [
+            *head("grid_dp"),
+            "GC at the config's resolution against the grid DP (the runner's grid_dp method with the config's",
+            "options) at a ladder of nodes per axis, rolled out from the config's starts like GC: match is the",
+            "coarsest DP at least as good as GC, what it costs the DP to equal GC.",
+            "",
+            "| scenario | GC: grid, solve s, avg reward | match: DP nodes, solve s, avg reward | DP s / GC s | "
+            "DP 121^2: solve s, avg reward | DP s / GC s |",
+            "|---|---|---|---|---|---|",
+        ]
+        for r in data["grid_dp"]:
+            dp = {d["nodes"]: d for d in r["dp"]}
+            match, finest = dp.get(r["match_nodes"]), dp[r["finest_nodes"]]
+            gc = f"{r['gc_grid'][0]}^2, {r['gc_solve_seconds']:.3g}, {num(r['gc_avg_reward'])}"
+            note = " (the coarsest run: every DP as good)" if r.get("every_dp_as_good") else ""
+            matched = (
+                f"{r['match_nodes']}^2{note}, {match['solve_seconds']:.3g}, {num(match['avg_reward'])}"
+                if match
+                else "none"
+            )
+            out.append(
+                f"| {r['scenario']} {r['config']} | {gc} | {matched} | {num(r['match_ratio'], 3)} | "
+                f"{finest['solve_seconds']:.3g}, {num(finest['avg_reward'])} | {num(r['finest_ratio'], 3)} |"
+            )
+        out += [
+            "",
+            "The DP's ladder (solve seconds, average reward, share of its states outside its grid):",
+            "",
+            "| scenario | DP nodes | solve s | avg reward | outside | reward >= GC |",
+            "|---|---|---|---|---|---|",
+        ]
+        for r in data["grid_dp"]:
+            for d in r["dp"]:
+                good = "yes" if d["avg_reward"] >= r["gc_avg_reward"] else "no"
+                out.append(
+                    f"| {r['scenario']} | {d['nodes']} | {num(d['solve_seconds'], 3)} | {num(d['avg_reward'])} | "
+                    f"{100 * d['outside_fraction']:.2f} % | {good} |"
+                )
+        out.append("")
+    return out
 
 
 def multi_goal_section() -> list[str]:

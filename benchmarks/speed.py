@@ -41,6 +41,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from convergence import grid_dp_runs  # noqa: E402
+from report import speed_tables  # noqa: E402
 
 from torchgc.basis import MixtureBasis, grid  # noqa: E402
 from torchgc.experiment.build import basis_and_points, solve_config  # noqa: E402
@@ -219,108 +220,15 @@ def versus_grid_dp(args) -> list[dict]:
     return rows
 
 
-def provenance(results: dict, name: str) -> list[str]:
-    """The line saying when a section was measured: its commit and the load average at its start."""
-    m = results.get("measured", {}).get(name)
-    if m is None:
-        return []
-    if "note" in m:
-        return [f"Measured {m['note']}.", ""]
-    return [f"Measured at commit {m['commit']}, load average {m['load_average']:.1f} at the start.", ""]
-
-
 def markdown(results: dict) -> str:
-    out = [
+    """speed.md: the tables of benchmarks/report.py's speed section, for the sections measured."""
+    title = [
         "# Backward-pass speed (benchmarks/speed.py)",
         "",
-        f"Machine: {results['machine']}; device {results['device']}; one torch thread. Wall-clock seconds; "
-        "a shared machine makes them noisy: compare ratios within this file.",
+        f"Device {results['device']}; one torch thread. Wall-clock seconds: compare the ratios within one table.",
         "",
     ]
-    if "scaling" in results:
-        out += [
-            "## Dense against sparse (kinematic point mass, n^d centres = collocation points, 20 steps)",
-            "",
-            *provenance(results, "scaling"),
-            "Peak GB: the resident set (CPU) above the process's level after imports and a warm-up solve (0 where it "
-            "stayed below it), or the CUDA allocator's peak.",
-            "",
-            "| d | n | K | solver | tol | S h^2 | window | setup s | ms/step | peak GB | max residual |",
-            "|---|---|---|---|---|---|---|---|---|---|---|",
-        ]
-        for r in results["scaling"]:
-            if "skipped" in r or "error" in r:
-                why = r.get("skipped") or r.get("error")
-                out.append(f"| {r['d']} | {r['n']} | {r['K']} | {r['solver']} | | | | not run: {why} | | | |")
-                continue
-            out.append(
-                f"| {r['d']} | {r['n']} | {r['K']} | {r['solver']} | {r['tol']:g} | {r['sh2']:g} | {r['window']} | "
-                f"{r['setup_seconds']:.3f} | {r['step_ms']:.2f} | {r['peak_gb']:.3f} | {r['max_residual']:.2e} |"
-            )
-        out.append("")
-    if "truncation" in results:
-        out += [
-            "## Truncation tolerance on scenario A (13x13 centres, S = I/2.5, 500 steps)",
-            "",
-            *provenance(results, "truncation"),
-            "| tol | solver | window | policy error vs dense | avg reward | solve s | setup s |",
-            "|---|---|---|---|---|---|---|",
-        ]
-        for r in results["truncation"]:
-            out.append(
-                f"| {r['tol']:g} | {r['solver']} | {r['window']} | {r['policy_error']:.2e} | {r['avg_reward']:.4f} | "
-                f"{r['solve_seconds']:.3f} | {r['setup_seconds']:.3f} |"
-            )
-        out.append("")
-    if "scenario_a" in results:
-        a = results["scenario_a"]
-        out += [
-            "## Scenario A solve (configs/point_mass_u.yaml as it is)",
-            "",
-            *provenance(results, "scenario_a"),
-            f"Best of 3 after a warm-up solve: {a['solve_seconds']:.3f} s, of which setup {a['setup_seconds']:.3f} s "
-            f"(first solve in the process {a['first_solve']:.3f} s).",
-            "",
-        ]
-    if "grid_dp" in results:
-        out += [
-            "## Gradient collocation against the grid DP",
-            "",
-            *provenance(results, "grid_dp"),
-            "GC at the config's resolution; the grid DP (the runner's grid_dp method with the config's options) at a "
-            "ladder of nodes per axis, rolled out from the config's starts like GC. Match: the coarsest DP whose "
-            "average reward is at least GC's, what it costs the DP to equal GC; finest: the converged DP.",
-            "",
-            "| scenario | GC grid | GC solve s | GC avg reward | match: DP nodes | its solve s | its avg reward "
-            "| DP s / GC s | finest DP nodes | its solve s | its avg reward | DP s / GC s |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|",
-        ]
-        for r in results["grid_dp"]:
-            by_nodes = {d["nodes"]: d for d in r["dp"]}
-            f = by_nodes[r["finest_nodes"]]
-            if r["match_nodes"] is None:
-                match = "no DP of the ladder as good | | | "
-            else:
-                m = by_nodes[r["match_nodes"]]
-                note = " (coarsest run; every DP as good)" if r["every_dp_as_good"] else ""
-                match = (
-                    f"{m['nodes']}{note} | {m['solve_seconds']:.2f} | {m['avg_reward']:.4f} | {r['match_ratio']:.3g}"
-                )
-            out.append(
-                f"| {r['scenario']} | {r['gc_grid']} | {r['gc_solve_seconds']:.3f} | {r['gc_avg_reward']:.4f} | "
-                f"{match} | {f['nodes']} | {f['solve_seconds']:.2f} | {f['avg_reward']:.4f} | {r['finest_ratio']:.3g} |"
-            )
-        out += ["", "The DP's ladder (solve seconds, average reward, share of its states outside its grid):", ""]
-        out += ["| scenario | DP nodes | solve s | avg reward | outside | reward >= GC |", "|---|---|---|---|---|---|"]
-        for r in results["grid_dp"]:
-            for d in r["dp"]:
-                good = "yes" if d["avg_reward"] >= r["gc_avg_reward"] else "no"
-                out.append(
-                    f"| {r['scenario']} | {d['nodes']} | {d['solve_seconds']:.2f} | {d['avg_reward']:.4f} | "
-                    f"{100 * d['outside_fraction']:.2f} % | {good} |"
-                )
-        out.append("")
-    return "\n".join(out)
+    return "\n".join(title + speed_tables(results)).rstrip()
 
 
 def main() -> None:
