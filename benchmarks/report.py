@@ -7,7 +7,7 @@ key tables, generated from the config dataclasses.
 Every table names the command that measured it and, in its header, the machine and the commit it was
 measured at (as the results file records them). Nothing here is measured: rerun the named command to
 refresh a results file, then this script. docs/CONFIG.md's key tables come from the config dataclasses'
-field docstrings (torchgc.experiment.config.config_markdown), each between its pair of markers.
+field docstrings (torchgc.experiment.config_docs.config_markdown), each between its pair of markers.
 """
 
 from __future__ import annotations
@@ -152,8 +152,8 @@ def config_markers(name: str) -> tuple[str, str]:
 
 def config_with_keys(text: str) -> str:
     """docs/CONFIG.md with every key table regenerated from the config dataclasses
-    (torchgc.experiment.config.config_markdown); ValueError where a section and the doc's markers disagree."""
-    from torchgc.experiment.config import config_markdown
+    (torchgc.experiment.config_docs.config_markdown); ValueError where a section and the doc's markers disagree."""
+    from torchgc.experiment.config_docs import config_markdown
 
     sections = config_markdown()
     marked = re.findall(rf"<!-- (.*?){re.escape(CONFIG_GENERATED)}", text)

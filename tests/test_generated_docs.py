@@ -9,7 +9,8 @@ import typing
 
 import pytest
 
-from torchgc.experiment.config import RunConfig, keys_markdown
+from torchgc.experiment.config import RunConfig
+from torchgc.experiment.config_docs import keys_markdown
 from torchgc.experiment.methods import METHODS
 from torchgc.solver import SCHEMES
 from torchgc.systems import SYSTEMS

@@ -29,7 +29,7 @@ class SchemaError(ValueError):
 _SCALARS = {float: "a number", int: "a whole number", str: "a string", bool: "true or false"}
 
 
-def _optional(hint: Any) -> tuple[Any, bool]:
+def optional_inner(hint: Any) -> tuple[Any, bool]:
     """(the hint without None, whether None is allowed)."""
     args = typing.get_args(hint)
     if typing.get_origin(hint) in (typing.Union, types.UnionType) and type(None) in args:
@@ -40,7 +40,7 @@ def _optional(hint: Any) -> tuple[Any, bool]:
 
 def expects(hint: Any) -> str:
     """What a value of type ``hint`` is, in words: "a list of 2-D rows" style, for messages."""
-    hint, optional = _optional(hint)
+    hint, optional = optional_inner(hint)
     tail = " (or null)" if optional else ""
     origin = typing.get_origin(hint)
     if dataclasses.is_dataclass(hint):
@@ -62,7 +62,7 @@ def check_shape(value: Any, hint: Any, key: str) -> None:
     """SchemaError naming ``key`` (and the entry within) where ``value``'s containers do not fit ``hint``: a
     mapping where a list or a number belongs, a list where a mapping or a number belongs. Values inside are
     left to the schema's own checks; "${...}" interpolations and unknown keys too."""
-    hint, optional = _optional(hint)
+    hint, optional = optional_inner(hint)
     if value is None or value == "???" or (isinstance(value, str) and value.startswith("${")):
         return
     origin = typing.get_origin(hint)
@@ -92,7 +92,7 @@ def check_shape(value: Any, hint: Any, key: str) -> None:
         refuse()
 
 
-def _list_item_type(hint: Any) -> type | None:
+def list_item_type(hint: Any) -> type | None:
     """The dataclass T of a ``list[T]`` or ``list[T] | None`` hint, else None."""
     for h in (hint, *typing.get_args(hint)):
         if typing.get_origin(h) is list:
@@ -105,7 +105,7 @@ def _list_item_type(hint: Any) -> type | None:
 def _check_list_items(schema: type, fields: dict[str, Any], prefix: str) -> None:
     hints = typing.get_type_hints(schema)
     for f in dataclasses.fields(schema):
-        item = _list_item_type(hints[f.name])
+        item = list_item_type(hints[f.name])
         value = fields.get(f.name)
         if item is None or not isinstance(value, (list, tuple)):
             continue
