@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from torchgc.baselines.ilqr import ILQRSettings, TrackingController, ilqr
+from torchgc.baselines.ilqr import ILQRSettings, TrackingController, _factor, _factor_solve, ilqr
 from torchgc.basis import grid
 from torchgc.rollout import evaluate, rollout
 from torchgc.systems import build_problem, system_config
@@ -150,3 +150,19 @@ def test_regularisation_engages_where_quu_is_indefinite_and_nothing_is_claimed()
     assert not result.converged.any()
     assert torch.isfinite(result.controls).all() and torch.isfinite(result.gains).all()
     assert (result.cost < ilqr(problem, starts, ILQRSettings(max_iterations=1)).cost).all()  # still descending
+
+
+@pytest.mark.parametrize("m", [1, 2, 3, 5])
+def test_small_factor_solves_like_lapack_and_flags_indefinite_rows(m):
+    """The backward pass's Quu factor (closed-form inverse for m <= 2, hand Cholesky up to 4, LAPACK above):
+    the same solution as torch.linalg.solve on positive definite rows, and the flag exactly on the others."""
+    M = torch.randn(64, m, m, dtype=torch.float64)
+    A = M @ M.mT + 0.1 * torch.eye(m, dtype=torch.float64)
+    A[::4] -= 2.0 * torch.linalg.eigvalsh(A[::4])[:, -1:, None] * torch.eye(m, dtype=torch.float64)  # indefinite
+    R = torch.randn(64, m, 3, dtype=torch.float64)
+    F, bad = _factor(A)
+    definite = torch.linalg.eigvalsh(A)[:, 0] > 0
+    assert torch.equal(bad, ~definite) and bool(definite.any() & ~definite.all())
+    X = _factor_solve(R, F)
+    torch.testing.assert_close(X[definite], torch.linalg.solve(A[definite], R[definite]), rtol=1e-10, atol=1e-10)
+    assert bool(torch.isfinite(X).all())

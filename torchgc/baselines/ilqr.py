@@ -217,14 +217,27 @@ def _derivatives(problem: Problem, X: Tensor, U: Tensor) -> _Derivatives:
 
 
 # Up to this many controls the backward pass factors Quu by hand (a few whole-batch operations per entry);
-# LAPACK's batched Cholesky and solve cost far more than that on a batch of tiny matrices.
+# LAPACK's batched Cholesky and solve cost far more than that on a batch of tiny matrices. Up to _INVERSE
+# controls the "factor" is the inverse itself, in closed form, and a solve is one product.
 _SMALL = 4
+_INVERSE = 2
 
 
-def _cholesky(A: Tensor) -> tuple[Tensor, Tensor]:
-    """Cholesky factors L (B, m, m) of a batch of symmetric matrices, and a (B,) flag: not positive definite
-    (the factor of such a row is meaningless, but finite)."""
+def _factor(A: Tensor) -> tuple[Tensor, Tensor]:
+    """A factor F (B, m, m) of a batch of symmetric matrices for ``_factor_solve`` (the inverse for m <= 2, the
+    Cholesky factor above), and a (B,) flag: not positive definite (the factor of such a row is meaningless,
+    but finite)."""
     m = A.shape[-1]
+    if m == 1:
+        a = A[:, 0, 0]
+        ok = a > 0  # NaN fails
+        return (1 / torch.where(ok, a, torch.ones_like(a)))[:, None, None], ~ok
+    if m == 2:
+        a, b, d = A[:, 0, 0], A[:, 1, 0], A[:, 1, 1]
+        det = a * d - b * b
+        ok = (a > 0) & (det > 0)
+        inverse = torch.stack([d, -b, -b, a], -1).view(-1, 2, 2)
+        return inverse / torch.where(ok, det, torch.ones_like(det))[:, None, None], ~ok
     if m > _SMALL:
         L, info = torch.linalg.cholesky_ex(A)
         return L, info != 0
@@ -239,17 +252,19 @@ def _cholesky(A: Tensor) -> tuple[Tensor, Tensor]:
     return L, failed
 
 
-def _cholesky_solve(R: Tensor, L: Tensor) -> Tensor:
-    """X with L L' X = R for R (B, m, c), by forward and back substitution."""
-    m = L.shape[-1]
+def _factor_solve(R: Tensor, F: Tensor) -> Tensor:
+    """X with A X = R for R (B, m, c), F = ``_factor(A)``: a product, or forward and back substitution."""
+    m = F.shape[-1]
+    if m <= _INVERSE:
+        return F @ R
     if m > _SMALL:
-        return torch.cholesky_solve(R, L)
+        return torch.cholesky_solve(R, F)
     Y = torch.empty_like(R)
     for i in range(m):
-        Y[:, i] = (R[:, i] - (L[:, i, :i, None] * Y[:, :i]).sum(1)) / L[:, i, i, None]
+        Y[:, i] = (R[:, i] - (F[:, i, :i, None] * Y[:, :i]).sum(1)) / F[:, i, i, None]
     X = torch.empty_like(R)
     for i in range(m - 1, -1, -1):
-        X[:, i] = (Y[:, i] - (L[:, i + 1 :, i, None] * X[:, i + 1 :]).sum(1)) / L[:, i, i, None]
+        X[:, i] = (Y[:, i] - (F[:, i + 1 :, i, None] * X[:, i + 1 :]).sum(1)) / F[:, i, i, None]
     return X
 
 
@@ -293,7 +308,7 @@ def _backward(
         Qzz = lzz[n] + fzT[n] @ Vxx @ fz[n]  # (B, d+m, d+m)
         Qx, Qu = Qz[:, :d], Qz[:, d:]
         Qxx, Qux, Quu = Qzz[:, :d, :d], Qzz[:, d:, :d], Qzz[:, d:, d:]
-        L, bad = _cholesky(Quu + reg)
+        L, bad = _factor(Quu + reg)
         todo = torch.nonzero(bad & ~stalled & ~raised).squeeze(1)
         raised[todo] = True
         while todo.numel():  # raise mu where this step's Quu + mu s I is not positive definite
@@ -302,10 +317,10 @@ def _backward(
             stalled[todo[over]] = True
             todo = todo[~over]
             reg[todo] = (mu[todo] * s)[:, None, None] * eye
-            L_todo, bad_todo = _cholesky(Quu[todo] + reg[todo])
+            L_todo, bad_todo = _factor(Quu[todo] + reg[todo])
             L[todo] = L_todo
             todo = todo[bad_todo]
-        S = -_cholesky_solve(torch.cat([Qu, Qux], dim=-1), L)  # (B, m, 1+d) = [k | K]
+        S = -_factor_solve(torch.cat([Qu, Qux], dim=-1), L)  # (B, m, 1+d) = [k | K]
         sol[n] = S
         KT = S[..., 1:].mT
         QuuS = Quu @ S
