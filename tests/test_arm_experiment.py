@@ -6,6 +6,7 @@ import json
 from tensorboard.backend.event_processing.event_accumulator import STORE_EVERYTHING_SIZE_GUIDANCE, EventAccumulator
 
 from torchgc.experiment.config import load_config
+from torchgc.experiment.figures import planar_arm as arm_figures
 
 from .helpers import ROOT, run_capturing_figures
 
@@ -19,6 +20,7 @@ def test_arm_run_writes_contacts_figures_and_resolutions(tmp_path, monkeypatch):
         "solver.resolutions=[5,7]",
         "methods.potential_field.ray=false",  # the search's Ray tasks: test_sweep.py
     ]
+    monkeypatch.setattr(arm_figures, "LANDSCAPE", 31)
     cfg = load_config(ROOT / "configs" / "arm_2dof_potential_field_search.yaml", tiny)
     _, drawn = run_capturing_figures(cfg, run_dir, monkeypatch)
     metrics = json.loads((run_dir / "metrics.json").read_text())

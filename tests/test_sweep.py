@@ -21,6 +21,7 @@ from .helpers import ROOT, config_problem
 
 OPTIONS = ["--config", str(ROOT / "configs" / "lqr.yaml"), "--no-progress"]
 SHORT = "problem.horizon=0.3"  # 30 steps
+NO_FIGURES = "figures=false"  # a run's figures have their own tests
 GOOD = "[[4.0,0.0],[0.0,4.0]]"
 # 2 x 1 runs: the product's order, and a list-valued key in the HParams table
 SWEEP = ["--sweep", "solver.hessian_clamp=1,10", "--sweep", f"solver.precision={GOOD}"]
@@ -56,8 +57,12 @@ def alone(tmp_path_factory):
     out = {}
     for index, overrides in ROWS.items():
         run_dir = tmp_path_factory.mktemp("alone") / "run"
-        assert train.main([*OPTIONS, "--run-dir", str(run_dir), SHORT, *overrides, f"solver.precision={GOOD}"]) == 0
+        assert (
+            train.main([*OPTIONS, "--run-dir", str(run_dir), SHORT, NO_FIGURES, *overrides, f"solver.precision={GOOD}"])
+            == 0
+        )
         out[index] = json.loads((run_dir / "metrics.json").read_text())
+        assert not list(run_dir.glob("*.png"))  # figures: false
     return out
 
 
@@ -96,7 +101,7 @@ def check_sweep(sweep_dir, alone, engine):
 
 def test_sweep_on_ray_equals_the_runs_made_alone(ray_instance, alone, tmp_path, capsys):
     sweep_dir = tmp_path / "sweep"
-    assert train.main([*OPTIONS, "--run-dir", str(sweep_dir), *SWEEP, SHORT]) == 0
+    assert train.main([*OPTIONS, "--run-dir", str(sweep_dir), *SWEEP, SHORT, NO_FIGURES]) == 0
     check_sweep(sweep_dir, alone, "ray")
     assert capsys.readouterr().out.count("| ok |") == 2  # the table is printed
 
@@ -104,7 +109,7 @@ def test_sweep_on_ray_equals_the_runs_made_alone(ray_instance, alone, tmp_path, 
 def test_sweep_without_ray_runs_serially_with_the_same_outputs(alone, tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(sweep_module, "ray_available", lambda: False)
     sweep_dir = tmp_path / "sweep"
-    assert train.main([*OPTIONS, "--run-dir", str(sweep_dir), *SWEEP, SHORT]) == 0
+    assert train.main([*OPTIONS, "--run-dir", str(sweep_dir), *SWEEP, SHORT, NO_FIGURES]) == 0
     check_sweep(sweep_dir, alone, "serial")
     assert "Ray is not installed" in capsys.readouterr().out
 

@@ -1,10 +1,13 @@
-"""The real entry point, run as a user would (subprocess), on a tiny budget."""
+"""The real entry point, run as a user would (subprocess), on a tiny budget; what follows a run is checked in
+this process (train.main), which spares a start-up of torch per call."""
 
 import json
 import subprocess
 import sys
 
 from tensorboard.backend.event_processing.event_accumulator import STORE_EVERYTHING_SIZE_GUIDANCE, EventAccumulator
+
+import train as train_module
 
 from .helpers import ROOT
 
@@ -23,7 +26,7 @@ def train_lqr(run_dir, *overrides):
     return train("--config", "configs/lqr.yaml", "--run-dir", str(run_dir), *overrides)
 
 
-def test_train_writes_a_complete_run(tmp_path):
+def test_train_writes_a_complete_run(tmp_path, capsys):
     run_dir = tmp_path / "run"
     # the starts' first column lies beyond the centres' box (x1 = -2): GC's policy is extrapolated there (exactly on
     # LQ, whose field is linear), and the run reports the share of such states
@@ -47,11 +50,14 @@ def test_train_writes_a_complete_run(tmp_path):
     assert "gradient_collocation" in out.stdout and "riccati" in out.stdout
     assert set(metrics["exports"]) == {"policy.pt", "policy.pt2"} and all(metrics["exports"].values())
     # the exported program reproduces the run's average reward
-    again = train("--evaluate", str(run_dir))
-    assert again.returncode == 0 and "matches" in again.stdout, again.stdout + again.stderr
+    assert train_module.main(["--no-progress", "--evaluate", str(run_dir)]) == 0
+    assert "matches" in capsys.readouterr().out
     # never overwrite a run
-    again = train_lqr(run_dir)
-    assert again.returncode == 2 and "not empty" in again.stderr
+    assert (
+        train_module.main(["--no-progress", "--config", str(ROOT / "configs" / "lqr.yaml"), "--run-dir", str(run_dir)])
+        == 2
+    )
+    assert "not empty" in capsys.readouterr().err
 
 
 def test_train_reports_divergence_and_writes_no_result(tmp_path):

@@ -195,6 +195,9 @@ class RunConfig:
     `null`: 0.8 x this machine's memory"""
     max_steps: int = ranged(10_000_000, 1, strict=False, integer=True)
     """the most time steps `problem.horizon / problem.dt` a run may take"""
+    figures: bool = True
+    """draw the run's figures (PNGs in the run directory, tensorboard images); `false` skips them, for sweeps of
+    many runs"""
     problem: dict[str, Any] = MISSING
     """the system and its parameters (`problem` below)"""
     solver: SolverConfig = field(default_factory=SolverConfig)

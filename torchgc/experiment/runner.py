@@ -375,9 +375,10 @@ def _write_figure(writer: SummaryWriter, run_dir: Path, name: str, fig: Any) -> 
 
 
 def figures_stage(state: RunState) -> None:
-    """Stage "figures": every figure as a PNG in the run directory and in tensorboard, then the HParams row."""
+    """Stage "figures": every figure as a PNG in the run directory and in tensorboard (unless `figures: false`),
+    then the HParams row."""
     ctx, cfg, writer = state.ctx, state.ctx.cfg, state.ctx.writer
-    for name, fig in run_figures(ctx, ctx.results).items():
+    for name, fig in run_figures(ctx, ctx.results).items() if cfg.figures else ():
         _write_figure(writer, Path(ctx.run_dir), name, fig)
     # lists (grids, matrices) as their text, so that a sweep over them shows in the HParams table
     flat = {

@@ -23,6 +23,7 @@ __all__ = ["figures"]
 
 FRAMES = 9  # arm configurations drawn along a trajectory
 REACHED = 0.3  # end-effector distance to the goal that counts as arrived, for picking the trajectory shown
+LANDSCAPE = 151  # joint-space reward map: points per joint axis
 
 
 def _draw_world(ax, ctx: RunContext, obs) -> None:
@@ -79,7 +80,9 @@ def world_and_landscape(ctx: RunContext, arm: ArmKinematics, obs, results: dict[
 
     f = dict(dtype=ctx.problem.dtype, device=ctx.problem.device)
     lo, hi = -0.3, math.pi + 0.3
-    g1, g2 = torch.meshgrid(torch.linspace(lo, hi, 151, **f), torch.linspace(lo, hi, 151, **f), indexing="ij")
+    g1, g2 = torch.meshgrid(
+        torch.linspace(lo, hi, LANDSCAPE, **f), torch.linspace(lo, hi, LANDSCAPE, **f), indexing="ij"
+    )
     theta = torch.stack([g1.flatten(), g2.flatten()], -1)
     g = ctx.problem.state_reward(torch.zeros(theta.shape[0], **f), theta).reshape(g1.shape).cpu()
     gT = ctx.problem.terminal_reward(theta).reshape(g1.shape).cpu()
