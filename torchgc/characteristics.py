@@ -32,6 +32,7 @@ import torch
 from torch import Tensor
 
 from .baselines.ilqr import ILQRSettings, TrackingController, ilqr, step_jacobian
+from .derivatives import by_rows
 from .problem import Problem, time_grid
 from .rollout import rollout
 
@@ -137,9 +138,14 @@ def costates(problem: Problem, states: Tensor, controls: Tensor) -> Tensor:
     controls held fixed, in the current-value convention (the module's docstring)."""
     N, B, d = states.shape[0] - 1, states.shape[1], states.shape[2]
     x = states[:-1].reshape(N * B, d)
-    fx = step_jacobian(problem, x, controls.reshape(N * B, -1)).reshape(N, B, d, d)
     t = time_grid(problem)[:-1].repeat_interleave(B)
-    gx = (problem.dt * problem.state_reward_grad(t, x)).reshape(N, B, d)
+    fx, g = by_rows(
+        lambda t, x, u: (step_jacobian(problem, x, u), problem.state_reward_grad(t, x)),
+        t,
+        x,
+        controls.reshape(N * B, -1),
+    )
+    fx, gx = fx.reshape(N, B, d, d), (problem.dt * g).reshape(N, B, d)
     gamma = _discount_ratios(problem)
     lam = states.new_empty(N + 1, B, d)
     lam[N] = problem.terminal_reward_grad(states[N])

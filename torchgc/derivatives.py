@@ -16,7 +16,12 @@ import torch
 from torch import Tensor
 from torch.func import jvp
 
-__all__ = ["jet", "distinct_derivatives"]
+__all__ = ["jet", "distinct_derivatives", "hessian_of", "by_rows", "ROWS"]
+
+# by_rows's default chunk: a whole-batch call of a reward over (rows x obstacles), say, allocates intermediates
+# too large for the allocator to reuse, paid in fresh pages on every call; chunks this size reuse memory and
+# stay in cache.
+ROWS = 8192
 
 
 def _partial(f: Callable[[Tensor], Tensor], j: int) -> Callable[[Tensor], Tensor]:
@@ -76,3 +81,15 @@ def hessian_of(gradient: Callable[[Tensor], Tensor], x: Tensor) -> Tensor:
     g = gradient(torch.cat([x + shift, x - shift]).reshape(2 * d * B, d)).reshape(2, d, B, d)
     H = ((g[0] - g[1]) / (2 * h.T[..., None])).permute(1, 2, 0)  # H[b, :, j] = d gradient / d x_j
     return 0.5 * (H + H.mT)
+
+
+def by_rows(fn: Callable[..., Tensor | tuple[Tensor, ...]], *tensors: Tensor, rows: int = ROWS):
+    """``fn(*tensors)`` for a row-independent ``fn``, computed on chunks of ``rows`` rows (the tensors' first
+    dimension) and concatenated: a tensor, or a tuple of tensors where ``fn`` returns one."""
+    n = tensors[0].shape[0]
+    if n <= rows:
+        return fn(*tensors)
+    parts = [fn(*chunk) for chunk in zip(*(t.split(rows) for t in tensors))]
+    if isinstance(parts[0], tuple):
+        return tuple(torch.cat(p) for p in zip(*parts))
+    return torch.cat(parts)

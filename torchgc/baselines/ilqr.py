@@ -36,6 +36,7 @@ recursion of the Euler-discretised system).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -43,7 +44,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from ..derivatives import hessian_of, jet
+from ..derivatives import by_rows, hessian_of, jet
 from ..policy import FeedbackPolicy
 from ..problem import Problem
 from ..rollout import rollout
@@ -181,12 +182,27 @@ def step_jacobian(problem: Problem, x: Tensor, u: Tensor) -> Tensor:
     return jet(step, x, 1)[1]
 
 
+def _running_terms(problem: Problem, t: Tensor, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """f_x, f_u, grad g and its Hessian at the rows (t, x, u): the reward's closed-form Hessian where the problem
+    has one, else central differences of its gradient (``hessian_of``)."""
+
+    def state_gradient(y: Tensor) -> Tensor:
+        return problem.state_reward_grad(t.repeat(y.shape[0] // t.shape[0]), y)
+
+    H = problem.state_reward_hess(t, x)
+    return (
+        step_jacobian(problem, x, u),
+        problem.dt * problem.control_matrix(x),
+        state_gradient(x),
+        hessian_of(state_gradient, x) if H is None else H,
+    )
+
+
 def _derivatives(problem: Problem, X: Tensor, U: Tensor) -> _Derivatives:
     """fx, fu, lx, lxx along the trajectory and the terminal cost's gradient and Hessian.
 
-    All N steps are one batch of N*B rows: the problem's callables are row-independent, so ``jet`` gives every
-    per-row derivative at once. The rewards' Hessians are the problem's closed form where it has one, else
-    central differences of their gradients (``hessian_of``).
+    All N steps are one batch of N*B rows, in chunks (``by_rows``): the problem's callables are
+    row-independent, so ``jet`` gives every per-row derivative at once.
     """
     N, B, d = X.shape[0] - 1, X.shape[1], X.shape[2]
     m = U.shape[-1]
@@ -195,21 +211,13 @@ def _derivatives(problem: Problem, X: Tensor, U: Tensor) -> _Derivatives:
     u = U.reshape(N * B, m)
     t = (torch.arange(N, dtype=X.dtype, device=X.device) * dt).repeat_interleave(B)
     w = problem.discount_factor(t)[:, None]
-
-    def state_gradient(y: Tensor) -> Tensor:
-        return problem.state_reward_grad(t.repeat(y.shape[0] // t.shape[0]), y)
-
-    fx = step_jacobian(problem, x, u)
-    fu = dt * problem.control_matrix(x)
-    lx = -w * dt * state_gradient(x)
-    H = problem.state_reward_hess(t, x)
-    lxx = -(w * dt)[..., None] * (hessian_of(state_gradient, x) if H is None else H)
+    fx, fu, g, H = by_rows(functools.partial(_running_terms, problem), t, x, u)
     wT = problem.discount_factor(X.new_full((B,), problem.horizon))[:, None]
     return _Derivatives(
         fx.reshape(N, B, d, d),
         fu.reshape(N, B, d, m),
-        lx.reshape(N, B, d),
-        lxx.reshape(N, B, d, d),
+        (-w * dt * g).reshape(N, B, d),
+        (-(w * dt)[..., None] * H).reshape(N, B, d, d),
         -wT * problem.terminal_reward_grad(X[-1]),
         -wT[..., None] * hessian_of(problem.terminal_reward_grad, X[-1]),
         w.reshape(N, B, 1),
