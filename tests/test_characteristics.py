@@ -187,3 +187,24 @@ def test_a_refinement_too_large_for_the_machine_is_refused_before_work():
     # the cart-pole's 9^4 basis asks for about 49,000 data starts: refused by the bounds, naming the keys
     with pytest.raises(ConfigError, match=r"solver\.refine\.data_per_feature.*refinement's iLQR"):
         validate(load_config(ROOT / "configs" / "cartpole.yaml", ["solver.refine={}", "max_memory_gb=20"]))
+
+
+def test_a_start_still_running_goes_on_in_the_next_rounds_batch():
+    """round_iterations = 1 on LQ: iLQR's first step is exact but its convergence shows only at the second
+    iteration, so every start but the origin (where zero control is optimal) still runs after the first round;
+    the exchange offers nothing better (the tracked
+    neighbours are optimal too), and the sweeps carry the starts on until they converge, at the same optimum."""
+    from torchgc.systems import build_problem
+
+    config = dict(
+        A=[[0.0, 1.0], [-2.0, -0.3]], B=[[0.0], [1.0]], Q=[[1.0, 0.2], [0.2, 0.5]], R=[[0.5]],
+        Qf=[[1.0, 0.0], [0.0, 1.0]], horizon=0.5,
+    )  # fmt: skip
+    problem = build_problem("linear", config)
+    starts, spacing = data_starts(-torch.ones(2, **F64), torch.ones(2, **F64), [3, 3], 9, 1.0)
+    zeros = starts.new_zeros(problem.n_steps, starts.shape[0], 1)
+    stepwise = optimal_characteristics(problem, starts, spacing, [zeros], CharacteristicsSettings(round_iterations=1))
+    whole = optimal_characteristics(problem, starts, spacing, [zeros], CharacteristicsSettings())
+    assert stepwise.rounds[0]["running"] == starts.shape[0] - 1 and stepwise.rounds[-1]["running"] == 0
+    assert whole.rounds[0]["running"] == 0
+    torch.testing.assert_close(stepwise.returns, whole.returns, rtol=1e-12, atol=1e-12)

@@ -288,12 +288,12 @@ def optimal_characteristics(
         going_on = torch.nonzero(running & ~offered).squeeze(1)
         changed = torch.zeros_like(changed)
         if candidates.numel() or going_on.numel():
-            pairs = best_src[candidates]
-            a, b = ci[pairs], cj[pairs]
-            tracking = TrackingController(problem, chars.controls[:, b], chars.states[:, b], chars.gains[:, b])
-            initial = torch.cat(
-                [rollout(problem, tracking, chars.states[0, a]).controls, chars.controls[:, going_on]], 1
-            )
+            initial = chars.controls[:, going_on]
+            if candidates.numel():
+                pairs = best_src[candidates]
+                a, b = ci[pairs], cj[pairs]
+                tracking = TrackingController(problem, chars.controls[:, b], chars.states[:, b], chars.gains[:, b])
+                initial = torch.cat([rollout(problem, tracking, chars.states[0, a]).controls, initial], 1)
             batch = torch.cat([candidates, going_on])
             found, still = _optimise(problem, starts[batch], initial, spacing, per_round)
             before = chars.returns[batch].clone()

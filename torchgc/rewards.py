@@ -25,7 +25,11 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import Tensor
 
+from .derivatives import by_rows
 from .problem import Problem, ProblemShapeError
+
+# GaussianObstacles evaluates at most this many (row, point, obstacle) bumps at once (``_in_chunks``).
+_BUMPS = 2**18
 
 __all__ = [
     "GaussianObstacles",
@@ -114,8 +118,17 @@ class GaussianObstacles:
             features += [tz * p, tz, tz * tz]
         return torch.exp(torch.cat(features, dim=-1) @ self.neg_coefficients)
 
+    def _in_chunks(self, fn: Callable[[Tensor, Tensor], Tensor], t: Tensor, points: Tensor) -> Tensor:
+        """``fn(t, points)`` on chunks of rows whose (rows, z, n) bumps hold at most _BUMPS entries: a larger
+        array is allocated afresh on every call, and the reward is called at every step of every rollout."""
+        rows = max(1, _BUMPS // (points.shape[-2] * self.alphas.shape[0]))
+        return by_rows(fn, t.expand(points.shape[0]), points, rows=rows)
+
     def __call__(self, t: Tensor, points: Tensor) -> Tensor:
         """g = -sum_i alpha_i mean_j bump_i(p_j): (B,)."""
+        return self._in_chunks(self._value, t, points)
+
+    def _value(self, t: Tensor, points: Tensor) -> Tensor:
         # The sum over obstacles as a matrix-vector product: elementwise mul-and-sum, with its backward, cost
         # more than the exponentials.
         return -(self.bumps(t, points) @ self.alphas).mean(dim=1)
@@ -126,6 +139,9 @@ class GaussianObstacles:
         Controllers that need the gradient at every step (the potential field) avoid a reverse-mode pass,
         which cost more than the reward itself.
         """
+        return self._in_chunks(self._gradient, t, points)
+
+    def _gradient(self, t: Tensor, points: Tensor) -> Tensor:
         w = points.shape[-1]
         p = points - self.origin
         weighted = self.bumps(t, points) * self.alphas  # (B, z, n)
@@ -144,6 +160,9 @@ class GaussianObstacles:
         (B, z, n) weights with per-obstacle coefficients (r r' expanded in p and t, r = P p - a - t b with
         a = P (c - origin), b = P v), as in ``gradient``.
         """
+        return self._in_chunks(self._hessian, t, points)
+
+    def _hessian(self, t: Tensor, points: Tensor) -> Tensor:
         w, z = points.shape[-1], points.shape[-2]
         weighted = self.bumps(t, points) * self.alphas  # (B, z, n)
         quad, cross_a, const, cross_b, mixed, square = self.hessian_coefficients
