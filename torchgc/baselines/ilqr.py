@@ -123,10 +123,14 @@ class TrackingController(FeedbackPolicy):
         """``forward`` at t = n dt: one slice per step instead of a per-row gather (rollout's hot path)."""
         r = self._repeats(x)
         n = min(max(n, 0), self.controls.shape[0] - 1)
-        u = self.controls[n].repeat(r, 1)
+        u = self.controls[n] if r == 1 else self.controls[n].repeat(r, 1)
         if self.gains is not None:
-            dx = x - self.states[n].repeat(r, 1)
-            u = u + (self.gains[n].repeat(r, 1, 1) @ dx.unsqueeze(-1)).squeeze(-1)
+            X, K = (
+                (self.states[n], self.gains[n])
+                if r == 1
+                else (self.states[n].repeat(r, 1), self.gains[n].repeat(r, 1, 1))
+            )
+            u = u + (K @ (x - X).unsqueeze(-1)).squeeze(-1)
         return u
 
 
@@ -287,9 +291,10 @@ def _backward(
     as Tassa et al. do. Raising at the failing step finds the mu that step needs in one pass, where raising by
     one factor per pass costs a pass per factor.
 
-    x and u are stacked, z = (x, u): with fz = [fx | fu] one product gives Qz = (Qx, Qu) and one pair the
-    whole block Hessian Qzz = [[Qxx, Qxu], [Qux, Quu]]. The loop is overhead-bound (small matrices, N steps),
-    so fewer, larger products are what makes it fast.
+    x and u are stacked, z = (x, u), and so are gradient and Hessian: with fz = [fx | fu] one product
+    fz' [Vx | Vxx fz] gives [Qz | Qzz], Qz = (Qx, Qu), Qzz = [[Qxx, Qxu], [Qux, Quu]], and V = [Vx | Vxx] is
+    updated as one block. The loop is overhead-bound (small matrices, N steps), so fewer, larger operations
+    are what makes it fast.
     """
     fx, fu, lx, lxx, VxT, VxxT, w = derivs
     N, B, m = U.shape
@@ -298,10 +303,12 @@ def _backward(
     luu = (w * problem.dt)[..., None] * q  # (N, B, m, m)
     fz = torch.cat([fx, fu], dim=-1)  # (N, B, d, d+m)
     fzT = fz.mT.contiguous()
-    lz = torch.cat([lx, (luu @ U.unsqueeze(-1)).squeeze(-1)], dim=-1).unsqueeze(-1)  # (N, B, d+m, 1)
-    lzz = U.new_zeros(N, B, d + m, d + m)
-    lzz[..., :d, :d] = lxx
-    lzz[..., d:, d:] = luu
+    # l = [lz | lzz] (N, B, d+m, 1+d+m): one product per step gives Z = [Qz | Qzz]
+    l = U.new_zeros(N, B, d + m, 1 + d + m)
+    l[..., :d, 0] = lx
+    l[..., d:, 0] = (luu @ U.unsqueeze(-1)).squeeze(-1)
+    l[..., :d, 1 : 1 + d] = lxx
+    l[..., d:, 1 + d :] = luu
     eye = torch.eye(m, dtype=U.dtype, device=U.device)
     s = problem.dt * torch.diagonal(q).mean()
     mu = mu.clone()
@@ -310,34 +317,31 @@ def _backward(
     dV = U.new_zeros(B, 1, 2)  # (dV1, 2 dV2)
     stalled = torch.zeros(B, dtype=torch.bool, device=U.device)
     raised = torch.zeros_like(stalled)
-    Vx, Vxx = VxT.unsqueeze(-1), VxxT
+    V = torch.cat([VxT.unsqueeze(-1), VxxT], dim=-1)  # [Vx | Vxx], (B, d, 1+d)
     for n in range(N - 1, -1, -1):
-        Qz = lz[n] + fzT[n] @ Vx  # (B, d+m, 1)
-        Qzz = lzz[n] + fzT[n] @ Vxx @ fz[n]  # (B, d+m, d+m)
-        Qx, Qu = Qz[:, :d], Qz[:, d:]
-        Qxx, Qux, Quu = Qzz[:, :d, :d], Qzz[:, d:, :d], Qzz[:, d:, d:]
+        Z = l[n] + fzT[n] @ torch.cat([V[..., :1], V[..., 1:] @ fz[n]], dim=-1)  # [Qz | Qzz]
+        R, Quu = Z[:, d:, : 1 + d], Z[:, d:, 1 + d :]  # R = [Qu | Qux]
         L, bad = _factor(Quu + reg)
-        todo = torch.nonzero(bad & ~stalled & ~raised).squeeze(1)
-        raised[todo] = True
-        while todo.numel():  # raise mu where this step's Quu + mu s I is not positive definite
-            mu[todo] = torch.clamp_min(mu[todo] * settings.mu_factor, settings.mu_min)
-            over = mu[todo] > settings.mu_max
-            stalled[todo[over]] = True
-            todo = todo[~over]
-            reg[todo] = (mu[todo] * s)[:, None, None] * eye
-            L_todo, bad_todo = _factor(Quu[todo] + reg[todo])
-            L[todo] = L_todo
-            todo = todo[bad_todo]
-        S = -_factor_solve(torch.cat([Qu, Qux], dim=-1), L)  # (B, m, 1+d) = [k | K]
+        if bad.any():  # raise mu where this step's Quu + mu s I is not positive definite
+            todo = torch.nonzero(bad & ~stalled & ~raised).squeeze(1)
+            raised[todo] = True
+            while todo.numel():
+                mu[todo] = torch.clamp_min(mu[todo] * settings.mu_factor, settings.mu_min)
+                over = mu[todo] > settings.mu_max
+                stalled[todo[over]] = True
+                todo = todo[~over]
+                reg[todo] = (mu[todo] * s)[:, None, None] * eye
+                L_todo, bad_todo = _factor(Quu[todo] + reg[todo])
+                L[todo] = L_todo
+                todo = todo[bad_todo]
+        S = -_factor_solve(R, L)  # (B, m, 1+d) = [k | K]
         sol[n] = S
-        KT = S[..., 1:].mT
         QuuS = Quu @ S
-        QuxTS = Qux.mT @ S
-        # V = Q(x, u(x)) with u = k + K dx, quadratic in dx (Tassa et al.'s form, valid for regularised k, K).
-        Vx = Qx + KT @ (QuuS[..., :1] + Qu) + QuxTS[..., :1]
-        Vxx = Qxx + KT @ (QuuS[..., 1:] + Qux) + QuxTS[..., 1:]
-        Vxx = 0.5 * (Vxx + Vxx.mT)
-        dV = dV + S[..., :1].mT @ torch.cat([Qu, QuuS[..., :1]], dim=-1)  # (k'Qu, k'Quu k)
+        # V = Q(x, u(x)) with u = k + K dx, quadratic in dx (Tassa et al.'s form, valid for regularised k, K):
+        # [Vx | Vxx] = [Qx | Qxx] + K' (Quu [k | K] + [Qu | Qux]) + Qux' [k | K]
+        V = Z[:, :d, : 1 + d] + S[..., 1:].mT @ (QuuS + R) + R[..., 1:].mT @ S
+        V = torch.cat([V[..., :1], 0.5 * (V[..., 1:] + V[..., 1:].mT)], dim=-1)
+        dV = dV + S[..., :1].mT @ torch.cat([R[..., :1], QuuS[..., :1]], dim=-1)  # (k'Qu, k'Quu k)
     return sol[..., 0], sol[..., 1:], dV[:, 0, 0], 0.5 * dV[:, 0, 1], mu, stalled, raised
 
 

@@ -275,7 +275,7 @@ def refine_stage(state: RunState) -> None:
         i = bar.n
         bar.update(1)
         bar.set_postfix(data=f"{record['data_avg_reward']:.3f}", eval=f"{record['eval_avg_reward']:.3f}", refresh=False)
-        for key in ("data_avg_reward", "eval_avg_reward", "improved", "seconds"):
+        for key in ("data_avg_reward", "eval_avg_reward", "improved", "running", "seconds"):
             writer.add_scalar(f"refine/{key}", record[key], i)
 
     try:
