@@ -37,15 +37,15 @@ def random_inputs(cfg, problem, batch):
 
 @pytest.fixture(scope="module")
 def exports(tmp_path_factory):
-    """Each config's tiny solution and its exported program, made once for the module: exports(name) ->
-    (cfg, problem, solution, path)."""
+    """Each config's tiny solution and its exported program, made and loaded once for the module:
+    exports(name) -> (cfg, problem, solution, path, the loaded program)."""
     made = {}
 
     def get(name):
         if name not in made:
             cfg, problem, solution = tiny_solution(name)
             path = export_policy(solution.policy, tmp_path_factory.mktemp(name) / "policy.pt2", problem.state_dim)
-            made[name] = cfg, problem, solution, path
+            made[name] = cfg, problem, solution, path, load_exported(path)
         return made[name]
 
     return get
@@ -58,9 +58,9 @@ def exported(request, exports):
 
 @pytest.mark.parametrize("batch", [1, 7, 1000])
 def test_exported_equals_live(exported, batch):
-    cfg, problem, solution, path = exported
+    cfg, problem, solution, _, program = exported
     t, x = random_inputs(cfg, problem, batch)
-    u = load_exported(path)(t, x)
+    u = program(t, x)
     assert u.shape == (batch, problem.control_dim)
     assert torch.allclose(u, solution.policy(t, x), rtol=1e-12, atol=1e-12)
 
@@ -69,7 +69,7 @@ def test_exported_programs_run_without_torchgc(exports, tmp_path):
     # every config's program in one fresh interpreter (one start-up of torch, not one per config)
     cases = []
     for name in CONFIGS:
-        cfg, problem, solution, path = exports(name)
+        cfg, problem, solution, path, _ = exports(name)
         t, x = random_inputs(cfg, problem, 7)
         torch.save({"t": t, "x": x, "u": solution.policy(t, x)}, tmp_path / f"{name}.pt")
         cases.append((name, str(path), str(tmp_path / f"{name}.pt")))
