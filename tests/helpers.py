@@ -1,6 +1,8 @@
 """Shared builders for tests: the configs' problems, solved once per test module where it is slow."""
 
+import contextlib
 from pathlib import Path
+from types import SimpleNamespace
 
 import torch
 
@@ -41,3 +43,14 @@ def run_capturing_figures(cfg, run_dir, monkeypatch):
 def white_lines(ax) -> list:
     """The trajectory lines of a figure axis (drawn in white over the reward map), one per start."""
     return [line for line in ax.get_lines() if line.get_color() == "w" and line.get_linestyle() == "-"]
+
+
+def train_here(capsys, *args):
+    """train.py's ``main`` in this process, from the repository root, read like ``subprocess.run``'s result
+    (returncode, stdout, stderr): a start-up of torch less per call (tests/test_train.py runs the script)."""
+    import train
+
+    with contextlib.chdir(ROOT):
+        code = train.main(["--no-progress", *args])
+    out = capsys.readouterr()
+    return SimpleNamespace(returncode=code, stdout=out.out, stderr=out.err)

@@ -16,8 +16,7 @@ from torchgc.rollout import evaluate
 from torchgc.systems import build_problem
 from torchgc.systems.cartpole import Config
 
-from .helpers import config_problem
-from .test_train import train
+from .helpers import config_problem, train_here
 
 
 def test_config_is_the_issue_16_cartpole():
@@ -36,10 +35,11 @@ def test_config_is_the_issue_16_cartpole():
 
 
 @pytest.mark.filterwarnings("ignore::UserWarning")
-def test_train_reports_gc_ilqr_and_mppi_with_figures(tmp_path):
+def test_train_reports_gc_ilqr_and_mppi_with_figures(tmp_path, capsys):
     pytest.importorskip("pytorch_mppi")
     run_dir = tmp_path / "run"
-    out = train(
+    out = train_here(
+        capsys,
         "--config",
         "configs/cartpole.yaml",
         "--run-dir",

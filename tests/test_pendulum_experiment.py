@@ -1,15 +1,16 @@
-"""configs/pendulum.yaml through the real entry point, on a tiny budget: both methods reported with iLQR's
+"""configs/pendulum.yaml through train.main, on a tiny budget: both methods reported with iLQR's
 iterations and convergence, and the pendulum figures written."""
 
 import json
 import math
 
-from .test_train import train
+from .helpers import train_here
 
 
-def test_train_reports_gc_and_ilqr_with_figures(tmp_path):
+def test_train_reports_gc_and_ilqr_with_figures(tmp_path, capsys):
     run_dir = tmp_path / "run"
-    out = train(
+    out = train_here(
+        capsys,
         "--config",
         "configs/pendulum.yaml",
         "--run-dir",

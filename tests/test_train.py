@@ -9,7 +9,7 @@ from tensorboard.backend.event_processing.event_accumulator import STORE_EVERYTH
 
 import train as train_module
 
-from .helpers import ROOT
+from .helpers import ROOT, train_here
 
 
 def train(*args, cwd=ROOT):
@@ -60,16 +60,24 @@ def test_train_writes_a_complete_run(tmp_path, capsys):
     assert "not empty" in capsys.readouterr().err
 
 
-def test_train_reports_divergence_and_writes_no_result(tmp_path):
+def test_train_reports_divergence_and_writes_no_result(tmp_path, capsys):
     run_dir = tmp_path / "run"
     # no fit meets solver.max_residual=1e-300: the pass fails at its first step
-    out = train_lqr(run_dir, "problem.horizon=0.5", "solver.max_residual=1e-300")
+    out = train_here(
+        capsys,
+        "--config",
+        "configs/lqr.yaml",
+        "--run-dir",
+        str(run_dir),
+        "problem.horizon=0.5",
+        "solver.max_residual=1e-300",
+    )
     assert out.returncode == 3 and "failed at step" in out.stderr
     metrics = json.loads((run_dir / "metrics.json").read_text())
     assert metrics["status"] == "failed" and "avg_reward" not in json.dumps(metrics)
     assert not (run_dir / "policy.pt").exists()
 
 
-def test_train_rejects_a_config_typo(tmp_path):
-    out = train_lqr(tmp_path / "r", "evaluation.sampels=3")
+def test_train_rejects_a_config_typo(tmp_path, capsys):
+    out = train_here(capsys, "--config", "configs/lqr.yaml", "--run-dir", str(tmp_path / "r"), "evaluation.sampels=3")
     assert out.returncode == 2 and "evaluation.sampels" in out.stderr
