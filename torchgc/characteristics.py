@@ -241,9 +241,10 @@ def optimal_characteristics(
         if callback is not None:
             callback(rounds[-1], chars)
 
-    def started(idx: Tensor, still: Tensor) -> None:
-        """Optimisations begun at ``idx`` ran one round; ``still``: they go on."""
-        used[idx] = per_round.max_iterations
+    def ran(idx: Tensor, still: Tensor, begun: bool = True) -> None:
+        """The optimisations at ``idx`` (``begun`` this round, or going on) ran one round; ``still``: they have
+        not converged, and they go on while their iterations last."""
+        used[idx] = per_round.max_iterations + (0 if begun else used[idx])
         running[idx] = still & (used[idx] < settings.ilqr.max_iterations)
 
     chars = None
@@ -253,12 +254,12 @@ def optimal_characteristics(
         found, still = _optimise(problem, starts, init, spacing, per_round)
         if chars is None:
             chars, improved = found, B
-            started(everyone, still)
+            ran(everyone, still)
         else:
             margin = settings.improvement * (1 + chars.returns.abs())
             kept = _keep_better(chars, found, everyone, margin)
             improved = kept.numel()
-            started(everyone[kept], still[kept])
+            ran(everyone[kept], still[kept])
         record("initialisation", improved, begin, chars)
 
     k = 3 ** starts.shape[1] - 1 if settings.neighbours is None else settings.neighbours
@@ -302,10 +303,9 @@ def optimal_characteristics(
             # never returns less than before (iLQR accepts decreasing costs only), so it always replaces
             kept = _keep_better(chars, found, batch, torch.where(offered, margin, -torch.inf))
             offers = kept[kept < candidates.numel()]
-            started(batch[offers], still[offers])
+            ran(batch[offers], still[offers])
             goes_on = kept[kept >= candidates.numel()]
-            used[batch[goes_on]] += per_round.max_iterations
-            running[batch[goes_on]] = still[goes_on] & (used[batch[goes_on]] < settings.ilqr.max_iterations)
+            ran(batch[goes_on], still[goes_on], begun=False)
             changed[batch[kept]] = chars.returns[batch[kept]] > before[kept] + margin[batch[kept]]
         record("exchange", int(changed.sum()), begin, chars)
     chars.rounds = rounds

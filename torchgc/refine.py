@@ -120,7 +120,9 @@ def refine(
         exclude: (E, d) the evaluation starts, never taken as data starts.
         callback: gets each round's record (torchgc.characteristics) as it is made.
         evaluation: the average reward of a policy (on the evaluation starts, say); when given, every round's
-            record also holds ``eval_avg_reward``, the policy made from that round's trajectories.
+            record also holds ``eval_avg_reward``, the policy made from that round's trajectories, and the
+            returned policy is the one the last round's evaluation scored (the trajectories do not change after
+            it), so that a caller need not evaluate it again.
     """
     settings = settings or RefineSettings()
     begin = time.perf_counter()
@@ -147,11 +149,14 @@ def refine(
             )
         return refit_gradient_policy(problem, basis, chars, settings.ridge, domain)
 
+    scored: list[FeedbackPolicy] = []  # the policy of the last round, when evaluated
+
     def on_round(record: dict[str, float], chars: Characteristics) -> None:
         if evaluation is not None:
-            record["eval_avg_reward"] = evaluation(make(chars))
+            scored[:] = [make(chars)]
+            record["eval_avg_reward"] = evaluation(scored[0])
         if callback is not None:
             callback(record)
 
     chars = optimal_characteristics(problem, starts, spacing, initial, cs, on_round)
-    return Refinement(make(chars), chars, time.perf_counter() - begin)
+    return Refinement(scored[0] if scored else make(chars), chars, time.perf_counter() - begin)

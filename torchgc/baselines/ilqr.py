@@ -389,12 +389,12 @@ def _line_search(
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Per start the largest alpha in 1, 1/2, ... whose actual decrease is at least ``armijo`` times the predicted
     alpha dV1 + alpha^2 dV2: (accepted (b,), states, controls, cost) of the accepted trials (the inputs where
-    none was). The alphas are tried in groups, largest first, each group in one batch of rollouts (row a*b' + i
-    is start i with step alphas[a]); only the starts no earlier group accepted try the next."""
+    none was; X, U and J are the caller's copies, updated in place). The alphas are tried in groups, largest
+    first, each group in one batch of rollouts (row a*b' + i is start i with step alphas[a]); only the starts
+    no earlier group accepted try the next."""
     N, b, m = U.shape
     all_alphas = 0.5 ** torch.arange(settings.line_search_steps, dtype=U.dtype, device=U.device)
     accepted = torch.zeros(b, dtype=torch.bool, device=U.device)
-    X, U, J = X.clone(), U.clone(), J.clone()
     todo = torch.arange(b, device=U.device)
     # alpha = 1, then 1/2 and 1/4, then the rest: most accepted steps are in the first groups, and a group's
     # rollouts cost in proportion to its size
@@ -423,7 +423,8 @@ def _line_search(
 def _iterate(
     problem: Problem, starts: Tensor, X: Tensor, U: Tensor, K: Tensor, J: Tensor, mu: Tensor, settings: ILQRSettings
 ) -> _Step:
-    """One backward pass and line search for the starts (b,) still running."""
+    """One backward pass and line search for the starts (b,) still running; X and U are the caller's copies
+    (its rows of those starts) and come back updated."""
     threshold = settings.tolerance * (1.0 + J.abs())
     derivs = _derivatives(problem, X, U)
     k, K_new, dV1, dV2, mu, stalled = _regularised_backward(problem, U, derivs, mu, settings)
@@ -432,7 +433,7 @@ def _iterate(
     converged = ~stalled & (-(dV1 + dV2) < threshold)
     searching = torch.nonzero(~(stalled | converged)).squeeze(1)
     accepted = torch.zeros_like(converged)
-    X_new, U_new, J_new = X.clone(), U.clone(), J.clone()
+    J_new = J.clone()
     if searching.numel():
         ok, Xs, Us, Js = _line_search(
             problem,
@@ -447,7 +448,7 @@ def _iterate(
             settings,
         )
         accepted[searching] = ok
-        X_new[:, searching], U_new[:, searching], J_new[searching] = Xs, Us, Js
+        X[:, searching], U[:, searching], J_new[searching] = Xs, Us, Js
     converged |= accepted & (J - J_new < threshold)
     # Success relaxes the regularisation towards Gauss-Newton; failure stiffens it.
     relaxed = mu / settings.mu_factor
@@ -458,8 +459,8 @@ def _iterate(
     mu = torch.where(accepted, relaxed, torch.where(is_searching, stiffened, mu))
     stalled |= is_searching & ~accepted & (mu > settings.mu_max)
     return _Step(
-        states=X_new,
-        controls=U_new,
+        states=X,
+        controls=U,
         gains=K,
         cost=J_new,
         mu=mu,

@@ -268,8 +268,11 @@ def refine_stage(state: RunState) -> None:
         desc="refine: iLQR from data starts, exchange sweeps", unit="round", disable=not state.progress, leave=False
     )
 
+    last: list = []  # the last round's evaluation: that of the refined policy (torchgc.refine.refine)
+
     def evaluation(policy) -> float:
-        return evaluate(problem, policy, ctx.starts, ctx.samples, ctx.seed).avg_reward
+        last[:] = [evaluate(problem, policy, ctx.starts, ctx.samples, ctx.seed)]
+        return last[0].avg_reward
 
     def callback(record: dict[str, Any]) -> None:
         i = bar.n
@@ -292,7 +295,7 @@ def refine_stage(state: RunState) -> None:
         )
     finally:
         bar.close()
-    ev = evaluate(problem, result.policy, ctx.starts, ctx.samples, ctx.seed)
+    ev = last[0]
     _check_rollout(state.method, problem, ev)
     backward = ctx.results[name]
     metrics = dict(backward.metrics)
