@@ -2,7 +2,7 @@
 resolution, at constant S h^2, on scenarios A, B, C and A2 (issue 14).
 
     python benchmarks/convergence.py [--scenarios A,B,C,A2] [--quick] [--out DIR] [--dp-nodes 81 121]
-                                     [--max-solve-seconds 60] [--override KEY=VALUE ...]
+                                     [--max-solve-seconds 60] [--max-refine-seconds 200] [--override KEY=VALUE ...]
 
 Per scenario (its experiment config, loaded with ``load_config`` and the overrides, so that every row is what
 ``python train.py --config configs/NAME.yaml <row's overrides>`` solves):
@@ -16,6 +16,10 @@ Per scenario (its experiment config, loaded with ``load_config`` and the overrid
    a result. Finer resolutions are skipped once a solve took longer than ``--max-solve-seconds``.
 3. The ceiling at the same resolution: the reference's gradient field fitted at every step with the solver's
    model and rows (``torchgc.baselines.grid_dp.project_onto_basis``) and rolled out with the same evaluation.
+4. Where the config refines (solver.refine), the refined policy at the same resolution, as the run makes it
+   (torchgc.refine on the system's planning problem, from the backward pass): its average reward and gap, the
+   data starts (they grow with the basis) and the refinement's seconds. Finer resolutions are not refined once
+   a refinement took longer than ``--max-refine-seconds``.
 
 Writes DIR/convergence.{md,json,png} (DIR: benchmarks/results, or a temporary directory with --quick unless
 --out is given); a run of some scenarios replaces those in an existing report there and keeps the others, each
@@ -46,10 +50,18 @@ sys.path.insert(0, str(ROOT))
 
 from torchgc.baselines.grid_dp import project_onto_basis  # noqa: E402
 from torchgc.basis import grid  # noqa: E402
-from torchgc.experiment.build import basis_and_points, solve_config  # noqa: E402
-from torchgc.experiment.config import ConfigError, device, load_config, solver_options, torch_dtype  # noqa: E402
+from torchgc.experiment.build import basis_and_points, planning_problem, solve_config  # noqa: E402
+from torchgc.experiment.config import (  # noqa: E402
+    ConfigError,
+    device,
+    load_config,
+    refine_settings,
+    solver_options,
+    torch_dtype,
+)
 from torchgc.experiment.context import MethodResult, RunContext  # noqa: E402
 from torchgc.experiment.methods import run_method  # noqa: E402
+from torchgc.refine import refine  # noqa: E402
 from torchgc.rollout import evaluate  # noqa: E402
 from torchgc.solver import SCHEMES, DivergenceError  # noqa: E402
 from torchgc.systems import build_problem, system_config, system_module  # noqa: E402
@@ -99,7 +111,30 @@ def grid_dp_runs(cfg, problem, sys_cfg, starts, nodes) -> list[MethodResult]:
     return [run_method("grid_dp", options | {"n": [n, n]}, ctx) for n in nodes]
 
 
-def scenario(label: str, spec: Scenario, overrides: list[str], dp_nodes: list[int], resolutions, max_solve) -> dict:
+def refined(cfg, sys_cfg, problem, sol, basis, n: int, starts, reference: float) -> dict:
+    """The refinement of ``sol`` (the backward pass at n centres per axis) as the run makes it, evaluated."""
+    settings = refine_settings(cfg.solver)
+    try:
+        result = refine(
+            planning_problem(cfg, sys_cfg, problem), sol.policy, basis, sol.domain, [n] * basis.dim, starts, settings
+        )
+    except DivergenceError as err:
+        return {"status": f"diverged at step {err.step}", "cause": err.cause}
+    metrics, _ = evaluated(problem, result.policy, starts, cfg.evaluation)
+    return (
+        metrics
+        | gap(reference, metrics.get("avg_reward"))
+        | {
+            "seconds": result.seconds,
+            "n_data_starts": result.characteristics.states.shape[1],
+            "policy": settings.policy,
+        }
+    )
+
+
+def scenario(
+    label: str, spec: Scenario, overrides: list[str], dp_nodes: list[int], resolutions, max_solve, max_refine
+) -> dict:
     path = ROOT / "configs" / f"{spec.config}.yaml"
     cfg = load_config(path, overrides)
     if not hasattr(SCHEMES[cfg.solver.method], "field_targets") or cfg.solver.collocation_points is not None:
@@ -130,7 +165,8 @@ def scenario(label: str, spec: Scenario, overrides: list[str], dp_nodes: list[in
     out["reference"] = reference
     out["dp_difference"] = out["dp"][-1]["avg_reward"] - out["dp"][0]["avg_reward"]
 
-    slow = None
+    slow = slow_refine = None
+    refines = refine_settings(cfg.solver) is not None
     for n in resolutions:
         basis, points = basis_and_points(cfg, dtype, dev, n)
         row: dict = {
@@ -153,6 +189,12 @@ def scenario(label: str, spec: Scenario, overrides: list[str], dp_nodes: list[in
                 row["summary"] = summarize(sys_cfg, problem, ev)
             if sol.solve_seconds > max_solve:
                 slow = (n, sol.solve_seconds)
+            if refines and slow_refine is not None:
+                row["refined"] = {"status": f"skipped: the {slow_refine[0]}^2 refinement took {slow_refine[1]:.0f} s"}
+            elif refines:
+                row["refined"] = refined(cfg, sys_cfg, problem, sol, basis, n, starts, reference)
+                if row["refined"].get("seconds", 0.0) > max_refine:
+                    slow_refine = (n, row["refined"]["seconds"])
         try:
             projection = project_onto_basis(dp, basis, points, cfg.solver.method, options)
         except DivergenceError as err:
@@ -170,9 +212,11 @@ def scenario(label: str, spec: Scenario, overrides: list[str], dp_nodes: list[in
                 }
             )
         out["rows"].append(row)
+        r = row.get("refined", {})
         print(
             f"  {n}^2: GC {row['status']} {row.get('avg_reward', '')} ({row.get('solve_seconds', 0):.1f} s), "
-            f"ceiling {row['ceiling']['status']} {row['ceiling'].get('avg_reward', '')}",
+            f"ceiling {row['ceiling']['status']} {row['ceiling'].get('avg_reward', '')}"
+            + (f", refined {r['status']} {r.get('avg_reward', '')} ({r.get('seconds', 0):.1f} s)" if r else ""),
             flush=True,
         )
     return out
@@ -202,7 +246,8 @@ def markdown(report: dict) -> str:
         "",
         "Gap = DP - method (the finer DP is the reference), in % of |DP|. Ceiling: the DP's gradient field "
         "projected at every step onto the same mixture with the solver's rows, rolled out the same way. "
-        "Solve s: GC's setup and backward pass.",
+        "Solve s: GC's setup and backward pass. Refined: that backward pass followed by the config's refinement "
+        "(solver.refine), from the data starts listed; refine s is its time alone.",
         "",
     ]
     for sc in report["scenarios"]:
@@ -211,16 +256,22 @@ def markdown(report: dict) -> str:
         lines += [
             f"## {sc['scenario']}: {sc['config']}",
             "",
-            f"| centres | GC | ceiling | DP {n0}^2 | DP {n1}^2 | GC gap % | ceiling gap % | solve s | status |",
-            "|---|---|---|---|---|---|---|---|---|",
+            f"| centres | GC | ceiling | refined | DP {n0}^2 | DP {n1}^2 | GC gap % | ceiling gap % | refined gap % "
+            "| data starts | solve s | refine s | status |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for r in sc["rows"]:
-            c = r.get("ceiling", {})
-            status = r["status"] if c.get("status", "ok") == "ok" else f"{r['status']}; ceiling: {c['status']}"
+            c, f = r.get("ceiling", {}), r.get("refined", {})
+            status = r["status"] + "".join(
+                f"; {name}: {part['status']}"
+                for name, part in (("ceiling", c), ("refined", f))
+                if part.get("status", "ok") != "ok"
+            )
             lines.append(
-                f"| {r['n']}^2 | {cell(r, 'avg_reward')} | {cell(c, 'avg_reward')} | {cell(d0, 'avg_reward')} | "
-                f"{cell(d1, 'avg_reward')} | {cell(r, 'gap_percent', 3)} | {cell(c, 'gap_percent', 3)} | "
-                f"{cell(r, 'solve_seconds', 3)} | {status} |"
+                f"| {r['n']}^2 | {cell(r, 'avg_reward')} | {cell(c, 'avg_reward')} | {cell(f, 'avg_reward')} | "
+                f"{cell(d0, 'avg_reward')} | {cell(d1, 'avg_reward')} | {cell(r, 'gap_percent', 3)} | "
+                f"{cell(c, 'gap_percent', 3)} | {cell(f, 'gap_percent', 3)} | {f.get('n_data_starts', '-')} | "
+                f"{cell(r, 'solve_seconds', 3)} | {cell(f, 'seconds', 3)} | {status} |"
             )
         lines += [
             "",
@@ -248,7 +299,14 @@ def plot(report: dict, path: Path) -> None:
     for ax, sc in zip(axes[0], scs):
         # gaps below 1e-4 (a method at or above the reference) are drawn at 1e-4 so that they stay visible;
         # a diverged or skipped resolution is a break in the line
-        for label, get in (("GC", lambda r: r), ("ceiling", lambda r: r.get("ceiling", {}))):
+        parts = (
+            ("GC backward pass", lambda r: r),
+            ("ceiling", lambda r: r.get("ceiling", {})),
+            ("GC refined", lambda r: r.get("refined", {})),
+        )
+        for label, get in parts:
+            if not any(get(r) for r in sc["rows"]):
+                continue
             gaps = [max(get(r).get("gap_percent", math.nan), 1e-4) for r in sc["rows"]]
             ax.plot([r["n"] for r in sc["rows"]], gaps, "o-", label=label)
         ax.axhline(
@@ -280,6 +338,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=None, help="output directory")
     parser.add_argument("--dp-nodes", nargs=2, type=int, default=None, help="nodes per axis of the two DPs")
     parser.add_argument("--max-solve-seconds", type=float, default=60.0, help="skip finer grids after a slower solve")
+    parser.add_argument(
+        "--max-refine-seconds", type=float, default=200.0, help="refine no finer grid after a slower refinement"
+    )
     parser.add_argument("--override", action="append", default=[], help="a config override KEY=VALUE (repeatable)")
     args = parser.parse_args(argv)
     names = [s.strip() for s in args.scenarios.split(",") if s.strip()]
@@ -319,7 +380,9 @@ def main(argv: list[str] | None = None) -> None:
         spec = SCENARIOS[name]
         resolutions = spec.resolutions[:2] if args.quick else spec.resolutions
         started = time.perf_counter()
-        result = scenario(name, spec, args.override, dp_nodes, resolutions, args.max_solve_seconds)
+        result = scenario(
+            name, spec, args.override, dp_nodes, resolutions, args.max_solve_seconds, args.max_refine_seconds
+        )
         fresh.append(result | {"commit": measured, "seconds": time.perf_counter() - started})
         report["scenarios"] = sorted(kept + fresh, key=lambda sc: order[sc["scenario"]])
         report["requested"] = sorted({*names, *(sc["scenario"] for sc in kept)}, key=order.get)

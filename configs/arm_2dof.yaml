@@ -34,6 +34,9 @@ solver:
   # small beside the obstacles, and it keeps the kinks the Hessian clamp flattens (docs/history.md has the
   # measured rows).
   method: rusanov
+  # Then optimal trajectories from data starts, compared by return, as a trajectory library (docs/method.md 7),
+  # planned with the arm's world points thinned to problem.planning_spacing.
+  refine: {}
 evaluation:
   starts: {low: [0.0, 0.0], high: [3.141592653589793, 3.141592653589793], grid: [15, 15]}
 methods:

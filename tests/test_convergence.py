@@ -80,6 +80,10 @@ def test_quick_benchmark_writes_its_tables(quick_report):
             assert math.isfinite(value)
         assert r["gap"] == pytest.approx(sc["reference"] - r["avg_reward"])
         assert r["overrides"][0] == f"solver.centres.grid=[{r['n']},{r['n']}]"
+        refined = r["refined"]  # point_mass_u refines: 1.5 data starts per feature (3 per centre)
+        assert refined["status"] == "ok" and math.isfinite(refined["avg_reward"]) and refined["seconds"] > 0
+        assert refined["n_data_starts"] >= 1.5 * 3 * r["n"] ** 2
+        assert refined["gap"] == pytest.approx(sc["reference"] - refined["avg_reward"])
     # constant S h^2: the precision grows as (n - 1)^2, from the config's 0.4 at 13 x 13
     precision = [json.loads(r["overrides"][1].split("=", 1)[1]) for r in sc["rows"]]
     assert precision[0][0][0] == pytest.approx(0.4) and precision[1][0][0] == pytest.approx(0.4 * (16 / 12) ** 2)
@@ -88,5 +92,5 @@ def test_quick_benchmark_writes_its_tables(quick_report):
         assert 0.0 <= d["outside_fraction"] <= 1.0 and math.isfinite(d["avg_reward"])  # the grid-exit share
     assert sc["dp_difference"] == pytest.approx(sc["dp"][1]["avg_reward"] - sc["dp"][0]["avg_reward"])
     text = (out / "convergence.md").read_text()
-    assert "| 13^2 |" in text and "| 17^2 |" in text and "states outside the grid" in text
+    assert "| 13^2 |" in text and "| 17^2 |" in text and "states outside the grid" in text and "refined gap %" in text
     assert (out / "convergence.png").stat().st_size > 0

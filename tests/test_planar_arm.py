@@ -222,12 +222,36 @@ def test_summarize_counts_contact_along_trajectories(arm_problem):
     assert out["fk_configurations"] == 3 * (N + 1) and out["fk_seconds"] > 0
 
 
-def test_closed_form_reward_gradients_match_closed_form_planar_formula(arm_problem):
+def test_closed_form_reward_derivatives_match_closed_form_planar_formula(arm_problem):
     theta = random_angles(40, seed=3)
     t = torch.zeros(40, dtype=torch.float64)
-    (_, dg, _), (_, dgT, _) = closed_form_rewards(theta)
+    (_, dg, d2g), (_, dgT, _) = closed_form_rewards(theta)
     torch.testing.assert_close(arm_problem.state_reward_gradient(t, theta), dg, rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(arm_problem.terminal_reward_gradient(theta), dgT, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(arm_problem.state_reward_hessian(t, theta), d2g, rtol=1e-11, atol=1e-9)
+
+
+def test_planning_problem_thins_the_world_points_to_the_narrowest_obstacle():
+    """planning_spacing 0.5 radii of the 0.3 radius bumps along the arm's length 2: ceil(2 / 0.15) = 14 points,
+    whose obstacle reward stays within 1 % of the largest; null, or a spacing finer than the points, plans on
+    the problem itself."""
+    from torchgc.systems.planar_arm import planning_problem
+
+    config = system_config("planar_arm", SCENARIO_B)
+    problem = build_problem("planar_arm", config)
+    planner = planning_problem(config, problem)
+    assert kinematics(config).interpolation.shape[0] == 500
+    theta = random_angles(2000, seed=7)
+    t = torch.zeros(2000, dtype=torch.float64)
+    full, thinned = problem.state_reward(t, theta), planner.state_reward(t, theta)
+    assert 0 < (full - thinned).abs().max() < 0.01 * full.abs().max()
+    thin = system_config("planar_arm", dict(SCENARIO_B, n_points=14))
+    torch.testing.assert_close(thinned, build_problem("planar_arm", thin).state_reward(t, theta), rtol=0, atol=0)
+    for same in (dict(planning_spacing=None), dict(planning_spacing=0.001)):
+        config = system_config("planar_arm", dict(SCENARIO_B, **same))
+        assert planning_problem(config, problem) is problem
+    with pytest.raises(ValueError, match="problem.planning_spacing"):
+        build_problem("planar_arm", dict(SCENARIO_B, planning_spacing=0.0))
 
 
 # No rpy offsets: pytorch-kinematics parses them in float32, so their rotations are orthogonal to ~1e-8 only.
@@ -255,6 +279,10 @@ def test_pullback_matches_reverse_mode_and_pytorch_kinematics_jacobian(tmp_path,
     y = theta.clone().requires_grad_(True)
     H = (A * arm.world_points(y) ** 2).sum() + (c * arm.end_effector(y) ** 3).sum()
     torch.testing.assert_close(ours, torch.autograd.grad(H, y)[0], rtol=1e-12, atol=1e-12)
+    # the Hessian of sum_j A_j . psi_j^2 (point Hessians diag(2 A_j)) against nested forward mode through the FK
+    hessian = arm.pullback_hessian(theta, lambda p: 2 * A * p, lambda p: torch.diag_embed(2 * A.expand_as(p)))
+    exact = jet(lambda y: (A * arm.world_points(y) ** 2).sum((1, 2)), theta, 2)[2]
+    torch.testing.assert_close(hessian, exact, rtol=1e-11, atol=1e-11)
     # the end effector's rows of the geometric Jacobian
     J = pk.SerialChain.jacobian(chain, theta)[:, :world_dim]  # (B, w, d)
     for k, unit in enumerate(torch.eye(world_dim, dtype=torch.float64)):

@@ -132,6 +132,8 @@ def test_moving_obstacle_and_boundary_penalty_derivatives_match_finite_differenc
     box = BoundaryPenalty(torch.zeros(2, dtype=f64), torch.full((2,), torch.pi, dtype=f64), 0.2, 0.15, 50.0)
     near_edges = torch.rand(32, 2, generator=torch.Generator().manual_seed(4), dtype=f64) * 0.6 - 0.5
     assert_derivatives_match_finite_differences(box, near_edges)
+    torch.testing.assert_close(box.gradient(near_edges), jet(box, near_edges, 1)[1], rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(box.hessian(near_edges), jet(box, near_edges, 2)[2], rtol=1e-12, atol=1e-10)
 
 
 def test_scenario_a_has_69_bumps_on_the_u():

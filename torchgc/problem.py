@@ -269,8 +269,11 @@ class Problem:
                     f"{self.name}: state_reward_hessian returned shape {tuple(H.shape)}, expected {(x.shape[0], d, d)}"
                 )
             ref = hessian_of(lambda y: self.state_reward_grad(t.repeat(2 * d), y), x)
-            scale = (float(ref.abs().max()) + 1e-30) * max(1e-6, 1e4 * torch.finfo(x.dtype).eps)
-            if not torch.allclose(H, ref, rtol=1e-4, atol=scale):
+            # The differences' truncation error grows with their step eps^(1/3) (1 + |x|): in float32 it reaches a
+            # few % on a sharp reward (the arm's joint limits, 0.15 rad wide); a wrong formula is off by far more.
+            rtol, atol = (1e-4, 1e-6) if torch.finfo(x.dtype).eps < 1e-10 else (0.05, 0.05)
+            scale = (float(ref.abs().max()) + 1e-30) * atol
+            if not torch.allclose(H, ref, rtol=rtol, atol=scale):
                 raise ProblemShapeError(
                     f"{self.name}: state_reward_hessian differs from central differences of the reward's gradient "
                     f"by up to {float((H - ref).abs().max()):.3g}; fix it or leave it None"

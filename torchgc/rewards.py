@@ -10,11 +10,13 @@ Notation:
 
 Obstacle centres may move: mu_i(t) = mu_i + v_i t.
 
-The exponent is evaluated as one matrix product, -q = f(t, p) @ C with quadratic features
-f = [vec(p p'), p, 1, t p, t, t^2] of p taken about the centres' mean, and C (F, n) collecting P_i, P_i mu_i,
-mu_i' P_i mu_i and their velocity terms. Broadcasting the differences p - mu_i instead, and differentiating
-through them, was several times slower on scenario A's 69 bumps, and the potential-field search and every
-rollout evaluate the reward at each step.
+The exponent is evaluated as one matrix product, -q = C f(t, p) with quadratic features
+f = [vec(p p'), p, 1, t p, t, t^2] of p taken about the centres' mean and C (n, F) collecting P_i, P_i mu_i,
+mu_i' P_i mu_i and their velocity terms. The features are laid out component-major, (F, B z), so that the
+long dimension is innermost whatever the shape: an arm has few obstacles and many points per state
+(n = 2, z = 500), scenario A many obstacles and one point (n = 109, z = 1). Broadcasting the differences
+p - mu_i instead, or the features point-major, was several times slower on one of the two, and the
+potential-field search, iLQR and every rollout evaluate the reward at each step.
 """
 
 from __future__ import annotations
@@ -94,8 +96,11 @@ class GaussianObstacles:
         if self.moving:
             Pv = torch.einsum("nij,nj->ni", P, velocities)
             columns += [-2.0 * Pv, 2.0 * (c * Pv).sum(-1, keepdim=True), (velocities * Pv).sum(-1, keepdim=True)]
-        # Negated, so the exponent is one product with no extra pass over the (B, z, n) array.
-        self.neg_coefficients = -torch.cat(columns, dim=1).mT.contiguous()  # (F, n)
+        # Negated, so the exponent is one product with no extra pass over the (n, M) array.
+        self.neg_coefficients = -torch.cat(columns, dim=1)  # (n, F)
+        # the gradient's rows of C' (those of vec(p p'), p [, t p]) in one product with the weights
+        rows = [*range(w * w + w)] + ([*range(w * w + w + 1, w * w + 2 * w + 1)] if self.moving else [])
+        self.gradient_coefficients = self.neg_coefficients[:, rows].mT.contiguous()
         self.hessian_coefficients = self._hessian_terms()
 
     @property
@@ -111,12 +116,24 @@ class GaussianObstacles:
 
     def bumps(self, t: Tensor, points: Tensor) -> Tensor:
         """bump_i(p_j) for points (B, z, w): (B, z, n)."""
-        p = points - self.origin
-        features = [(p[..., :, None] * p[..., None, :]).flatten(-2), p, torch.ones_like(p[..., :1])]
+        _, features = self._features(t, points)
+        return torch.exp(self.neg_coefficients @ features).mT.reshape(*points.shape[:-1], -1)
+
+    def _features(self, t: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
+        """p about the centres' mean, component-major (w, M), and the exponent's features (F, M), for the
+        M = B z points (B, z, w) at times t (B,)."""
+        z, w = points.shape[-2], points.shape[-1]
+        p = (points - self.origin).reshape(-1, w).T
+        rows = [p[a] * p[b] for a in range(w) for b in range(w)] + [*p, torch.ones_like(p[0])]
         if self.moving:
-            tz = t[:, None, None].expand(*p.shape[:-1], 1)
-            features += [tz * p, tz, tz * tz]
-        return torch.exp(torch.cat(features, dim=-1) @ self.neg_coefficients)
+            tz = t.repeat_interleave(z)
+            rows += [tz * pa for pa in p] + [tz, tz * tz]
+        return p, torch.stack(rows)
+
+    def _weighted(self, t: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
+        """p (w, M) and alpha_i bump_i at every point, (n, M)."""
+        p, features = self._features(t, points)
+        return p, torch.exp(self.neg_coefficients @ features) * self.alphas[:, None]
 
     def _in_chunks(self, fn: Callable[[Tensor, Tensor], Tensor], t: Tensor, points: Tensor) -> Tensor:
         """``fn(t, points)`` on chunks of rows whose (rows, z, n) bumps hold at most _BUMPS entries: a larger
@@ -129,9 +146,8 @@ class GaussianObstacles:
         return self._in_chunks(self._value, t, points)
 
     def _value(self, t: Tensor, points: Tensor) -> Tensor:
-        # The sum over obstacles as a matrix-vector product: elementwise mul-and-sum, with its backward, cost
-        # more than the exponentials.
-        return -(self.bumps(t, points) @ self.alphas).mean(dim=1)
+        _, features = self._features(t, points)
+        return -(self.alphas @ torch.exp(self.neg_coefficients @ features)).reshape(points.shape[:-1]).mean(-1)
 
     def gradient(self, t: Tensor, points: Tensor) -> Tensor:
         """dg / dp_j for points (B, z, w): (B, z, w), in closed form from the exponent's coefficients.
@@ -142,51 +158,47 @@ class GaussianObstacles:
         return self._in_chunks(self._gradient, t, points)
 
     def _gradient(self, t: Tensor, points: Tensor) -> Tensor:
-        w = points.shape[-1]
-        p = points - self.origin
-        weighted = self.bumps(t, points) * self.alphas  # (B, z, n)
-        C = self.neg_coefficients  # rows: vec(p p'), p, 1 [, t p, t, t^2]
-        quadratic = (weighted @ C[: w * w].mT).unflatten(-1, (w, w))
-        slope = ((quadratic + quadratic.mT) @ p[..., None]).squeeze(-1) + weighted @ C[w * w : w * w + w].mT
+        z, w = points.shape[-2], points.shape[-1]
+        p, weighted = self._weighted(t, points)
+        Y = self.gradient_coefficients @ weighted  # rows: sum_i w_i C_i for vec(p p'), p [, t p]
+        quadratic = Y[: w * w].reshape(w, w, -1)
+        slope = ((quadratic + quadratic.transpose(0, 1)) * p[None]).sum(1) + Y[w * w : w * w + w]
         if self.moving:
-            slope = slope + t[:, None, None] * (weighted @ C[w * w + w + 1 : w * w + 2 * w + 1].mT)
-        return -slope / points.shape[-2]
+            slope = slope + t.repeat_interleave(z) * Y[w * w + w :]
+        return (-slope.T / z).reshape(points.shape)
 
     def hessian(self, t: Tensor, points: Tensor) -> Tensor:
         """d^2 g / dp_j^2 for points (B, z, w): (B, z, w, w) (g couples no two points).
 
         With r_i = P_i (p - c_i(t)) and bump_i = exp(-(p - c_i)' P_i (p - c_i)):
         d^2 g / dp^2 = sum_i alpha_i bump_i (2 P_i - 4 r_i r_i') / z. The sum over i is a few products of the
-        (B, z, n) weights with per-obstacle coefficients (r r' expanded in p and t, r = P p - a - t b with
+        (n, M) weights with per-obstacle coefficients (r r' expanded in p and t, r = P p - a - t b with
         a = P (c - origin), b = P v), as in ``gradient``.
         """
         return self._in_chunks(self._hessian, t, points)
 
     def _hessian(self, t: Tensor, points: Tensor) -> Tensor:
-        w, z = points.shape[-1], points.shape[-2]
-        weighted = self.bumps(t, points) * self.alphas  # (B, z, n)
-        quad, cross_a, const, cross_b, mixed, square = self.hessian_coefficients
-        p = points - self.origin
-        pp = (p[..., :, None] * p[..., None, :]).flatten(-2)
+        z, w = points.shape[-2], points.shape[-1]
+        p, weighted = self._weighted(t, points)
+        quad, cross_a, const, cross_b, mixed, square = (c @ weighted for c in self.hessian_coefficients)
+        pp = p[:, None] * p[None]  # (w, w, M)
 
-        def by_p(coefficients: Tensor) -> Tensor:  # sum_i w_i (P_i p) c_i' for per-obstacle c_i: (B, z, w, w)
-            X = (weighted @ coefficients).unflatten(-1, (w, w * w))
-            return (p[..., None, :] @ X).squeeze(-2).unflatten(-1, (w, w))
+        def by_p(X: Tensor) -> Tensor:  # sum_c p_c X[c, a, b]: (w, w, M)
+            return (p[:, None, None] * X.reshape(w, w, w, -1)).sum(0)
 
-        Q = (weighted @ quad).unflatten(-1, (w * w, w * w))
-        H = (weighted @ const).unflatten(-1, (w, w)) - 4.0 * (pp[..., None, :] @ Q).squeeze(-2).unflatten(-1, (w, w))
+        H = const.reshape(w, w, -1) - 4.0 * (pp[:, :, None, None] * quad.reshape(w, w, w, w, -1)).sum((0, 1))
         Pa = by_p(cross_a)
-        H = H + 4.0 * (Pa + Pa.mT)
+        H = H + 4.0 * (Pa + Pa.transpose(0, 1))
         if self.moving:
-            tt = t[:, None, None, None]
+            tz = t.repeat_interleave(z)
             Pb = by_p(cross_b)
-            H = H + tt * (4.0 * (Pb + Pb.mT) - (weighted @ mixed).unflatten(-1, (w, w)))
-            H = H - tt**2 * (weighted @ square).unflatten(-1, (w, w))
-        return H / z
+            H = H + tz * (4.0 * (Pb + Pb.transpose(0, 1)) - mixed.reshape(w, w, -1))
+            H = H - tz**2 * square.reshape(w, w, -1)
+        return (H / z).permute(2, 0, 1).reshape(*points.shape, w)
 
     def _hessian_terms(self) -> tuple[Tensor, ...]:
-        """Per-obstacle coefficients of ``hessian``: vec(P p p' P) by vec(p p'), (P p) a' and (P p) b' by p,
-        2 P - 4 a a', 4 (a b' + b a') and 4 b b'."""
+        """Per-obstacle coefficients of ``hessian``, each (rows, n): vec(P p p' P) by vec(p p'), (P p) a' and
+        (P p) b' by p, 2 P - 4 a a', 4 (a b' + b a') and 4 b b'."""
         P = self.precisions
         n, w = P.shape[0], P.shape[1]
         a = torch.einsum("nij,nj->ni", P, self.centres - self.origin)
@@ -197,7 +209,8 @@ class GaussianObstacles:
         cross_b = torch.einsum("nac,nb->ncab", P, b).reshape(n, w**3)
         outer = lambda x, y: (x[:, :, None] * y[:, None, :]).reshape(n, w * w)  # noqa: E731
         const = (2.0 * P).reshape(n, w * w) - 4.0 * outer(a, a)
-        return quad, cross_a, const, cross_b, 4.0 * (outer(a, b) + outer(b, a)), 4.0 * outer(b, b)
+        terms = quad, cross_a, const, cross_b, 4.0 * (outer(a, b) + outer(b, a)), 4.0 * outer(b, b)
+        return tuple(c.mT.contiguous() for c in terms)
 
 
 class QuadraticGoal:
@@ -247,6 +260,13 @@ class BoundaryPenalty:
         a = (x - self.low + self.offset) / self.width
         b = (x - self.high - self.offset) / self.width
         return 2.0 * self.weight / self.width * (a * torch.exp(-(a**2)) + b * torch.exp(-(b**2)))
+
+    def hessian(self, x: Tensor) -> Tensor:
+        """d^2 penalty / dx^2: (B, d, d), diagonal."""
+        a = (x - self.low + self.offset) / self.width
+        b = (x - self.high - self.offset) / self.width
+        curvature = (1 - 2 * a**2) * torch.exp(-(a**2)) + (1 - 2 * b**2) * torch.exp(-(b**2))
+        return torch.diag_embed(2.0 * self.weight / self.width**2 * curvature)
 
 
 def gaussian_quadrature(std: Tensor, n: int) -> tuple[Tensor, Tensor]:

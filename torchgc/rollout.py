@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from .derivatives import by_rows
 from .policy import FeedbackPolicy
 from .problem import Problem
 
@@ -105,7 +106,6 @@ def rollout(
     B = starts.shape[0]
     states = starts.new_empty(N + 1, B, problem.state_dim)
     controls = starts.new_empty(N, B, problem.control_dim)
-    total = starts.new_zeros(B)
     x = states[0] = starts
     sqrt_dt = math.sqrt(dt)
     for n in range(N):
@@ -116,7 +116,6 @@ def rollout(
             raise ValueError(
                 f"rollout: the controller returned shape {tuple(u.shape)}, expected ({B}, {problem.control_dim})"
             )
-        total = total + problem.discount_factor(t) * dt * problem.reward_rate(t, x, u)
         dx = problem.drift(x) + (problem.control_matrix(x) @ u.unsqueeze(-1)).squeeze(-1)
         x = x + dt * dx
         if problem.stochastic:
@@ -125,9 +124,15 @@ def rollout(
             x = x + sqrt_dt * (c @ xi).squeeze(-1)
         states[n + 1] = x
         controls[n] = u
+    # The running rewards of all steps in one batched call, after the loop (the controller never sees them): a
+    # reward with a fixed cost per call (an arm's forward kinematics) pays it per chunk instead of per step.
+    times = starts.new_tensor([n * dt for n in range(N)]).repeat_interleave(B)
+    rates = by_rows(problem.reward_rate, times, states[:N].reshape(N * B, -1), controls.reshape(N * B, -1))
+    running = (problem.discount_factor(times) * dt * rates).reshape(N, B).sum(0)
     tT = starts.new_full((B,), problem.horizon)
-    total = total + problem.discount_factor(tT) * problem.terminal_reward(x)
-    return Trajectories(states=states, controls=controls, returns=total)
+    return Trajectories(
+        states=states, controls=controls, returns=running + problem.discount_factor(tT) * problem.terminal_reward(x)
+    )
 
 
 @torch.no_grad()

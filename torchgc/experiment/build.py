@@ -12,9 +12,10 @@ from ..basis import MixtureBasis, grid
 from ..problem import Problem
 from ..rewards import smoothed
 from ..solver import Solution, solve
+from ..systems import system_module
 from .config import ConfigError, solver_options
 
-__all__ = ["config_grid", "basis_and_points", "solver_problem", "solve_config"]
+__all__ = ["config_grid", "basis_and_points", "solver_problem", "planning_problem", "solve_config"]
 
 
 def config_grid(g: DictConfig, dtype, dev, n: int | None = None, key: str = "grid") -> torch.Tensor:
@@ -60,6 +61,13 @@ def solver_problem(cfg: DictConfig, problem: Problem) -> Problem:
         return smoothed(problem, list(s.reward_smoothing), s.reward_smoothing_nodes)
     except ValueError as e:
         raise ConfigError(f"config key 'solver.reward_smoothing': {e}") from None
+
+
+def planning_problem(cfg: DictConfig, sys_cfg, problem: Problem) -> Problem:
+    """The problem solver.refine plans on: the system's ``planning_problem`` hook where it has one (the arm's,
+    with fewer world points), else ``problem``; policies are evaluated on ``problem`` itself."""
+    hook = getattr(system_module(cfg.problem.system), "planning_problem", None)
+    return problem if hook is None else hook(sys_cfg, problem)
 
 
 def solve_config(

@@ -35,7 +35,7 @@ from ..refine import refine
 from ..rollout import evaluate
 from ..solver import DivergenceError, Solution
 from ..systems import config_dict, system_module
-from .build import basis_and_points, solve_config
+from .build import basis_and_points, planning_problem, solve_config
 from .config import ConfigError, load_config, own_method, refine_settings
 from .context import MethodResult, RunContext
 from .figures import run_figures
@@ -283,7 +283,7 @@ def refine_stage(state: RunState) -> None:
 
     try:
         result = refine(
-            problem,
+            planning_problem(cfg, ctx.system_config, problem),
             solution.policy,
             state.basis,
             solution.domain,

@@ -39,7 +39,7 @@ import importlib.resources
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from xml.etree import ElementTree
 
@@ -60,6 +60,7 @@ __all__ = [
     "kinematics",
     "build",
     "with_goals",
+    "planning_problem",
     "clearance",
     "summarize",
 ]
@@ -116,6 +117,11 @@ class Config:
     """the link whose frame origin is the end effector psi; the chain runs from the URDF's root to it"""
     n_points: int = 500
     """segment centres evenly spaced by arc length along the links: the obstacles' world points; >= 1"""
+    planning_spacing: float | None = 0.5
+    """the refinement (`solver.refine`) plans on the arm with fewer world points, spaced at most this many 1/e radii
+    sqrt(lambda_min(Sigma)) of the narrowest obstacle (never more than `n_points`); the policy is still evaluated with
+    `n_points`. The points are a midpoint quadrature of the obstacles along the links: two per radius of the narrowest
+    bump resolve it. `null`: plan with `n_points`"""
     horizon: float = 2.0
     """T, seconds"""
     dt: float = 0.01
@@ -286,7 +292,12 @@ class ArmKinematics:
 
     def world_points(self, theta: Tensor) -> Tensor:
         """psi_j(theta): (B, z, w)."""
-        return torch.einsum("zf,fbw->bzw", self.interpolation, self.origins(theta))
+        return self._points(self.origins(theta))
+
+    def _points(self, o: Tensor) -> Tensor:
+        """The world points (B, z, w') of origins o (F, B, w'), as one product with a long inner dimension."""
+        F, B, w = o.shape
+        return (self.interpolation @ o.reshape(F, B * w)).reshape(-1, B, w).transpose(0, 1)
 
     def end_effector(self, theta: Tensor) -> Tensor:
         """psi(theta): (B, w)."""
@@ -310,8 +321,7 @@ class ArmKinematics:
         w = self.world_dim
         forces = o.new_zeros(o.shape[0], o.shape[1], w)  # F_f = dH / do_f
         if point_gradient is not None:
-            points = torch.einsum("zf,fbw->bzw", self.interpolation, o[..., :w])
-            forces = forces + torch.einsum("zf,bzw->fbw", self.interpolation, point_gradient(points))
+            forces = forces + self._forces(point_gradient(self._points(o[..., :w])))
         if end_gradient is not None:
             forces[-1] = forces[-1] + end_gradient(o[-1, :, :w])
         forces = torch.nn.functional.pad(forces, (0, 3 - w))
@@ -321,6 +331,50 @@ class ArmKinematics:
         p = o[self.joint_frames]  # joint positions
         axes = torch.einsum("kbij,kj->kbi", T[self.joint_frames, :, :3, :3], self.joint_axes)
         return (axes * (tail_moment - torch.linalg.cross(p, tail_force))).sum(-1).mT
+
+    def _forces(self, point_gradient: Tensor) -> Tensor:
+        """F_f = sum_j I[j, f] dH / dpsi_j: (F, B, w) from (B, z, w)."""
+        B, z, w = point_gradient.shape
+        return (self.interpolation.T @ point_gradient.transpose(0, 1).reshape(z, B * w)).reshape(-1, B, w)
+
+    def pullback_hessian(
+        self, theta: Tensor, point_gradient: Callable[[Tensor], Tensor], point_hessian: Callable[[Tensor], Tensor]
+    ) -> Tensor:
+        """The Hessian (B, d, d) of h(theta) = sum_j phi(psi_j(theta)), in closed form from dphi / dpsi_j
+        (B, z, w) -> (B, z, w) and d^2 phi / dpsi_j^2 (B, z, w) -> (B, z, w, w):
+
+            d^2 h / dtheta_k dtheta_l = sum_j J_jk' phi''_j J_jl + sum_f F_f . d^2 o_f / dtheta_k dtheta_l.
+
+        A revolute joint k moves a point after it by J_jk = a_k x (psi_j - p_k) (zero for a point before it,
+        and a point on the segment ending at p_k only by its share of the frames after k). For joint k at or
+        before joint l, a_k and p_k do not move with theta_l, so d^2 o_f / dtheta_k dtheta_l =
+        a_k x (a_l x (o_f - p_l)) for the frames f from l's on, and the second term is a_k . m_l with
+        m_l = sum_f (a_l x (o_f - p_l)) x F_f.
+        """
+        T = self.transforms(theta)
+        o = T[..., :3, 3]  # (F, B, 3)
+        w, d = self.world_dim, self.n_joints
+        points = self._points(o[..., :w])
+        grad, hess = point_gradient(points), point_hessian(points)
+        forces = torch.nn.functional.pad(self._forces(grad), (0, 3 - w))  # (F, B, 3)
+        axes = torch.einsum("kbij,kj->kbi", T[self.joint_frames, :, :3, :3], self.joint_axes)  # (d, B, 3)
+        p = o[self.joint_frames]  # (d, B, 3)
+        after = torch.arange(o.shape[0], device=o.device)[None, :] >= self.joint_frames[:, None]  # (d, F)
+        J, m = [], []
+        for k in range(d):
+            share = self.interpolation * after[k]  # (z, F): each point's weights on the frames joint k moves
+            # sum_f I_jf [f from k's on] (o_f - p_k): (B, z, 3)
+            moved = self._points(o * after[k][:, None, None]) - share.sum(1)[None, :, None] * p[k][:, None]
+            J.append(torch.linalg.cross(axes[k][:, None].expand_as(moved), moved)[..., :w])  # (B, z, w)
+            lever = torch.linalg.cross(axes[k].expand_as(o), o - p[k]) * after[k][:, None, None]  # (F, B, 3)
+            m.append(torch.linalg.cross(lever, forces).sum(0))  # (B, 3)
+        J = torch.stack(J, -1)  # (B, z, w, d)
+        H = torch.einsum("bzvk,bzvu,bzul->bkl", J, hess, J)
+        axes_b = axes.transpose(0, 1)  # (B, d, 3)
+        S = torch.einsum("bki,lbi->bkl", axes_b, torch.stack(m))  # S[b, k, l] = a_k . m_l
+        upper = torch.triu(torch.ones(d, d, dtype=torch.bool, device=o.device))
+        S = torch.where(upper, S, S.mT)  # the formula holds for k <= l; the Hessian is symmetric
+        return H + S
 
 
 def kinematics(config: Config, dtype: torch.dtype = torch.float64, device=None) -> ArmKinematics:
@@ -343,6 +397,8 @@ def build(config: Config, dtype=torch.float64, device="cpu") -> Problem:
     d = arm.n_joints
     goal, q = goal_terms(config, d, dtype, device)
     obs = obstacles(config, dtype, device)
+    if config.planning_spacing is not None:
+        scalar("problem.planning_spacing", config.planning_spacing, 0.0)
     limits = None
     if config.joint_limits is not None:
         jl = config.joint_limits
@@ -363,6 +419,12 @@ def build(config: Config, dtype=torch.float64, device="cpu") -> Problem:
         grad = limits.gradient(theta) if limits is not None else torch.zeros_like(theta)
         return grad + arm.pullback(theta, point_gradient=lambda p: obs.gradient(t, p)) if obs is not None else grad
 
+    def state_reward_hessian(t: Tensor, theta: Tensor) -> Tensor:
+        H = limits.hessian(theta) if limits is not None else theta.new_zeros(theta.shape[0], d, d)
+        if obs is None:
+            return H
+        return H + arm.pullback_hessian(theta, lambda p: obs.gradient(t, p), lambda p: obs.hessian(t, p))
+
     eye = torch.eye(d, **f)
     return Problem(
         state_dim=d,
@@ -377,8 +439,23 @@ def build(config: Config, dtype=torch.float64, device="cpu") -> Problem:
         reward_depends_on_time=obs is not None and obs.moving,
         state_reward_gradient=state_reward_gradient,
         terminal_reward_gradient=lambda theta: arm.pullback(theta, end_gradient=goal.gradient),
+        state_reward_hessian=state_reward_hessian,
         name="planar_arm",
     )
+
+
+def planning_problem(config: Config, problem: Problem) -> Problem:
+    """The problem the refinement plans on (torchgc.refine; the runner's system hook): ``problem`` (built from
+    ``config``) with its world points thinned to ``config.planning_spacing`` radii of the narrowest obstacle.
+    The obstacles' cost is linear in the points, and iLQR evaluates it, its gradient and its Hessian at every
+    step of every data start."""
+    obs = obstacles(config, problem.dtype, problem.device)
+    if config.planning_spacing is None or obs is None:
+        return problem
+    radius = float(torch.linalg.eigvalsh(obs.precisions).max().rsqrt())  # Sigma's smallest eigenvalue, square-rooted
+    length = kinematics(config, problem.dtype, problem.device).length
+    n = min(config.n_points, math.ceil(length / (config.planning_spacing * radius)))
+    return problem if n == config.n_points else build(replace(config, n_points=n), problem.dtype, problem.device)
 
 
 def with_goals(problem: Problem, config: Config, goals: list[list[float]]) -> Problem:
