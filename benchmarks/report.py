@@ -243,10 +243,12 @@ def convergence_section() -> list[str]:
         "",
         "Each scenario at constant S h^2 (every other solver key as its config sets it); the ceiling is the grid",
         "DP's gradient field fitted at every step with the scheme's own rows (`baselines.grid_dp.project_onto_basis`);",
-        "gaps in % of |DP 121^2|.",
+        "gaps in % of |DP 121^2|. Refined: the same backward pass followed by the config's solver.refine, from",
+        "data starts that grow with the basis (1.5 per feature).",
         "",
-        "| scenario | centres | GC | ceiling | DP 121^2 | GC gap | ceiling gap | GC solve s | commit |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| scenario | centres | GC | ceiling | refined | DP 121^2 | GC gap | ceiling gap | refined gap | data starts "
+        "| GC solve s | refine s | commit |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for s in data["scenarios"]:
         first = True
@@ -255,15 +257,21 @@ def convergence_section() -> list[str]:
             ref = num(s["reference"]) if first else ""
             commit = s.get("commit", data.get("commit")) if first else ""
             first = False
-            c = r.get("ceiling", {})
+            c, f = r.get("ceiling", {}), r.get("refined", {})
             if r.get("status") != "ok":
-                out.append(f"| {name} | {r['n']}^2 | {r.get('status')} | | {ref} | | | | {commit} |")
+                out.append(f"| {name} | {r['n']}^2 | {r.get('status')} | | | {ref} | | | | | | | {commit} |")
                 continue
             ceiling = num(c.get("avg_reward")) if c.get("status") == "ok" else c.get("status", "-")
             cgap = f"{c['gap_percent']:.1f} %" if c.get("status") == "ok" else ""
+            ok = f.get("status") == "ok"
+            refined = num(f["avg_reward"]) if ok else f.get("status", "-")
+            fgap, starts, fsec = (
+                (f"{f['gap_percent']:.2f} %", str(f["n_data_starts"]), f"{f['seconds']:.1f}") if ok else ("", "", "")
+            )
             out.append(
-                f"| {name} | {r['n']}^2 | {num(r['avg_reward'])} | {ceiling} | {ref} | {r['gap_percent']:.1f} % | "
-                f"{cgap} | {r['solve_seconds']:.1f} | {commit} |"
+                f"| {name} | {r['n']}^2 | {num(r['avg_reward'])} | {ceiling} | {refined} | {ref} | "
+                f"{r['gap_percent']:.1f} % | {cgap} | {fgap} | {starts} | {r['solve_seconds']:.1f} | {fsec} | "
+                f"{commit} |"
             )
     return out + [""]
 

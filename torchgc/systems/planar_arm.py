@@ -26,7 +26,9 @@ Controllers that need grad g and grad g_T at every step (the potential field) ge
 (``ArmKinematics.pullback``): with revolute joints, joint k (axis a_k and position p_k in the world) moves
 every origin after it by d o_f / d theta_k = a_k x (o_f - p_k), the geometric Jacobian, so a gradient F_f
 with respect to the origins pulls back to d / d theta_k = a_k . sum_{f after k} (o_f - p_k) x F_f. That is
-one FK and a few (F, B, 3) products, in place of a reverse-mode pass through the chain.
+one FK and a few (F, B, 3) products, in place of a reverse-mode pass through the chain. iLQR (the
+refinement) needs the Hessian at every step too: ``ArmKinematics.pullback_hessian`` gives it from the same
+Jacobian and the origins' second derivatives, in place of 2d more gradients by central differences.
 
 Precision: pytorch-kinematics 0.10 parses URDF origins as float32 (urdf.py, _convert_transform), so moving
 the chain to float64 keeps link offsets rounded to float32 (relative error ~1e-8 for lengths such as 0.7).
@@ -370,8 +372,7 @@ class ArmKinematics:
             m.append(torch.linalg.cross(lever, forces).sum(0))  # (B, 3)
         J = torch.stack(J, -1)  # (B, z, w, d)
         H = torch.einsum("bzvk,bzvu,bzul->bkl", J, hess, J)
-        axes_b = axes.transpose(0, 1)  # (B, d, 3)
-        S = torch.einsum("bki,lbi->bkl", axes_b, torch.stack(m))  # S[b, k, l] = a_k . m_l
+        S = torch.einsum("kbi,lbi->bkl", axes, torch.stack(m))  # S[b, k, l] = a_k . m_l
         upper = torch.triu(torch.ones(d, d, dtype=torch.bool, device=o.device))
         S = torch.where(upper, S, S.mT)  # the formula holds for k <= l; the Hessian is symmetric
         return H + S
