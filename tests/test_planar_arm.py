@@ -228,7 +228,9 @@ def test_closed_form_reward_derivatives_match_closed_form_planar_formula(arm_pro
     (_, dg, d2g), (_, dgT, _) = closed_form_rewards(theta)
     torch.testing.assert_close(arm_problem.state_reward_gradient(t, theta), dg, rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(arm_problem.terminal_reward_gradient(theta), dgT, rtol=1e-12, atol=1e-12)
-    torch.testing.assert_close(arm_problem.state_reward_hessian(t, theta), d2g, rtol=1e-11, atol=1e-9)
+    gradient, hessian = arm_problem.state_reward_derivatives(t, theta)
+    torch.testing.assert_close(gradient, dg, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(hessian, d2g, rtol=1e-11, atol=1e-9)
 
 
 def test_planning_problem_thins_the_world_points_to_the_narrowest_obstacle():
@@ -279,8 +281,11 @@ def test_pullback_matches_reverse_mode_and_pytorch_kinematics_jacobian(tmp_path,
     y = theta.clone().requires_grad_(True)
     H = (A * arm.world_points(y) ** 2).sum() + (c * arm.end_effector(y) ** 3).sum()
     torch.testing.assert_close(ours, torch.autograd.grad(H, y)[0], rtol=1e-12, atol=1e-12)
-    # the Hessian of sum_j A_j . psi_j^2 (point Hessians diag(2 A_j)) against nested forward mode through the FK
-    hessian = arm.pullback_hessian(theta, lambda p: 2 * A * p, lambda p: torch.diag_embed(2 * A.expand_as(p)))
+    # the gradient and Hessian of sum_j A_j . psi_j^2 (point Hessians diag(2 A_j)) against pullback and nested
+    # forward mode through the FK
+    gradient, hessian = arm.pullback_derivatives(theta, lambda p: (2 * A * p, torch.diag_embed(2 * A.expand_as(p))))
+    points_only = arm.pullback(theta, lambda p: 2 * A * p)
+    torch.testing.assert_close(gradient, points_only, rtol=1e-12, atol=1e-12)
     exact = jet(lambda y: (A * arm.world_points(y) ** 2).sum((1, 2)), theta, 2)[2]
     torch.testing.assert_close(hessian, exact, rtol=1e-11, atol=1e-11)
     # the end effector's rows of the geometric Jacobian

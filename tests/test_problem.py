@@ -66,6 +66,18 @@ def test_reward_gradients_closed_form_or_reverse_mode():
     wrong = dataclasses.replace(problem, terminal_reward_gradient=lambda y: 2 * problem.terminal_reward_gradient(y))
     with pytest.raises(ProblemShapeError, match="terminal_reward_gradient differs from the reverse-mode"):
         solve(wrong, basis)
+    # so is a wrong gradient or Hessian in state_reward_derivatives (iLQR's)
+    derivatives = problem.state_reward_derivatives
+    for scale, part in ((1.5, 0), (1.5, 1)):
+
+        def off(t, y, scale=scale, part=part):
+            g, H = derivatives(t, y)
+            return (scale * g, H) if part == 0 else (g, scale * H)
+
+        wrong = dataclasses.replace(problem, state_reward_derivatives=off)
+        message = "state_reward_derivatives differs from the reverse-mode" if part == 0 else "Hessian differs"
+        with pytest.raises(ProblemShapeError, match=message):
+            wrong.check(x)
 
 
 def test_reward_that_does_not_depend_on_x_has_gradient_zero():

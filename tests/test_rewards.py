@@ -81,7 +81,9 @@ def test_closed_form_hessian_matches_forward_over_reverse_mode(moving, w):
         ]
     )  # (B, z, w, w)
     assert reference.abs().max() > 0.1
-    torch.testing.assert_close(obs.hessian(t, points), reference, rtol=1e-10, atol=1e-11)
+    gradient, hessian = obs.derivatives(t, points)  # both from one evaluation of the bumps
+    torch.testing.assert_close(hessian, reference, rtol=1e-10, atol=1e-11)
+    torch.testing.assert_close(gradient, obs.gradient(t, points), rtol=0, atol=0)
 
 
 def central_differences(f, x: torch.Tensor, h: float) -> tuple[torch.Tensor, torch.Tensor]:

@@ -75,8 +75,11 @@ class Problem:
             grad_x g_T(x), ``(B,),(B, d) -> (B, d)`` and ``(B, d) -> (B, d)``, for controllers that need them
             at every step (``reward_gradients``) and for the solvers' reward derivatives at the collocation
             points; reverse (or forward) mode when None. ``check`` compares them with reverse mode.
-        state_reward_hessian: optional closed form of the Hessian of g_t(x), ``(B,),(B, d) -> (B, d, d)``, for
-            iLQR; central differences of the gradient when None. ``check`` compares it with those.
+        state_reward_derivatives: optional closed form of grad_x g_t(x) and its Hessian in one call,
+            ``(B,),(B, d) -> ((B, d), (B, d, d))``, for iLQR, which needs both at every step (one call shares
+            their work: an arm's forward kinematics and obstacle bumps); the gradient and central differences
+            of it when None. ``check`` compares the gradient with reverse mode and the Hessian with those
+            differences.
         name: for messages and logs.
         n_goals: G > 1 when ``terminal_reward`` returns (B, G): G problems that differ only in their terminal
             reward (goals), solved in one backward pass that shares the design and its factorisation
@@ -96,7 +99,7 @@ class Problem:
     reward_depends_on_time: bool = False
     state_reward_gradient: Callable[[Tensor, Tensor], Tensor] | None = None
     terminal_reward_gradient: Callable[[Tensor], Tensor] | None = None
-    state_reward_hessian: Callable[[Tensor, Tensor], Tensor] | None = None
+    state_reward_derivatives: Callable[[Tensor, Tensor], tuple[Tensor, Tensor]] | None = None
     name: str = "problem"
     n_goals: int = 1
 
@@ -197,9 +200,11 @@ class Problem:
             return self.state_reward_gradient(t, x)
         return _row_gradient(lambda y: self.state_reward(t, y), x)
 
-    def state_reward_hess(self, t: Tensor, x: Tensor) -> Tensor | None:
-        """The closed-form Hessian of g_t(x), (B, d, d), or None where the problem has none."""
-        return None if self.state_reward_hessian is None else self.state_reward_hessian(t, x)
+    def state_reward_grad_hess(self, t: Tensor, x: Tensor) -> tuple[Tensor, Tensor | None]:
+        """grad_x g_t(x), (B, d), and its closed-form Hessian, (B, d, d), or None where the problem has none."""
+        if self.state_reward_derivatives is not None:
+            return self.state_reward_derivatives(t, x)
+        return self.state_reward_grad(t, x), None
 
     def terminal_reward_grad(self, x: Tensor) -> Tensor:
         """grad_x g_T(x), (B, d): the closed form where given, else reverse mode."""
@@ -261,37 +266,30 @@ class Problem:
     def _check_gradients(self, t: Tensor, x: Tensor) -> None:
         """The closed-form reward gradients, if any, against reverse mode on the batch x, and the closed-form
         Hessian against central differences of the gradient."""
-        if self.state_reward_hessian is not None:
-            H = self.state_reward_hessian(t, x)
-            d = self.state_dim
+        d = self.state_dim
+        given = (self.state_reward_gradient, self.terminal_reward_gradient, self.state_reward_derivatives)
+        if all(fn is None for fn in given):
+            return
+        reference = dataclasses.replace(self, state_reward_gradient=None, terminal_reward_gradient=None)
+        state, terminal = reference.reward_gradients(t, x)
+        checks = []  # (the closed form's name, its gradient, the reverse-mode one)
+        if self.state_reward_gradient is not None:
+            checks.append(("state_reward_gradient", self.state_reward_gradient(t, x), state))
+        if self.terminal_reward_gradient is not None:
+            checks.append(("terminal_reward_gradient", self.terminal_reward_gradient(x), terminal))
+        H = None
+        if self.state_reward_derivatives is not None:
+            g, H = self.state_reward_derivatives(t, x)
+            checks.append(("state_reward_derivatives", g, state))
             if tuple(H.shape) != (x.shape[0], d, d):
                 raise ProblemShapeError(
-                    f"{self.name}: state_reward_hessian returned shape {tuple(H.shape)}, expected {(x.shape[0], d, d)}"
+                    f"{self.name}: state_reward_derivatives returned a Hessian of shape {tuple(H.shape)}, "
+                    f"expected {(x.shape[0], d, d)}"
                 )
-            ref = hessian_of(lambda y: self.state_reward_grad(t.repeat(2 * d), y), x)
-            # The differences' truncation error grows with their step eps^(1/3) (1 + |x|): in float32 it reaches a
-            # few % on a sharp reward (the arm's joint limits, 0.15 rad wide); a wrong formula is off by far more.
-            rtol, atol = (1e-4, 1e-6) if torch.finfo(x.dtype).eps < 1e-10 else (0.05, 0.05)
-            scale = (float(ref.abs().max()) + 1e-30) * atol
-            if not torch.allclose(H, ref, rtol=rtol, atol=scale):
-                raise ProblemShapeError(
-                    f"{self.name}: state_reward_hessian differs from central differences of the reward's gradient "
-                    f"by up to {float((H - ref).abs().max()):.3g}; fix it or leave it None"
-                )
-        given = {
-            "state_reward_gradient": self.state_reward_gradient,
-            "terminal_reward_gradient": self.terminal_reward_gradient,
-        }
-        if not any(given.values()):
-            return
-        closed = self.reward_gradients(t, x)
-        reference = dataclasses.replace(self, state_reward_gradient=None, terminal_reward_gradient=None)
-        for (fn, g), out, ref in zip(given.items(), closed, reference.reward_gradients(t, x)):
-            if g is None:
-                continue
+        for fn, out, ref in checks:
             if tuple(out.shape) != tuple(x.shape):
                 raise ProblemShapeError(
-                    f"{self.name}: {fn} returned shape {tuple(out.shape)}, expected {tuple(x.shape)}"
+                    f"{self.name}: {fn} returned a gradient of shape {tuple(out.shape)}, expected {tuple(x.shape)}"
                 )
             # both are rounded differently: allow a hundred ulps of the largest entry in float32
             scale = (float(ref.abs().max()) + 1e-30) * max(1e-9, 100 * torch.finfo(x.dtype).eps)
@@ -301,6 +299,18 @@ class Problem:
                     f"{float((out - ref).abs().max()):.3g} (largest entry {float(ref.abs().max()):.3g}); "
                     "fix it or leave it None"
                 )
+        if H is None:
+            return
+        ref = hessian_of(lambda y: self.state_reward_grad(t.repeat(2 * d), y), x)
+        # The differences' truncation error grows with their step eps^(1/3) (1 + |x|): in float32 it reaches a few %
+        # on a sharp reward (the arm's joint limits, 0.15 rad wide); a wrong formula is off by far more.
+        rtol, atol = (1e-4, 1e-6) if torch.finfo(x.dtype).eps < 1e-10 else (0.05, 0.05)
+        scale = (float(ref.abs().max()) + 1e-30) * atol
+        if not torch.allclose(H, ref, rtol=rtol, atol=scale):
+            raise ProblemShapeError(
+                f"{self.name}: state_reward_derivatives' Hessian differs from central differences of the reward's "
+                f"gradient by up to {float((H - ref).abs().max()):.3g}; fix it or leave it None"
+            )
 
 
 def time_grid(problem: Problem) -> Tensor:

@@ -116,26 +116,25 @@ class GaussianObstacles:
 
     def bumps(self, t: Tensor, points: Tensor) -> Tensor:
         """bump_i(p_j) for points (B, z, w): (B, z, n)."""
-        _, features = self._features(t, points)
-        return torch.exp(self.neg_coefficients @ features).mT.reshape(*points.shape[:-1], -1)
+        return self._bumps(t, points)[1].mT.reshape(*points.shape[:-1], -1)
 
-    def _features(self, t: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
-        """p about the centres' mean, component-major (w, M), and the exponent's features (F, M), for the
-        M = B z points (B, z, w) at times t (B,)."""
+    def _bumps(self, t: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
+        """p about the centres' mean, component-major (w, M), and bump_i at each of the M = B z points (B, z, w)
+        at times t (B,), (n, M): one product of the coefficients with the exponent's features (F, M)."""
         z, w = points.shape[-2], points.shape[-1]
         p = (points - self.origin).reshape(-1, w).T
         rows = [p[a] * p[b] for a in range(w) for b in range(w)] + [*p, torch.ones_like(p[0])]
         if self.moving:
             tz = t.repeat_interleave(z)
             rows += [tz * pa for pa in p] + [tz, tz * tz]
-        return p, torch.stack(rows)
+        return p, torch.exp(self.neg_coefficients @ torch.stack(rows))
 
     def _weighted(self, t: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
         """p (w, M) and alpha_i bump_i at every point, (n, M)."""
-        p, features = self._features(t, points)
-        return p, torch.exp(self.neg_coefficients @ features) * self.alphas[:, None]
+        p, bumps = self._bumps(t, points)
+        return p, bumps * self.alphas[:, None]
 
-    def _in_chunks(self, fn: Callable[[Tensor, Tensor], Tensor], t: Tensor, points: Tensor) -> Tensor:
+    def _in_chunks(self, fn: Callable[[Tensor, Tensor], Tensor | tuple[Tensor, ...]], t: Tensor, points: Tensor):
         """``fn(t, points)`` on chunks of rows whose (rows, z, n) bumps hold at most _BUMPS entries: a larger
         array is allocated afresh on every call, and the reward is called at every step of every rollout."""
         rows = max(1, _BUMPS // (points.shape[-2] * self.alphas.shape[0]))
@@ -146,8 +145,7 @@ class GaussianObstacles:
         return self._in_chunks(self._value, t, points)
 
     def _value(self, t: Tensor, points: Tensor) -> Tensor:
-        _, features = self._features(t, points)
-        return -(self.alphas @ torch.exp(self.neg_coefficients @ features)).reshape(points.shape[:-1]).mean(-1)
+        return -(self.alphas @ self._bumps(t, points)[1]).reshape(points.shape[:-1]).mean(-1)
 
     def gradient(self, t: Tensor, points: Tensor) -> Tensor:
         """dg / dp_j for points (B, z, w): (B, z, w), in closed form from the exponent's coefficients.
@@ -155,31 +153,36 @@ class GaussianObstacles:
         Controllers that need the gradient at every step (the potential field) avoid a reverse-mode pass,
         which cost more than the reward itself.
         """
-        return self._in_chunks(self._gradient, t, points)
+        return self._in_chunks(lambda t, x: self._gradient(t, x.shape, *self._weighted(t, x)), t, points)
 
-    def _gradient(self, t: Tensor, points: Tensor) -> Tensor:
-        z, w = points.shape[-2], points.shape[-1]
-        p, weighted = self._weighted(t, points)
-        Y = self.gradient_coefficients @ weighted  # rows: sum_i w_i C_i for vec(p p'), p [, t p]
-        quadratic = Y[: w * w].reshape(w, w, -1)
-        slope = ((quadratic + quadratic.transpose(0, 1)) * p[None]).sum(1) + Y[w * w : w * w + w]
-        if self.moving:
-            slope = slope + t.repeat_interleave(z) * Y[w * w + w :]
-        return (-slope.T / z).reshape(points.shape)
-
-    def hessian(self, t: Tensor, points: Tensor) -> Tensor:
-        """d^2 g / dp_j^2 for points (B, z, w): (B, z, w, w) (g couples no two points).
+    def derivatives(self, t: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
+        """dg / dp_j and d^2 g / dp_j^2 for points (B, z, w) from one evaluation of the bumps: (B, z, w) and
+        (B, z, w, w) (g couples no two points).
 
         With r_i = P_i (p - c_i(t)) and bump_i = exp(-(p - c_i)' P_i (p - c_i)):
         d^2 g / dp^2 = sum_i alpha_i bump_i (2 P_i - 4 r_i r_i') / z. The sum over i is a few products of the
         (n, M) weights with per-obstacle coefficients (r r' expanded in p and t, r = P p - a - t b with
         a = P (c - origin), b = P v), as in ``gradient``.
         """
-        return self._in_chunks(self._hessian, t, points)
+        return self._in_chunks(self._derivatives, t, points)
 
-    def _hessian(self, t: Tensor, points: Tensor) -> Tensor:
-        z, w = points.shape[-2], points.shape[-1]
+    def _derivatives(self, t: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
         p, weighted = self._weighted(t, points)
+        return self._gradient(t, points.shape, p, weighted), self._hessian(t, points.shape, p, weighted)
+
+    def _gradient(self, t: Tensor, shape: torch.Size, p: Tensor, weighted: Tensor) -> Tensor:
+        """The gradient (B, z, w) from p (w, M) and the weighted bumps (n, M)."""
+        z, w = shape[-2], shape[-1]
+        Y = self.gradient_coefficients @ weighted  # rows: sum_i w_i C_i for vec(p p'), p [, t p]
+        quadratic = Y[: w * w].reshape(w, w, -1)
+        slope = ((quadratic + quadratic.transpose(0, 1)) * p[None]).sum(1) + Y[w * w : w * w + w]
+        if self.moving:
+            slope = slope + t.repeat_interleave(z) * Y[w * w + w :]
+        return (-slope.T / z).reshape(shape)
+
+    def _hessian(self, t: Tensor, shape: torch.Size, p: Tensor, weighted: Tensor) -> Tensor:
+        """The Hessian (B, z, w, w) from p (w, M) and the weighted bumps (n, M)."""
+        z, w = shape[-2], shape[-1]
         quad, cross_a, const, cross_b, mixed, square = (c @ weighted for c in self.hessian_coefficients)
         pp = p[:, None] * p[None]  # (w, w, M)
 
@@ -194,11 +197,11 @@ class GaussianObstacles:
             Pb = by_p(cross_b)
             H = H + tz * (4.0 * (Pb + Pb.transpose(0, 1)) - mixed.reshape(w, w, -1))
             H = H - tz**2 * square.reshape(w, w, -1)
-        return (H / z).permute(2, 0, 1).reshape(*points.shape, w)
+        return (H / z).permute(2, 0, 1).reshape(*shape, w)
 
     def _hessian_terms(self) -> tuple[Tensor, ...]:
-        """Per-obstacle coefficients of ``hessian``, each (rows, n): vec(P p p' P) by vec(p p'), (P p) a' and
-        (P p) b' by p, 2 P - 4 a a', 4 (a b' + b a') and 4 b b'."""
+        """Per-obstacle coefficients of the Hessian (``derivatives``), each (rows, n): vec(P p p' P) by
+        vec(p p'), (P p) a' and (P p) b' by p, 2 P - 4 a a', 4 (a b' + b a') and 4 b b'."""
         P = self.precisions
         n, w = P.shape[0], P.shape[1]
         a = torch.einsum("nij,nj->ni", P, self.centres - self.origin)
@@ -307,13 +310,18 @@ def smoothed(problem: Problem, std: Sequence[float], nodes: int = 3) -> Problem:
     if nodes < 1:
         raise ValueError(f"smoothed: nodes must be >= 1, got {nodes}")
     z, w = gaussian_quadrature(torch.as_tensor(std, dtype=problem.dtype, device=problem.device).expand(d), nodes)
-    reward, gradient, hessian = problem.state_reward, problem.state_reward_gradient, problem.state_reward_hessian
+    reward, gradient, derivatives = (
+        problem.state_reward,
+        problem.state_reward_gradient,
+        problem.state_reward_derivatives,
+    )
 
     def filtered(fn):
-        def mean(t: Tensor, x: Tensor) -> Tensor:
+        def mean(t: Tensor, x: Tensor) -> Tensor | tuple[Tensor, ...]:
             B = x.shape[0]
             out = fn(t.repeat(len(w)), (x[None] + z[:, None]).reshape(-1, d))
-            return torch.einsum("n,nb...->b...", w, out.reshape(len(w), B, *out.shape[1:]))
+            average = lambda v: torch.einsum("n,nb...->b...", w, v.reshape(len(w), B, *v.shape[1:]))  # noqa: E731
+            return tuple(map(average, out)) if isinstance(out, tuple) else average(out)
 
         return mean
 
@@ -321,7 +329,7 @@ def smoothed(problem: Problem, std: Sequence[float], nodes: int = 3) -> Problem:
         problem,
         state_reward=filtered(reward),
         state_reward_gradient=None if gradient is None else filtered(gradient),
-        state_reward_hessian=None if hessian is None else filtered(hessian),
+        state_reward_derivatives=None if derivatives is None else filtered(derivatives),
         name=f"{problem.name} (reward filtered, std {std})",
     )
 

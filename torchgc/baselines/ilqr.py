@@ -187,17 +187,17 @@ def step_jacobian(problem: Problem, x: Tensor, u: Tensor) -> Tensor:
 
 
 def _running_terms(problem: Problem, t: Tensor, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """f_x, f_u, grad g and its Hessian at the rows (t, x, u): the reward's closed-form Hessian where the problem
-    has one, else central differences of its gradient (``hessian_of``)."""
+    """f_x, f_u, grad g and its Hessian at the rows (t, x, u): both from the problem's state_reward_derivatives
+    where it has them (one call), else the gradient and central differences of it (``hessian_of``)."""
 
     def state_gradient(y: Tensor) -> Tensor:
         return problem.state_reward_grad(t.repeat(y.shape[0] // t.shape[0]), y)
 
-    H = problem.state_reward_hess(t, x)
+    g, H = problem.state_reward_grad_hess(t, x)
     return (
         step_jacobian(problem, x, u),
         problem.dt * problem.control_matrix(x),
-        state_gradient(x),
+        g,
         hessian_of(state_gradient, x) if H is None else H,
     )
 

@@ -27,8 +27,9 @@ Controllers that need grad g and grad g_T at every step (the potential field) ge
 every origin after it by d o_f / d theta_k = a_k x (o_f - p_k), the geometric Jacobian, so a gradient F_f
 with respect to the origins pulls back to d / d theta_k = a_k . sum_{f after k} (o_f - p_k) x F_f. That is
 one FK and a few (F, B, 3) products, in place of a reverse-mode pass through the chain. iLQR (the
-refinement) needs the Hessian at every step too: ``ArmKinematics.pullback_hessian`` gives it from the same
-Jacobian and the origins' second derivatives, in place of 2d more gradients by central differences.
+refinement) needs the Hessian at every step too: ``ArmKinematics.pullback_derivatives`` gives the gradient and
+the Hessian from one FK and one evaluation of the obstacles, with the origins' second derivatives, in place of
+2d more gradients by central differences.
 
 Precision: pytorch-kinematics 0.10 parses URDF origins as float32 (urdf.py, _convert_transform), so moving
 the chain to float64 keeps link offsets rounded to float32 (relative error ~1e-8 for lengths such as 0.7).
@@ -339,11 +340,11 @@ class ArmKinematics:
         B, z, w = point_gradient.shape
         return (self.interpolation.T @ point_gradient.transpose(0, 1).reshape(z, B * w)).reshape(-1, B, w)
 
-    def pullback_hessian(
-        self, theta: Tensor, point_gradient: Callable[[Tensor], Tensor], point_hessian: Callable[[Tensor], Tensor]
-    ) -> Tensor:
-        """The Hessian (B, d, d) of h(theta) = sum_j phi(psi_j(theta)), in closed form from dphi / dpsi_j
-        (B, z, w) -> (B, z, w) and d^2 phi / dpsi_j^2 (B, z, w) -> (B, z, w, w):
+    def pullback_derivatives(
+        self, theta: Tensor, point_derivatives: Callable[[Tensor], tuple[Tensor, Tensor]]
+    ) -> tuple[Tensor, Tensor]:
+        """The gradient (B, d) and Hessian (B, d, d) of h(theta) = sum_j phi(psi_j(theta)), in closed form from
+        the world points' dphi / dpsi_j and d^2 phi / dpsi_j^2, (B, z, w) -> ((B, z, w), (B, z, w, w)):
 
             d^2 h / dtheta_k dtheta_l = sum_j J_jk' phi''_j J_jl + sum_f F_f . d^2 o_f / dtheta_k dtheta_l.
 
@@ -351,18 +352,17 @@ class ArmKinematics:
         and a point on the segment ending at p_k only by its share of the frames after k). For joint k at or
         before joint l, a_k and p_k do not move with theta_l, so d^2 o_f / dtheta_k dtheta_l =
         a_k x (a_l x (o_f - p_l)) for the frames f from l's on, and the second term is a_k . m_l with
-        m_l = sum_f (a_l x (o_f - p_l)) x F_f.
+        m_l = sum_f (a_l x (o_f - p_l)) x F_f. The gradient is that of ``pullback``, sum_f F_f . (a_k x (o_f - p_k)).
         """
         T = self.transforms(theta)
         o = T[..., :3, 3]  # (F, B, 3)
         w, d = self.world_dim, self.n_joints
-        points = self._points(o[..., :w])
-        grad, hess = point_gradient(points), point_hessian(points)
+        grad, hess = point_derivatives(self._points(o[..., :w]))
         forces = torch.nn.functional.pad(self._forces(grad), (0, 3 - w))  # (F, B, 3)
         axes = torch.einsum("kbij,kj->kbi", T[self.joint_frames, :, :3, :3], self.joint_axes)  # (d, B, 3)
         p = o[self.joint_frames]  # (d, B, 3)
         after = torch.arange(o.shape[0], device=o.device)[None, :] >= self.joint_frames[:, None]  # (d, F)
-        J, m = [], []
+        J, m, gradient = [], [], []
         for k in range(d):
             share = self.interpolation * after[k]  # (z, F): each point's weights on the frames joint k moves
             # sum_f I_jf [f from k's on] (o_f - p_k): (B, z, 3)
@@ -370,12 +370,13 @@ class ArmKinematics:
             J.append(torch.linalg.cross(axes[k][:, None].expand_as(moved), moved)[..., :w])  # (B, z, w)
             lever = torch.linalg.cross(axes[k].expand_as(o), o - p[k]) * after[k][:, None, None]  # (F, B, 3)
             m.append(torch.linalg.cross(lever, forces).sum(0))  # (B, 3)
+            gradient.append((lever * forces).sum((0, 2)))  # (B,)
         J = torch.stack(J, -1)  # (B, z, w, d)
         H = torch.einsum("bzvk,bzvu,bzul->bkl", J, hess, J)
         S = torch.einsum("kbi,lbi->bkl", axes, torch.stack(m))  # S[b, k, l] = a_k . m_l
         upper = torch.triu(torch.ones(d, d, dtype=torch.bool, device=o.device))
         S = torch.where(upper, S, S.mT)  # the formula holds for k <= l; the Hessian is symmetric
-        return H + S
+        return torch.stack(gradient, -1), H + S
 
 
 def kinematics(config: Config, dtype: torch.dtype = torch.float64, device=None) -> ArmKinematics:
@@ -420,11 +421,13 @@ def build(config: Config, dtype=torch.float64, device="cpu") -> Problem:
         grad = limits.gradient(theta) if limits is not None else torch.zeros_like(theta)
         return grad + arm.pullback(theta, point_gradient=lambda p: obs.gradient(t, p)) if obs is not None else grad
 
-    def state_reward_hessian(t: Tensor, theta: Tensor) -> Tensor:
+    def state_reward_derivatives(t: Tensor, theta: Tensor) -> tuple[Tensor, Tensor]:
+        g = limits.gradient(theta) if limits is not None else torch.zeros_like(theta)
         H = limits.hessian(theta) if limits is not None else theta.new_zeros(theta.shape[0], d, d)
         if obs is None:
-            return H
-        return H + arm.pullback_hessian(theta, lambda p: obs.gradient(t, p), lambda p: obs.hessian(t, p))
+            return g, H
+        g_obs, H_obs = arm.pullback_derivatives(theta, lambda p: obs.derivatives(t, p))
+        return g + g_obs, H + H_obs
 
     eye = torch.eye(d, **f)
     return Problem(
@@ -440,7 +443,7 @@ def build(config: Config, dtype=torch.float64, device="cpu") -> Problem:
         reward_depends_on_time=obs is not None and obs.moving,
         state_reward_gradient=state_reward_gradient,
         terminal_reward_gradient=lambda theta: arm.pullback(theta, end_gradient=goal.gradient),
-        state_reward_hessian=state_reward_hessian,
+        state_reward_derivatives=state_reward_derivatives,
         name="planar_arm",
     )
 

@@ -133,9 +133,9 @@ def build(config: Config, dtype=torch.float64, device="cpu") -> Problem:
         if obs is not None
         else (lambda t, x: torch.zeros_like(x)),
         terminal_reward_gradient=goal.gradient,
-        state_reward_hessian=(lambda t, x: obs.hessian(t, x[:, None, :])[:, 0])
+        state_reward_derivatives=(lambda t, x: tuple(v[:, 0] for v in obs.derivatives(t, x[:, None, :])))
         if obs is not None
-        else (lambda t, x: x.new_zeros(x.shape[0], d, d)),
+        else (lambda t, x: (torch.zeros_like(x), x.new_zeros(x.shape[0], d, d))),
         name="point_mass",
     )
 
