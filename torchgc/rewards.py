@@ -123,11 +123,12 @@ class GaussianObstacles:
         at times t (B,), (n, M): one product of the coefficients with the exponent's features (F, M)."""
         z, w = points.shape[-2], points.shape[-1]
         p = (points - self.origin).reshape(-1, w).T
-        rows = [p[a] * p[b] for a in range(w) for b in range(w)] + [*p, torch.ones_like(p[0])]
+        # few operations on whole rows: a batch of one step's states is small, and each operation costs its call
+        rows = [(p[:, None] * p[None]).reshape(w * w, -1), p, p.new_ones(1, p.shape[1])]
         if self.moving:
-            tz = t.repeat_interleave(z)
-            rows += [tz * pa for pa in p] + [tz, tz * tz]
-        return p, torch.exp(self.neg_coefficients @ torch.stack(rows))
+            tz = t.repeat_interleave(z)[None]
+            rows += [tz * p, tz, tz * tz]
+        return p, torch.exp(self.neg_coefficients @ torch.cat(rows))
 
     def _weighted(self, t: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
         """p (w, M) and alpha_i bump_i at every point, (n, M)."""
