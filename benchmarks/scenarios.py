@@ -32,7 +32,7 @@ from torchgc.experiment.config import load_config  # noqa: E402
 from torchgc.experiment.runner import run  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
-# label: (config, the scenario of docs/scenarios.md, the baseline's method key)
+# label: (config, the scenario of docs/scenarios.md, the baselines' method keys, " "-separated)
 SCENARIOS = {
     "lqr": ("lqr", "linear-quadratic", "riccati"),
     "point_mass_u": ("point_mass_u", "A", "potential_field"),
@@ -40,6 +40,7 @@ SCENARIOS = {
     "pendulum": ("pendulum_reference", "C", "ilqr"),
     "arm_2dof": ("arm_2dof", "B", "potential_field"),
     "point_mass_moving": ("point_mass_moving_reference", "A2", "potential_field"),
+    "cartpole": ("cartpole", "cart-pole", "ilqr mppi"),
 }
 
 

@@ -45,6 +45,15 @@ solver:
   truncation: 0.01
   # Stabilisers: the library defaults. With q = 0.1 the closed loop is stiff (M = b q^-1 b' is large), so the
   # pass sub-steps where dt max rho(J_f) exceeds solver.cfl (README, the cart-pole paragraph).
+  # That pass diverges on this problem (docs/history.md), so it is skipped: the refinement runs alone, from zero
+  # controls, over the centres' box. Set backward_pass: true to try it.
+  backward_pass: false
+  refine:
+    # Data starts: a cell-centred 4 x 17 x 3 x 3 grid over the box (spacings 1, 4 pi/17, 2, 6.7). The odd
+    # counts put starts upright and at rest (theta = 0): iLQR balances from there, and the exchange
+    # carries the balancing family to the tilted starts, where iLQR from zero controls lets the pole spin
+    # through full turns, trajectories a library cannot track from a neighbouring state.
+    data_grid: [4, 17, 3, 3]
 evaluation:
   # 9 x 4 starts at rest: theta in [-pi, pi] (9 values, pi/4 apart) and x in {-1, -1/3, 1/3, 1}. The x grid has
   # an even count on purpose: at (x, theta) = (0, +-pi) the problem is mirror-symmetric, the optimal force is

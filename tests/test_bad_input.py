@@ -283,6 +283,15 @@ CONFIG_CASES = [
     ("lq.yaml", ["solver.centres.low=[-2.0,3.0]"], "'solver.centres.high[1]'"),
     ("lq.yaml", ["evaluation.starts.high=[1.0,-1.0]"], "'evaluation.starts.high[1]'"),
     ("lq.yaml", ["solver.method=rusanov", "solver.centres.grid=[1,5]"], "centres.grid': solver.method 'rusanov'"),
+    # the refinement without a backward pass, and its data grid
+    ("lq.yaml", ["solver.backward_pass=false"], "'solver.backward_pass': `false` needs solver.refine"),
+    (
+        "lq.yaml",
+        ["solver.backward_pass=false", "solver.refine={}", "solver.resolutions=[3]"],
+        "'solver.backward_pass'",
+    ),
+    ("lq.yaml", ["solver.refine={data_grid: [3, 3, 3]}"], "'solver.refine.data_grid': needs one count per state axis"),
+    ("lq.yaml", ["solver.refine={data_grid: [3, 0]}"], "'solver.refine.data_grid'"),
 ]
 
 
@@ -374,6 +383,32 @@ def test_failed_solve_leaves_a_failed_run_and_no_policy(workspace, tmp_path, ove
     assert not any((run_dir / name).exists() for name in ("policy.pt", "policy.pt2", "policy.onnx"))
     rc, err = _train(["--evaluate", str(run_dir)])
     assert rc == 2 and "the run failed" in _one_error_line(err) and cause in err
+
+
+@pytest.mark.parametrize(
+    "overrides", [["solver.max_residual=1e-300"], ["solver.backward_pass=false"]], ids=["diverged", "skipped"]
+)
+def test_refine_without_a_backward_pass_starts_from_zero_controls(workspace, tmp_path, overrides):
+    """With solver.refine set, a pass that fails at its first step (above) is recorded, or solver.backward_pass
+    false skips it, and the refinement starts from zero controls alone: on LQ iLQR is exact, so the library
+    scores Riccati's reward. solver.refine.data_grid sets the data starts' grid."""
+    run_dir = tmp_path / "run"
+    grid = ["solver.refine={data_grid: [4, 5]}"]
+    rc, err = _train(["--config", str(workspace / "lq.yaml"), "--run-dir", str(run_dir), *overrides, *grid])
+    assert rc == 0, err
+    metrics = _strict_json(run_dir / "metrics.json")
+    gc, riccati = metrics["methods"]["gradient_collocation"], metrics["methods"]["riccati"]
+    record = gc["backward_pass"]
+    if "solver.backward_pass=false" in overrides:
+        assert record == {"skipped": True, "solve_seconds": 0.0}
+    else:
+        assert record["diverged"] and record["step"] == 10 and "relative residual" in record["cause"]
+    assert metrics["solver"]["backward_pass"] == record and "condition_number" not in gc
+    assert gc["n_data_starts"] == 20 and gc["rounds"][0]["round"] == "initialisation"
+    assert gc["solve_seconds"] >= gc["refine_seconds"]
+    assert abs(gc["avg_reward"] - riccati["avg_reward"]) < 1e-3 * abs(riccati["avg_reward"])
+    rc, err = _train(["--evaluate", str(run_dir)])
+    assert rc == 0, err
 
 
 def test_finished_run_is_strict_json_and_reevaluates(workspace):

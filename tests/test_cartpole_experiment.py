@@ -49,6 +49,7 @@ def test_train_reports_gc_ilqr_and_mppi_with_figures(tmp_path, capsys):
         "evaluation.starts.grid=[2,3,1,1]",
         "methods.ilqr.max_iterations=3",
         "methods.mppi.samples=16",
+        "solver.refine.max_sweeps=1",
     )
     assert out.returncode == 0, out.stderr
     metrics = json.loads((run_dir / "metrics.json").read_text())
@@ -57,8 +58,12 @@ def test_train_reports_gc_ilqr_and_mppi_with_figures(tmp_path, capsys):
         assert math.isfinite(m["avg_reward"]) and m["eval_seconds"] > 0, name
         assert 0 <= m["upright_fraction"] <= 1 and m["max_abs_position"] >= 1.0, name  # summarize ran
     assert metrics["methods"]["mppi"]["settings"]["samples"] == 16
-    for name in ("swing_up.png", "phase_portrait.png", "fit_diagnostics.png"):
+    # the refinement alone: the backward pass is skipped, and so is its diagnostics figure
+    gc = metrics["methods"]["gradient_collocation"]
+    assert gc["backward_pass"]["skipped"] and gc["n_data_starts"] == 4 * 17 * 3 * 3 and gc["rounds"]
+    for name in ("swing_up.png", "phase_portrait.png"):
         assert (run_dir / name).is_file(), name
+    assert not (run_dir / "fit_diagnostics.png").exists()
     with Image.open(run_dir / "swing_up.gif") as gif:
         assert gif.n_frames == 3  # states at steps 0, 5, 10
 

@@ -184,9 +184,13 @@ def test_refine_config_errors_name_the_key():
 
 
 def test_a_refinement_too_large_for_the_machine_is_refused_before_work():
-    # the cart-pole's 9^4 basis asks for about 49,000 data starts: refused by the bounds, naming the keys
-    with pytest.raises(ConfigError, match=r"solver\.refine\.data_per_feature.*refinement's iLQR"):
-        validate(load_config(ROOT / "configs" / "cartpole.yaml", ["solver.refine={}", "max_memory_gb=20"]))
+    # the cart-pole's 9^4 basis asks for about 49,000 data starts (data_per_feature, without its data_grid), and
+    # a 40^4 data grid for more: refused by the bounds, naming the keys
+    cartpole = ROOT / "configs" / "cartpole.yaml"
+    for counts in ("null", "[40,40,40,40]"):
+        with pytest.raises(ConfigError, match=r"solver\.refine\.data_per_feature.*data_grid.*refinement's iLQR"):
+            validate(load_config(cartpole, [f"solver.refine.data_grid={counts}", "max_memory_gb=20"]))
+    validate(load_config(cartpole, ["max_memory_gb=20"]))  # its own 612 starts are not
 
 
 def test_a_start_still_running_goes_on_in_the_next_rounds_batch():

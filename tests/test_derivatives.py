@@ -1,6 +1,8 @@
 import torch
 
-from torchgc.derivatives import jet
+from torchgc.baselines.ilqr import step_jacobian
+from torchgc.derivatives import jacobian_of, jet
+from torchgc.systems import cartpole
 
 
 def f(x):
@@ -38,3 +40,28 @@ def test_jet_matches_finite_differences_in_3d():
         _, g1p = jet(g, x + e, 1)[:2]
         _, g1m = jet(g, x - e, 1)[:2]
         assert torch.allclose(d2[:, :, j], (g1p - g1m) / (2 * h), atol=1e-7)
+
+
+def test_jacobian_of_matches_the_closed_form_and_is_exact_on_a_linear_map():
+    x = torch.randn(7, 2, dtype=torch.float64)
+    J = jacobian_of(f, x)
+    a, b = x[:, 0], x[:, 1]
+    e = torch.exp(0.3 * a * b)
+    exact = torch.stack(
+        [torch.stack([torch.cos(a) * b**2, 2 * torch.sin(a) * b], -1), torch.stack([0.3 * b * e, 0.3 * a * e], -1)], 1
+    )
+    assert J.shape == (7, 2, 2) and torch.allclose(J, exact, rtol=1e-8, atol=1e-9)
+    A = torch.randn(3, 2, dtype=torch.float64)
+    assert torch.allclose(jacobian_of(lambda y: y @ A.T, x), A.expand(7, 3, 2), rtol=0, atol=1e-9)
+
+
+def test_step_jacobian_keeps_each_rows_control():
+    """The Euler step's f_x by differences equals forward mode on the cart-pole, whose b(x) u depends on x."""
+    problem = cartpole.build(cartpole.Config())
+    x = torch.randn(9, 4, dtype=torch.float64) * torch.tensor([1.0, 3.0, 2.0, 5.0], dtype=torch.float64)
+    u = torch.randn(9, 1, dtype=torch.float64) * 5
+
+    def step(y):
+        return y + problem.dt * (problem.drift(y) + (problem.control_matrix(y) @ u.unsqueeze(-1)).squeeze(-1))
+
+    assert torch.allclose(step_jacobian(problem, x, u), jet(step, x, 1)[1], rtol=1e-8, atol=1e-9)

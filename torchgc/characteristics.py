@@ -46,6 +46,8 @@ class CharacteristicsSettings:
     Args:
         data_per_feature: data starts per basis feature, at least (below one the per-step fits are
             underdetermined).
+        data_grid: the data starts' counts per axis instead (a cell-centred grid over the box); None: from
+            ``data_per_feature`` (``torchgc.refine.refine``).
         neighbours: the exchange's neighbours of a data start: its this many nearest data starts (in units of
             the data grid's spacing); None: 3^d - 1, the adjacent cells of a full grid. Counted, not by radius,
             so that a start beside a hole (a dropped evaluation start) still meets the starts across it.
@@ -59,6 +61,7 @@ class CharacteristicsSettings:
     """
 
     data_per_feature: float = 1.5
+    data_grid: tuple[int, ...] | None = None
     neighbours: int | None = None
     max_sweeps: int = 30
     improvement: float = 1e-6
@@ -69,6 +72,8 @@ class CharacteristicsSettings:
     def __post_init__(self) -> None:
         if not self.data_per_feature > 0:
             raise ValueError(f"data_per_feature must be > 0, got {self.data_per_feature}")
+        if self.data_grid is not None and not all(isinstance(n, int) and n >= 1 for n in self.data_grid):
+            raise ValueError(f"data_grid must be whole counts >= 1 per axis, got {list(self.data_grid)}")
         if self.neighbours is not None and self.neighbours < 1:
             raise ValueError(f"neighbours must be >= 1 or None (3^d - 1), got {self.neighbours}")
         if self.max_sweeps < 0 or self.max_rows < 1:

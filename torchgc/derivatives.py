@@ -16,7 +16,7 @@ import torch
 from torch import Tensor
 from torch.func import jvp
 
-__all__ = ["jet", "distinct_derivatives", "hessian_of", "by_rows", "ROWS"]
+__all__ = ["jet", "distinct_derivatives", "jacobian_of", "hessian_of", "by_rows", "ROWS"]
 
 # by_rows's default chunk: a whole-batch call of a reward over (rows x obstacles), say, allocates intermediates
 # too large for the allocator to reuse, paid in fresh pages on every call; chunks this size reuse memory and
@@ -68,18 +68,26 @@ def distinct_derivatives(d: int, n: int, device=None) -> tuple[Tensor, Tensor]:
     return torch.tensor(flat, device=device), torch.tensor(expand, device=device)
 
 
-def hessian_of(gradient: Callable[[Tensor], Tensor], x: Tensor) -> Tensor:
-    """Per-row Hessians (B, d, d) of a function whose per-row gradient is ``gradient``: (B, d) -> (B, d), by
-    central differences of that gradient, all 2d shifted copies of x in one call, stacked copy-major (rows
-    k B .. (k+1) B - 1 are copy k), so a gradient whose rows carry a time can tile its times. The step
-    eps^(1/3) (1 + |x_j|) balances truncation against rounding; on a quadratic the difference is exact up to
-    rounding. Nested automatic differentiation is several times slower and cannot run through a gradient that
-    is itself computed by reverse mode."""
+def jacobian_of(f: Callable[[Tensor], Tensor], x: Tensor) -> Tensor:
+    """Per-row Jacobians (B, e, d) of a row-independent f: (B, d) -> (B, e), by central differences, all 2d
+    shifted copies of x in one call, stacked copy-major (rows k B .. (k+1) B - 1 are copy k), so that a function
+    whose rows carry a time or a control can tile them. The step eps^(1/3) (1 + |x_j|) balances truncation
+    against rounding; on a linear f the difference is exact up to rounding. For the small d of a state, one
+    call on 2d B rows is several times faster than d forward-mode passes (``jet``), and it also runs through
+    code that forward mode cannot (a gradient computed by reverse mode)."""
     B, d = x.shape
     h = torch.finfo(x.dtype).eps ** (1 / 3) * (1 + x.abs())  # (B, d)
     shift = torch.diag_embed(h).movedim(1, 0)  # (d, B, d): copy j shifts coordinate j
-    g = gradient(torch.cat([x + shift, x - shift]).reshape(2 * d * B, d)).reshape(2, d, B, d)
-    H = ((g[0] - g[1]) / (2 * h.T[..., None])).permute(1, 2, 0)  # H[b, :, j] = d gradient / d x_j
+    y = f(torch.cat([x + shift, x - shift]).reshape(2 * d * B, d))
+    y = y.reshape(2, d, B, -1)
+    return ((y[0] - y[1]) / (2 * h.T[..., None])).permute(1, 2, 0)  # J[b, :, j] = d f / d x_j
+
+
+def hessian_of(gradient: Callable[[Tensor], Tensor], x: Tensor) -> Tensor:
+    """Per-row Hessians (B, d, d) of a function whose per-row gradient is ``gradient``: (B, d) -> (B, d), the
+    symmetrised ``jacobian_of`` that gradient (so a gradient whose rows carry a time tiles its times). Nested
+    automatic differentiation is several times slower and cannot run through a reverse-mode gradient."""
+    H = jacobian_of(gradient, x)
     return 0.5 * (H + H.mT)
 
 

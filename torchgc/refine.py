@@ -13,6 +13,7 @@ them a global feedback policy:
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -113,8 +114,8 @@ def refine(
     """Refine ``policy`` (the backward pass's; None where it diverged: zero controls alone) on ``problem``.
 
     Args:
-        basis: the backward pass's basis: its feature count sets the number of data starts, and the gradient
-            refit uses it.
+        basis: the backward pass's basis: its feature count sets the number of data starts (unless
+            ``settings.characteristics.data_grid`` does), and the gradient refit uses it.
         domain: the collocation box (low, high), each (d,): the data starts fill it.
         centres_per_axis: the basis's centres per axis: the data grid has the same proportions.
         exclude: (E, d) the evaluation starts, never taken as data starts.
@@ -128,7 +129,12 @@ def refine(
     begin = time.perf_counter()
     cs = settings.characteristics
     low, high = domain
-    starts, spacing = data_starts(low, high, centres_per_axis, basis.n_features, cs.data_per_feature, exclude)
+    if cs.data_grid is None:
+        starts, spacing = data_starts(low, high, centres_per_axis, basis.n_features, cs.data_per_feature, exclude)
+    elif len(cs.data_grid) != low.shape[0]:
+        raise ValueError(f"data_grid must have one count per state axis ({low.shape[0]}), got {list(cs.data_grid)}")
+    else:
+        starts, spacing = data_starts(low, high, list(cs.data_grid), math.prod(cs.data_grid), 1.0, exclude)
     initial = []
     if policy is not None:
         noise_free = replace(problem, diffusion=None) if problem.stochastic else problem

@@ -44,7 +44,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from ..derivatives import by_rows, hessian_of, jet
+from ..derivatives import by_rows, hessian_of, jacobian_of
 from ..policy import FeedbackPolicy
 from ..problem import Problem
 from ..rollout import rollout
@@ -177,13 +177,16 @@ class _Derivatives(NamedTuple):
 
 
 def step_jacobian(problem: Problem, x: Tensor, u: Tensor) -> Tensor:
-    """f_x (B, d, d) of the Euler step f(x, u) = x + dt (a(x) + b(x) u) at the rows x (B, d), u (B, m)."""
-    dt = problem.dt
+    """f_x (B, d, d) of the Euler step f(x, u) = x + dt (a(x) + b(x) u) at the rows x (B, d), u (B, m), by
+    central differences (``jacobian_of``: the 2d shifted copies of each row keep its control)."""
+    copies = 2 * x.shape[1]
+    u = u.repeat(copies, 1).unsqueeze(-1)
 
-    def step(y: Tensor) -> Tensor:
-        return y + dt * (problem.drift(y) + (problem.control_matrix(y) @ u.unsqueeze(-1)).squeeze(-1))
+    def rate(y: Tensor) -> Tensor:
+        return problem.drift(y) + (problem.control_matrix(y) @ u).squeeze(-1)
 
-    return jet(step, x, 1)[1]
+    eye = torch.eye(x.shape[1], dtype=x.dtype, device=x.device)
+    return eye + problem.dt * jacobian_of(rate, x)
 
 
 def _running_terms(problem: Problem, t: Tensor, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -206,7 +209,7 @@ def _derivatives(problem: Problem, X: Tensor, U: Tensor) -> _Derivatives:
     """fx, fu, lx, lxx along the trajectory and the terminal cost's gradient and Hessian.
 
     All N steps are one batch of N*B rows, in chunks (``by_rows``): the problem's callables are
-    row-independent, so ``jet`` gives every per-row derivative at once.
+    row-independent, so central differences (``jacobian_of``) give every per-row derivative at once.
     """
     N, B, d = X.shape[0] - 1, X.shape[1], X.shape[2]
     m = U.shape[-1]

@@ -162,12 +162,14 @@ def check_bounds(cfg: DictConfig) -> None:
         )
     refine = s.get("refine")
     per_feature = refine.get("data_per_feature", 1.5) if isinstance(refine, dict) else None
+    data_grid = _counts({"grid": refine.get("data_grid")}) if isinstance(refine, dict) else None
     if centres is not None and steps is not None and isinstance(per_feature, (int, float)) and per_feature > 0:
         # iLQR's expansion along every data start's trajectory: states, controls, gains and the stacked
         # derivatives of dynamics and cost, (d + m)^2 numbers a step (m <= d here), a few copies of each
-        data = per_feature * math.prod(centres) * (1 + d)
+        data = per_feature * math.prod(centres) * (1 + d) if data_grid is None else math.prod(data_grid)
         refuse(
-            "'solver.refine.data_per_feature', 'solver.centres.grid', 'problem.horizon', 'problem.dt'",
+            "'solver.refine.data_per_feature', 'solver.refine.data_grid', 'solver.centres.grid', 'problem.horizon', "
+            "'problem.dt'",
             f"the refinement's iLQR over {data:.3g} data starts x {steps:.3g} steps",
             data * steps * 4 * (2 * d) ** 2 * itemsize * 3,
         )

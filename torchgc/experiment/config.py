@@ -77,6 +77,9 @@ class RefineConfig:
     mixture refitted per step to the trajectories' costates)"""
     data_per_feature: float = 1.5
     """data starts (a cell-centred grid over the collocation box, never an evaluation start) per basis feature"""
+    data_grid: Optional[list[int]] = None  # noqa: UP045
+    """the data starts' counts per axis instead (the same cell-centred grid); `null`: data_per_feature, in the
+    proportions of solver.centres.grid"""
     neighbours: Optional[int] = None  # noqa: UP045
     """the exchange's neighbours of a data start, its this many nearest; `null`: 3^d - 1"""
     max_sweeps: int = 30
@@ -130,6 +133,9 @@ class SolverConfig:
     """the policy evaluates its model at x clamped to the collocation points' box (`MixturePolicy.clamp_to`)"""
     refine: Optional[RefineConfig] = None  # noqa: UP045
     """refinement by optimal characteristics after the backward pass (`solver.refine` below); `null`: off"""
+    backward_pass: bool = True
+    """`false`: no backward pass, where it diverges or costs too much (needs solver.refine, which then starts from
+    zero controls over the centres' box)"""
 
 
 @functools.cache
@@ -406,6 +412,7 @@ def refine_settings(solver: DictConfig) -> RefineSettings | None:
         ilqr = ILQRSettings(max_iterations=r.max_iterations, tolerance=r.tolerance)
         characteristics = CharacteristicsSettings(
             data_per_feature=r.data_per_feature,
+            data_grid=None if r.data_grid is None else tuple(r.data_grid),
             neighbours=r.neighbours,
             max_sweeps=r.max_sweeps,
             improvement=r.improvement,

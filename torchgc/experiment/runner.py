@@ -222,16 +222,39 @@ class RunState:
     method: str
     stage: str = ""
     step: int | None = None
+    # why the run has no backward pass (solve_stage): where it diverged, or solver.backward_pass is false
+    without_pass: dict[str, Any] | None = None
 
 
 def solve_stage(state: RunState) -> None:
     """Stage "solve": the backward pass of solver.method and its rollout from the starts (ctx.solution, and
-    ctx.results under the scheme's method, e.g. gradient_collocation)."""
+    ctx.results under the scheme's method, e.g. gradient_collocation).
+
+    With solver.refine set, a diverged pass (or a non-finite rollout of its policy) does not stop the run: it
+    is recorded in ``state.without_pass``, ctx.solution stays None, and the refinement starts from zero
+    controls alone; so it does with solver.backward_pass false, which skips the pass."""
     ctx, cfg = state.ctx, state.ctx.cfg
     problem = ctx.problem
-    solution = ctx.solution = _solve(cfg, problem, state.basis, state.points, state.progress, ctx.writer, state)
-    ev = evaluate(problem, solution.policy, ctx.starts, ctx.samples, ctx.seed)
-    _check_rollout(state.method, problem, ev, _EXTRAPOLATION)
+    if not cfg.solver.backward_pass:
+        state.without_pass = {"skipped": True, "solve_seconds": 0.0}
+        return
+    begin = time.perf_counter()
+    try:
+        solution = _solve(cfg, problem, state.basis, state.points, state.progress, ctx.writer, state)
+        ev = evaluate(problem, solution.policy, ctx.starts, ctx.samples, ctx.seed)
+        _check_rollout(state.method, problem, ev, _EXTRAPOLATION)
+    except DivergenceError as e:
+        if refine_settings(cfg.solver) is None:
+            raise
+        state.without_pass = {
+            "diverged": True,
+            "step": e.step,
+            "time": e.time,
+            "cause": e.cause,
+            "solve_seconds": time.perf_counter() - begin,
+        }
+        return
+    ctx.solution = solution
     ctx.results[own_method(cfg)] = MethodResult(
         {
             "avg_reward": ev.avg_reward,
@@ -255,8 +278,9 @@ def solve_stage(state: RunState) -> None:
 def refine_stage(state: RunState) -> None:
     """Stage "refine" (solver.refine; nothing when it is null): optimal characteristics from data starts
     warm-started by the backward pass, and the policy made from them (torchgc.refine). It becomes the run's own
-    result, figure and export; the backward pass's figures stay in metrics under ``backward_pass``, and each
-    round's under ``rounds``."""
+    result, figure and export; the backward pass's figures stay in metrics under ``backward_pass`` (where there
+    is none, why: the step, the cause and the seconds of a diverged pass, or ``skipped``; the refinement then
+    starts from zero controls over the collocation points' box), and each round's under ``rounds``."""
     ctx, cfg = state.ctx, state.ctx.cfg
     settings = refine_settings(cfg.solver)
     if settings is None:
@@ -281,12 +305,14 @@ def refine_stage(state: RunState) -> None:
         for key in ("data_avg_reward", "eval_avg_reward", "improved", "running", "seconds"):
             writer.add_scalar(f"refine/{key}", record[key], i)
 
+    # the box of the collocation points (Solution.domain), also where the pass diverged
+    domain = (state.points.amin(0), state.points.amax(0)) if solution is None else solution.domain
     try:
         result = refine(
             planning_problem(cfg, ctx.system_config, problem),
-            solution.policy,
+            None if solution is None else solution.policy,
             state.basis,
-            solution.domain,
+            domain,
             list(cfg.solver.centres.grid),
             ctx.starts,
             settings,
@@ -297,18 +323,25 @@ def refine_stage(state: RunState) -> None:
         bar.close()
     ev = last[0]
     _check_rollout(state.method, problem, ev)
-    backward = ctx.results[name]
-    metrics = dict(backward.metrics)
+    if solution is None:
+        metrics = {"backward_pass": state.without_pass}
+        before = state.without_pass["solve_seconds"]
+    else:
+        backward = ctx.results[name]
+        metrics = dict(backward.metrics)
+        metrics["backward_pass"] = {
+            key: backward.metrics[key] for key in ("avg_reward", "stderr", "solve_seconds", "eval_seconds")
+        }
+        before = solution.solve_seconds
     metrics.update(
         avg_reward=ev.avg_reward,
         stderr=ev.stderr,
         eval_seconds=ev.seconds,
-        solve_seconds=solution.solve_seconds + result.seconds,
+        solve_seconds=before + result.seconds,
         refine_seconds=result.seconds,
-        outside_fraction=ev.outside_fraction(*solution.domain),
+        outside_fraction=ev.outside_fraction(*domain),
         policy=settings.policy,
         n_data_starts=result.characteristics.states.shape[1],
-        backward_pass={key: backward.metrics[key] for key in ("avg_reward", "stderr", "solve_seconds", "eval_seconds")},
         rounds=result.rounds,
     )
     ctx.results[name] = MethodResult(metrics, ev, result.policy)
@@ -347,10 +380,12 @@ def log_stage(state: RunState) -> None:
         "method": cfg.solver.method,
         "n_centres": state.basis.n_centres,
         "n_collocation_points": state.points.shape[0],
-        "condition_number": solution.condition_number,
-        "effective_rank": solution.effective_rank,
     }
-    if solution.clamp_removed is not None:
+    if solution is None:  # the pass diverged or was skipped, and the refinement went on without it
+        metrics["solver"]["backward_pass"] = state.without_pass
+    else:
+        metrics["solver"].update(condition_number=solution.condition_number, effective_rank=solution.effective_rank)
+    if solution is not None and solution.clamp_removed is not None:
         top = int(solution.clamp_removed.argmax())
         metrics["solver"]["clamp_removed"] = {
             "total": float(solution.clamp_removed.sum()),

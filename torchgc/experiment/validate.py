@@ -122,6 +122,16 @@ def validate(cfg: DictConfig) -> Validated:
         raise ConfigError(f"config key {key!r}: {e} (at its points: a box within the problem's range?)") from None
     solver_options(cfg.solver)  # the values of the scheme's options (load_config checked their names and types)
     refine = refine_settings(cfg.solver)
+    if not cfg.solver.backward_pass and (refine is None or cfg.solver.resolutions):
+        raise ConfigError(
+            "config key 'solver.backward_pass': `false` needs solver.refine (set solver.refine={}) and no "
+            "solver.resolutions ladder (a ladder of backward passes)"
+        )
+    data_grid = None if refine is None else refine.characteristics.data_grid
+    if data_grid is not None and len(data_grid) != d:
+        raise ConfigError(
+            f"config key 'solver.refine.data_grid': needs one count per state axis ({d}), got {list(data_grid)}"
+        )
     if refine is not None and refine.policy == "gradient" and basis.degree != 1:
         raise ConfigError(
             "config key 'solver.refine.policy': `gradient` refits a gradient basis, but "

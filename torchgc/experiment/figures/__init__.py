@@ -96,10 +96,13 @@ def state_trajectories(ctx: RunContext, results: dict[str, MethodResult]) -> Fig
         torch.linspace(c.low[0], c.high[0], 21), torch.linspace(c.low[1], c.high[1], 21), indexing="ij"
     )
     pts = torch.stack([gx.flatten(), gy.flatten()], -1).to(ctx.starts)
-    with torch.no_grad():
-        p = ctx.solution.policy.value_gradient(torch.zeros_like(pts[:, 0]), pts).cpu()
+    p = None
+    if ctx.solution is not None:  # None: the backward pass diverged, and there is no field to draw
+        with torch.no_grad():
+            p = ctx.solution.policy.value_gradient(torch.zeros_like(pts[:, 0]), pts).cpu()
     for ax, (name, res) in zip(axes[0], methods):
-        ax.quiver(gx, gy, p[:, 0].reshape(21, 21), p[:, 1].reshape(21, 21), color="0.75", angles="xy")
+        if p is not None:
+            ax.quiver(gx, gy, p[:, 0].reshape(21, 21), p[:, 1].reshape(21, 21), color="0.75", angles="xy")
         states = res.evaluation.trajectories.states[:, : ctx.starts.shape[0]].cpu()
         ax.plot(states[:, :, 0], states[:, :, 1], lw=0.7)
         ax.plot(states[0, :, 0], states[0, :, 1], "k.", ms=3)
@@ -142,8 +145,8 @@ def plot_over_time(axes, problem, evaluation, starts: torch.Tensor, chosen: list
 
 
 def run_figures(ctx: RunContext, results: dict[str, MethodResult]) -> dict[str, Figure]:
-    figs = {"fit_diagnostics": fit_diagnostics(ctx)}
-    if ctx.problem.state_dim == 2 and ctx.solution.clamp_removed is not None:
+    figs = {} if ctx.solution is None else {"fit_diagnostics": fit_diagnostics(ctx)}  # None: the pass diverged
+    if ctx.problem.state_dim == 2 and ctx.solution is not None and ctx.solution.clamp_removed is not None:
         figs["hessian_clamp_map"] = hessian_clamp_map(ctx)
     system = ctx.cfg.problem.system
     if system in SYSTEM_FIGURES:

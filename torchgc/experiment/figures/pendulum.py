@@ -29,12 +29,14 @@ def phase_portrait(ctx: RunContext, results: dict[str, MethodResult]) -> Figure:
         torch.linspace(c.low[0], c.high[0], n), torch.linspace(c.low[1], c.high[1], n), indexing="ij"
     )
     pts = torch.stack([th.flatten(), om.flatten()], -1).to(ctx.starts)
-    with torch.no_grad():
-        u = ctx.solution.policy(torch.zeros_like(pts[:, 0]), pts)[:, 0].reshape(n, n).cpu()
-    limit = float(u.abs().quantile(0.98))
+    policy = None if ctx.solution is None else ctx.solution.policy  # None: the backward pass diverged
+    if policy is not None:
+        with torch.no_grad():
+            u = policy(torch.zeros_like(pts[:, 0]), pts)[:, 0].reshape(n, n).cpu()
+        limit = float(u.abs().quantile(0.98))
     fig, axes = plt.subplots(1, len(methods), figsize=(6 * len(methods), 4.8), squeeze=False)
     for ax, (name, res) in zip(axes[0], methods):
-        if res.controller is ctx.solution.policy:
+        if policy is not None and res.controller is policy:
             mesh = ax.pcolormesh(th, om, u, cmap="RdBu_r", vmin=-limit, vmax=limit, shading="auto")
             fig.colorbar(mesh, ax=ax, label=f"{name} torque u(t=0, x)")
         states = res.evaluation.trajectories.states[:, : ctx.starts.shape[0] : 4].cpu()

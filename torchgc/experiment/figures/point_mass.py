@@ -228,29 +228,30 @@ def figures(ctx: RunContext, results: dict[str, MethodResult]) -> dict[str, Figu
     fig.tight_layout()
     figs["trajectories"] = fig
 
-    n = 25
-    q1, q2, qpts = _window(ctx, n)
-    with torch.no_grad():
-        p = ctx.solution.policy.value_gradient(torch.zeros_like(qpts[:, 0]), qpts).cpu()
-    norm = p.norm(dim=1).clamp_min(1e-12)
-    fig, ax = plt.subplots(figsize=(5.8, 4.8))
-    _reward_map(ax, ctx, x1, x2, g)
-    # Unit arrows coloured by |p| (log scale): |p| spans orders of magnitude between the goal and the U.
-    arrows = ax.quiver(
-        q1,
-        q2,
-        (p[:, 0] / norm).reshape(n, n).numpy(),
-        (p[:, 1] / norm).reshape(n, n).numpy(),
-        norm.reshape(n, n).numpy(),
-        cmap="viridis",
-        norm=LogNorm(),
-        angles="xy",
-        scale=32,
-    )
-    fig.colorbar(arrows, ax=ax, label="|p(0, x)|")
-    ax.set_title("value gradient p(0, x) of gradient collocation (unit arrows)", fontsize=10)
-    fig.tight_layout()
-    figs["value_gradient"] = fig
+    if ctx.solution is not None:  # None: the backward pass diverged, and there is no field to draw
+        n = 25
+        q1, q2, qpts = _window(ctx, n)
+        with torch.no_grad():
+            p = ctx.solution.policy.value_gradient(torch.zeros_like(qpts[:, 0]), qpts).cpu()
+        norm = p.norm(dim=1).clamp_min(1e-12)
+        fig, ax = plt.subplots(figsize=(5.8, 4.8))
+        _reward_map(ax, ctx, x1, x2, g)
+        # Unit arrows coloured by |p| (log scale): |p| spans orders of magnitude between the goal and the U.
+        arrows = ax.quiver(
+            q1,
+            q2,
+            (p[:, 0] / norm).reshape(n, n).numpy(),
+            (p[:, 1] / norm).reshape(n, n).numpy(),
+            norm.reshape(n, n).numpy(),
+            cmap="viridis",
+            norm=LogNorm(),
+            angles="xy",
+            scale=32,
+        )
+        fig.colorbar(arrows, ax=ax, label="|p(0, x)|")
+        ax.set_title("value gradient p(0, x) of gradient collocation (unit arrows)", fontsize=10)
+        fig.tight_layout()
+        figs["value_gradient"] = fig
 
     search = results.get("potential_field")
     if search is not None and "search" in search.metrics:
