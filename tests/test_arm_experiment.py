@@ -3,10 +3,12 @@ search, figures, sweep."""
 
 import json
 
+import pytest
 from tensorboard.backend.event_processing.event_accumulator import STORE_EVERYTHING_SIZE_GUIDANCE, EventAccumulator
 
 from torchgc.experiment.config import load_config
 from torchgc.experiment.figures import planar_arm as arm_figures
+from torchgc.experiment.runner import reevaluate
 
 from .helpers import ROOT, run_capturing_figures
 
@@ -31,6 +33,12 @@ def test_arm_run_writes_contacts_figures_and_resolutions(tmp_path, monkeypatch):
         assert m["fk_configurations"] == 9 * 11
     assert len(metrics["methods"]["potential_field"]["search"]["avg_rewards"]) == 14  # w_o: {0} U 13 powers
     assert [row["grid"] for row in metrics["resolutions"]] == [[5, 5], [7, 7]]
+    # the rounds are scored on the arm with its points thinned, the refined policy on the arm itself: the
+    # exported policy reproduces the run's reward
+    gc = metrics["methods"]["gradient_collocation"]
+    assert gc["rounds"] and gc["rounds"][-1]["eval_avg_reward"] != gc["avg_reward"]
+    again, recorded = reevaluate(run_dir)
+    assert recorded == gc["avg_reward"] and again == pytest.approx(recorded, rel=1e-12)
     default = load_config(ROOT / "configs" / "arm_2dof.yaml").methods.potential_field
     assert (default.obstacle_weights.low, default.goal_weights.low) == (-6, -2)  # the search's winner
     figures = ("arm_world_and_landscape", "arm_trajectories", "arm_resolutions")

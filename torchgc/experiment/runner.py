@@ -292,10 +292,13 @@ def refine_stage(state: RunState) -> None:
         desc="refine: iLQR from data starts, exchange sweeps", unit="round", disable=not state.progress, leave=False
     )
 
+    # Each round's policy is scored on the problem iLQR plans on (the arm's has its points thinned, so that a
+    # round's evaluation costs little beside the round); the refined policy is then evaluated on the problem.
+    plan = planning_problem(cfg, ctx.system_config, problem)
     last: list = []  # the last round's evaluation: that of the refined policy (torchgc.refine.refine)
 
     def evaluation(policy) -> float:
-        last[:] = [evaluate(problem, policy, ctx.starts, ctx.samples, ctx.seed)]
+        last[:] = [evaluate(plan, policy, ctx.starts, ctx.samples, ctx.seed)]
         return last[0].avg_reward
 
     def callback(record: dict[str, Any]) -> None:
@@ -309,7 +312,7 @@ def refine_stage(state: RunState) -> None:
     domain = (state.points.amin(0), state.points.amax(0)) if solution is None else solution.domain
     try:
         result = refine(
-            planning_problem(cfg, ctx.system_config, problem),
+            plan,
             None if solution is None else solution.policy,
             state.basis,
             domain,
@@ -321,7 +324,7 @@ def refine_stage(state: RunState) -> None:
         )
     finally:
         bar.close()
-    ev = last[0]
+    ev = last[0] if plan is problem else evaluate(problem, result.policy, ctx.starts, ctx.samples, ctx.seed)
     _check_rollout(state.method, problem, ev)
     if solution is None:
         metrics = {"backward_pass": state.without_pass}
