@@ -3,6 +3,9 @@
 # Results: the README's results table.
 name: arm_2dof
 seed: 0
+# Both cores: the refinement's forward kinematics run on hundreds of thousands of arm states per call and
+# parallelise.
+threads: 2
 problem:
   system: planar_arm
   urdf: planar_arm_2dof.urdf
