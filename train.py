@@ -82,7 +82,7 @@ def _main(argv: list[str] | None) -> int:
     parser.add_argument("overrides", nargs="*", help="dotted config overrides, e.g. solver.ridge=1e-10")
     args = parser.parse_intermixed_args(argv)  # overrides may come before and after the options
     if args.ray_address is not None:
-        from torchgc.experiment.sweep import init_ray, ray_available
+        from torchgc.experiment.tasks import init_ray, ray_available
 
         if not ray_available():
             print(
@@ -163,7 +163,8 @@ def _main(argv: list[str] | None) -> int:
 def run_sweep(args: argparse.Namespace) -> int:
     """--sweep: every combination as its own run; prints the summary table. 0 when every run finished."""
     from torchgc.experiment.config import ConfigError
-    from torchgc.experiment.sweep import SweepError, ray_available, sweep
+    from torchgc.experiment.sweep import SweepError, sweep
+    from torchgc.experiment.tasks import ray_available
 
     if not ray_available():
         print('Ray is not installed (pip install -e ".[ray]"): the runs go one after another in this process')

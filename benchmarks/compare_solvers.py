@@ -18,7 +18,7 @@ time grows with the number of centres k and the state dimension d (issue 6; the 
 
 Writes benchmarks/results/compare_solvers.md, .json and .png. Timings are wall-clock on whatever machine
 runs it, with one torch thread; on a shared machine they are noisy (the scaling runs take the best of two).
-``--ray`` runs part 1 and 2, one experiment config per Ray task (torchgc.experiment.sweep.map_runs), at the
+``--ray`` runs part 1 and 2, one experiment config per Ray task (torchgc.experiment.tasks.map_runs), at the
 same time on this machine's cores or on the cluster at ``--ray-address``; the scaling runs of part 3 stay in
 this process, one at a time, so that their timings do not share cores.
 """
@@ -50,7 +50,7 @@ from torchgc.experiment.config import load_config  # noqa: E402
 from torchgc.experiment.context import MethodResult, RunContext  # noqa: E402
 from torchgc.experiment.methods import grid_dp as grid_dp_method  # noqa: E402
 from torchgc.experiment.methods import run_method  # noqa: E402
-from torchgc.experiment.sweep import map_runs  # noqa: E402
+from torchgc.experiment.tasks import map_runs  # noqa: E402
 from torchgc.fit import Design, FitOptions  # noqa: E402
 from torchgc.rollout import evaluate  # noqa: E402
 from torchgc.solver import SCHEMES, DivergenceError, solve  # noqa: E402

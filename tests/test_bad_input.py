@@ -292,6 +292,7 @@ CONFIG_CASES = [
     ),
     ("lq.yaml", ["solver.refine={data_grid: [3, 3, 3]}"], "'solver.refine.data_grid': needs one count per state axis"),
     ("lq.yaml", ["solver.refine={data_grid: [3, 0]}"], "'solver.refine.data_grid'"),
+    ("lq.yaml", ["solver.refine={ray_tasks: 0}"], "'solver.refine.ray_tasks': must be >= 1"),
 ]
 
 

@@ -212,3 +212,29 @@ def test_a_start_still_running_goes_on_in_the_next_rounds_batch():
     assert stepwise.rounds[0]["running"] == starts.shape[0] - 1 and stepwise.rounds[-1]["running"] == 0
     assert whole.rounds[0]["running"] == 0
     torch.testing.assert_close(stepwise.returns, whole.returns, rtol=1e-12, atol=1e-12)
+
+
+def test_batches_split_into_tasks_give_the_trajectories_of_one_batch():
+    """settings.tasks parts of each iLQR batch, each one call of the ``parallel`` map (Ray's, in the runner):
+    the starts are independent, so the kept trajectories are those of the serial refinement."""
+    problem = _kink_problem()
+    low, high = torch.tensor([-2.0], **F64), torch.tensor([2.0], **F64)
+    basis = MixtureBasis(grid([-2.0], [2.0], [9], **F64), torch.eye(1, **F64) * 4.0)
+    evaluation = grid([-2.0], [2.0], [9], **F64)
+    calls = []
+
+    def parallel(fn, items):
+        calls.append([item[0].shape[0] for item in items])
+        return [fn(item) for item in items]
+
+    serial = refine(problem, None, basis, (low, high), [9], evaluation, RefineSettings())
+    split = RefineSettings(characteristics=CharacteristicsSettings(tasks=3))
+    tasks = refine(problem, None, basis, (low, high), [9], evaluation, split, parallel=parallel)
+    B = serial.characteristics.starts.shape[0]
+    assert calls[0] == [len(c) for c in torch.arange(B).tensor_split(3)]
+    assert all(len(parts) == 3 and max(parts) - min(parts) <= 1 for parts in calls)  # and in the sweeps
+    for name in ("states", "controls", "gains", "returns"):
+        torch.testing.assert_close(
+            getattr(tasks.characteristics, name), getattr(serial.characteristics, name), rtol=1e-12, atol=1e-12
+        )
+    assert [r["improved"] for r in tasks.rounds] == [r["improved"] for r in serial.rounds]

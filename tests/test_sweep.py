@@ -13,9 +13,15 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from tensorboard.plugins.hparams import metadata
 
 import train
+from torchgc import MixtureBasis, grid
 from torchgc.baselines.potential_field import search
+from torchgc.characteristics import CharacteristicsSettings
 from torchgc.experiment import sweep as sweep_module
-from torchgc.experiment.sweep import SweepError, combinations, init_ray, map_runs, split_values, write_summary
+from torchgc.experiment import tasks as tasks_module
+from torchgc.experiment.sweep import SweepError, combinations, split_values, write_summary
+from torchgc.experiment.tasks import init_ray, map_runs
+from torchgc.refine import RefineSettings, refine
+from torchgc.systems import build_problem
 
 from .helpers import ROOT, config_problem
 
@@ -107,7 +113,8 @@ def test_sweep_on_ray_equals_the_runs_made_alone(ray_instance, alone, tmp_path, 
 
 
 def test_sweep_without_ray_runs_serially_with_the_same_outputs(alone, tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(sweep_module, "ray_available", lambda: False)
+    for module in (sweep_module, tasks_module):  # Ray as if not installed, for the sweep and for train.py
+        monkeypatch.setattr(module, "ray_available", lambda: False)
     sweep_dir = tmp_path / "sweep"
     assert train.main([*OPTIONS, "--run-dir", str(sweep_dir), *SWEEP, SHORT, NO_FIGURES]) == 0
     check_sweep(sweep_dir, alone, "serial")
@@ -155,3 +162,29 @@ def test_potential_field_chunks_on_ray_give_the_serial_numbers(ray_instance):
     tasks = search(problem, starts, *weights, 2, 1, 8, map_chunks=functools.partial(map_runs, use_ray=True))
     torch.testing.assert_close(tasks.avg_rewards, serial.avg_rewards, rtol=0, atol=0)
     assert (tasks.obstacle_weight, tasks.goal_weight) == (serial.obstacle_weight, serial.goal_weight)
+
+
+def test_refinement_batches_on_ray_give_the_serial_trajectories(ray_instance):
+    """solver.refine.ray_tasks: each iLQR batch of data starts in Ray tasks, the same trajectories."""
+    problem = build_problem("pendulum", {"horizon": 0.3})
+    low, high = torch.tensor([-1.0, -2.0], dtype=torch.float64), torch.tensor([4.0, 2.0], dtype=torch.float64)
+    basis = MixtureBasis(grid([-1.0, -2.0], [4.0, 2.0], [3, 3], dtype=torch.float64), torch.eye(2, dtype=torch.float64))
+    evaluation = grid([0.0, 0.0], [3.0, 0.0], [4, 1], dtype=torch.float64)
+    serial = refine(problem, None, basis, (low, high), [3, 3], evaluation, RefineSettings())
+    split = RefineSettings(characteristics=CharacteristicsSettings(tasks=2))
+    tasks = refine(
+        problem, None, basis, (low, high), [3, 3], evaluation, split, parallel=functools.partial(map_runs, use_ray=True)
+    )
+    torch.testing.assert_close(tasks.characteristics.states, serial.characteristics.states, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(tasks.characteristics.returns, serial.characteristics.returns, rtol=1e-12, atol=1e-12)
+
+
+def test_a_run_with_refine_ray_tasks_reports_the_serial_reward(ray_instance, tmp_path):
+    rewards = []
+    for extra in ([], ["solver.refine.ray_tasks=2"]):
+        run_dir = tmp_path / f"run{len(extra)}"
+        argv = [*OPTIONS, "--run-dir", str(run_dir), SHORT, NO_FIGURES, "methods={}", "solver.refine={}", *extra]
+        assert train.main(argv) == 0
+        metrics = json.loads((run_dir / "metrics.json").read_text())["methods"]["gradient_collocation"]
+        rewards.append([metrics["avg_reward"], *(r["data_avg_reward"] for r in metrics["rounds"])])
+    assert rewards[1] == pytest.approx(rewards[0], rel=1e-12)

@@ -23,10 +23,12 @@ policy whose p_n(x_n) equals gamma_n lambda_{n+1} reproduces the discrete optima
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -57,6 +59,9 @@ class CharacteristicsSettings:
         round_iterations: the most iLQR iterations a start runs per round; one still running then continues in
             the next round's batch, beside that round's exchanges, so that a few slow starts do not cost a
             round of small-batch iterations each (its optimisation still ends at ``ilqr.max_iterations``).
+        tasks: each iLQR batch is split into this many parts of consecutive starts for the ``parallel`` map of
+            ``optimal_characteristics`` (Ray tasks, say); the starts are independent, so the trajectories are
+            those of one batch.
         ilqr: the iLQR settings of every optimisation (its tolerance is relative to 1 + |J|).
     """
 
@@ -67,6 +72,7 @@ class CharacteristicsSettings:
     improvement: float = 1e-6
     max_rows: int = 8192
     round_iterations: int = 20
+    tasks: int = 1
     ilqr: ILQRSettings = field(default_factory=lambda: ILQRSettings(max_iterations=100, tolerance=1e-6))
 
     def __post_init__(self) -> None:
@@ -80,6 +86,8 @@ class CharacteristicsSettings:
             raise ValueError(f"max_sweeps must be >= 0 and max_rows >= 1, got {self.max_sweeps}, {self.max_rows}")
         if self.round_iterations < 1:
             raise ValueError(f"round_iterations must be >= 1, got {self.round_iterations}")
+        if self.tasks < 1:
+            raise ValueError(f"tasks must be >= 1, got {self.tasks}")
         if not self.improvement >= 0:
             raise ValueError(f"improvement must be >= 0, got {self.improvement}")
 
@@ -169,16 +177,42 @@ def gradient_targets(problem: Problem, chars: Characteristics) -> Tensor:
     return target
 
 
+# a map of a function over items, [fn(item) for item in items], in order: experiment.tasks.map_runs, say
+Map = Callable[[Callable[[Any], Any], list[Any]], list[Any]]
+
+
+def _ilqr_rows(problem: Problem, settings: ILQRSettings, item: tuple[Tensor, Tensor]) -> tuple[Tensor, ...]:
+    """iLQR from the starts and initial controls of ``item``: what ``_optimise`` keeps of its result (a module
+    function, so that a Ray task can run it)."""
+    starts, initial = item
+    r = ilqr(problem, starts, settings, initial)
+    return r.states, r.controls, r.gains, r.cost, r.converged, r.regularisation
+
+
 def _optimise(
-    problem: Problem, starts: Tensor, initial: Tensor, spacing: Tensor, settings: ILQRSettings
+    problem: Problem,
+    starts: Tensor,
+    initial: Tensor,
+    spacing: Tensor,
+    settings: ILQRSettings,
+    parallel: Map | None = None,
+    tasks: int = 1,
 ) -> tuple[Characteristics, Tensor]:
     """iLQR from ``initial``: the trajectories and a (B,) flag, still running (neither converged nor given up
-    at the regularisation's cap)."""
-    r = ilqr(problem, starts, settings, initial)
+    at the regularisation's cap). With ``parallel``, the starts go in ``tasks`` parts, one call each."""
+    B = starts.shape[0]
+    if parallel is None or min(tasks, B) < 2:
+        parts = [_ilqr_rows(problem, settings, (starts, initial))]
+    else:
+        chunks = torch.arange(B, device=starts.device).tensor_split(min(tasks, B))
+        items = [(starts[c], initial[:, c]) for c in chunks]
+        parts = parallel(functools.partial(_ilqr_rows, problem, settings), items)
+    # states, controls, gains carry the starts on dimension 1, the rest on dimension 0
+    states, controls, gains, cost, converged, mu = (torch.cat(v, dim=int(k < 3)) for k, v in enumerate(zip(*parts)))
     # The gains of the last backward pass belong to the trajectory before the last step: a final derivative
     # pass would cost as much as an iteration, and the difference is below the convergence tolerance.
-    running = ~r.converged & (r.regularisation <= settings.mu_max)
-    return Characteristics(r.states, r.controls, r.gains, -r.cost, spacing), running
+    running = ~converged & (mu <= settings.mu_max)
+    return Characteristics(states, controls, gains, -cost, spacing), running
 
 
 def _keep_better(chars: Characteristics, other: Characteristics, idx: Tensor, margin: Tensor) -> Tensor:
@@ -214,6 +248,7 @@ def optimal_characteristics(
     initial_controls: list[Tensor],
     settings: CharacteristicsSettings | None = None,
     callback: Callable[[dict[str, float], Characteristics], None] | None = None,
+    parallel: Map | None = None,
 ) -> Characteristics:
     """Locally optimal trajectories from ``starts`` (B, d): iLQR from each of ``initial_controls`` (each
     (N, B, m)), the best return kept per start, then the neighbour exchange until no start improves or runs
@@ -221,7 +256,8 @@ def optimal_characteristics(
 
     Each round gives a start at most ``settings.round_iterations`` iterations; one whose optimisation is still
     running continues from its trajectory in the next round's batch (a start that takes a neighbour's offer
-    begins a new optimisation from it instead)."""
+    begins a new optimisation from it instead). ``parallel`` maps the iLQR of ``settings.tasks`` parts of each
+    batch (``_optimise``)."""
     settings = settings or CharacteristicsSettings()
     if problem.stochastic:  # trajectories are planned on the noise-free dynamics
         problem = replace(problem, diffusion=None)
@@ -256,7 +292,7 @@ def optimal_characteristics(
     everyone = torch.arange(B, device=device)
     for init in initial_controls:
         begin = time.perf_counter()
-        found, still = _optimise(problem, starts, init, spacing, per_round)
+        found, still = _optimise(problem, starts, init, spacing, per_round, parallel, settings.tasks)
         if chars is None:
             chars, improved = found, B
             ran(everyone, still)
@@ -301,7 +337,7 @@ def optimal_characteristics(
                 tracking = TrackingController(problem, chars.controls[:, b], chars.states[:, b], chars.gains[:, b])
                 initial = torch.cat([rollout(problem, tracking, chars.states[0, a]).controls, initial], 1)
             batch = torch.cat([candidates, going_on])
-            found, still = _optimise(problem, starts[batch], initial, spacing, per_round)
+            found, still = _optimise(problem, starts[batch], initial, spacing, per_round, parallel, settings.tasks)
             before = chars.returns[batch].clone()
             running[batch] = False
             # an offer replaces the start's trajectory when its optimum returns more; an optimisation that goes on

@@ -25,6 +25,7 @@ from .basis import MixtureBasis
 from .characteristics import (
     Characteristics,
     CharacteristicsSettings,
+    Map,
     data_starts,
     gradient_targets,
     optimal_characteristics,
@@ -110,6 +111,7 @@ def refine(
     settings: RefineSettings | None = None,
     callback: Callable[[dict[str, float]], None] | None = None,
     evaluation: Callable[[FeedbackPolicy], float] | None = None,
+    parallel: Map | None = None,
 ) -> Refinement:
     """Refine ``policy`` (the backward pass's; None where it diverged: zero controls alone) on ``problem``.
 
@@ -124,6 +126,8 @@ def refine(
             record also holds ``eval_avg_reward``, the policy made from that round's trajectories, and the
             returned policy is the one the last round's evaluation scored (the trajectories do not change after
             it), so that a caller need not evaluate it again.
+        parallel: a map for the iLQR of ``settings.characteristics.tasks`` parts of each batch
+            (``torchgc.characteristics.optimal_characteristics``), e.g. Ray tasks.
     """
     settings = settings or RefineSettings()
     begin = time.perf_counter()
@@ -164,5 +168,5 @@ def refine(
         if callback is not None:
             callback(record)
 
-    chars = optimal_characteristics(problem, starts, spacing, initial, cs, on_round)
+    chars = optimal_characteristics(problem, starts, spacing, initial, cs, on_round, parallel)
     return Refinement(scored[0] if scored else make(chars), chars, time.perf_counter() - begin)

@@ -11,7 +11,7 @@ The search simulates every pair from every start with the same simulator and met
 ``max_rows`` rows at a time: chunks of a few thousand rows keep their per-step tensors in the CPU cache,
 where one batch of all P * S * B rows does not, and is slower per row. The chunks are independent
 (a stochastic problem draws each chunk's noise from its own generator, seeded by ``seed`` and the chunk's
-first pair), so ``map_chunks`` may run them in parallel, e.g. as Ray tasks (experiment.sweep.map_runs),
+first pair), so ``map_chunks`` may run them in parallel, e.g. as Ray tasks (experiment.tasks.map_runs),
 with the same numbers as in one process.
 """
 
@@ -132,7 +132,7 @@ def search(
         evaluation_samples: draws per start for the winner's reported evaluation (default: ``samples``); the
             search costs P times an evaluation, so it may use fewer draws than the reported number.
         map_chunks: ``map_chunks(fn, chunks) -> [fn(c) for c in chunks]``, run in any order or in parallel
-            (``functools.partial(experiment.sweep.map_runs, use_ray=None)`` makes each chunk a Ray task);
+            (``functools.partial(experiment.tasks.map_runs, use_ray=None)`` makes each chunk a Ray task);
             None: one chunk after another here.
     """
     if obstacle_weights.ndim != 1 or goal_weights.ndim != 1 or not len(obstacle_weights) or not len(goal_weights):

@@ -98,6 +98,10 @@ class RefineConfig:
     """iLQR from zero controls too, beside the backward pass's warm start (zero alone where there is none)"""
     max_rows: int = 8192
     """the most trajectories the exchange simulates at once"""
+    ray_tasks: Optional[int] = None  # noqa: UP045
+    """split each iLQR batch of data starts into this many Ray tasks of `threads` CPUs (experiment.tasks.map_runs,
+    a local instance or the cluster of `train.py --ray-address`), with the same trajectories; in this process
+    when Ray is not installed; `null`: one batch here"""
 
 
 @dataclass
@@ -408,6 +412,8 @@ def refine_settings(solver: DictConfig) -> RefineSettings | None:
     r = solver.refine
     if r is None:
         return None
+    if r.ray_tasks is not None and r.ray_tasks < 1:
+        raise ConfigError(f"config key 'solver.refine.ray_tasks': must be >= 1 or null, got {r.ray_tasks}")
     try:
         ilqr = ILQRSettings(max_iterations=r.max_iterations, tolerance=r.tolerance)
         characteristics = CharacteristicsSettings(
@@ -418,6 +424,7 @@ def refine_settings(solver: DictConfig) -> RefineSettings | None:
             improvement=r.improvement,
             max_rows=r.max_rows,
             round_iterations=r.round_iterations,
+            tasks=1 if r.ray_tasks is None else r.ray_tasks,
             ilqr=ilqr,
         )
         return RefineSettings(

@@ -15,10 +15,9 @@ on. An interrupt (SIGINT, or SIGTERM via train.py) stops the sweep: sweep.json a
 status "interrupted" and a row per run as its metrics.json left it (ok, failed, interrupted or "not run"),
 and the interrupt is raised again.
 
-Parallelism (``map_runs``): each run is a Ray task that declares ``threads`` CPUs (the config key) and runs
-with that many torch threads, so tasks never oversubscribe the cores. Ray starts a local instance on this
-machine's cores, or joins a cluster (``address``), and ships this torchgc package to its workers. Without
-Ray installed the same runs go one after another in this process, with the same outputs. Ray tasks, not
+Parallelism (``torchgc.experiment.tasks.map_runs``): each run is a Ray task that declares ``threads`` CPUs
+(the config key) and runs with that many torch threads, so tasks never oversubscribe the cores. Without Ray
+installed the same runs go one after another in this process, with the same outputs. Ray tasks, not
 Ray Tune trials: a run is already a complete experiment with its own directory, summary row and
 tensorboard events; Tune would add its own results layout, logger and dependencies (pandas, pyarrow) and
 no search algorithm is wanted for a grid.
@@ -26,31 +25,23 @@ no search algorithm is wanted for a grid.
 
 from __future__ import annotations
 
-import importlib.util
 import itertools
 import json
 import math
-import os
 import re
-import socket
 import traceback
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, TypeVar
-
-import torch
+from typing import Any
 
 from .config import ConfigError, load_config
 from .rundir import creation_error, run_directory
 from .runner import run
+from .tasks import map_runs, ray_available
 from .validate import validate
 
 __all__ = [
     "SweepError",
-    "ray_available",
-    "check_reachable",
-    "init_ray",
-    "map_runs",
     "split_values",
     "parse_sweep",
     "combinations",
@@ -58,111 +49,9 @@ __all__ = [
     "write_summary",
 ]
 
-Item = TypeVar("Item")
-Result = TypeVar("Result")
-
 
 class SweepError(ValueError):
     """A ``--sweep`` argument is malformed; the message shows the expected form."""
-
-
-def ray_available() -> bool:
-    """Whether Ray is installed (``pip install -e ".[ray]"``)."""
-    return importlib.util.find_spec("ray") is not None
-
-
-def init_ray(address: str | None = None, num_cpus: int | None = None) -> None:
-    """Start a local Ray instance on ``num_cpus`` cores (default: all), or join the cluster at ``address``.
-
-    Ships this process's torchgc package to the workers (Ray's ``py_modules``), so that tasks run the same
-    code as the caller; the cluster's nodes need torchgc's dependencies installed. Does nothing when Ray is
-    already initialised (a sweep's runs, a test's instance). An ``address`` that is not HOST:PORT,
-    ray://HOST:PORT, auto or local raises ValueError; one where nothing answers within seconds (Ray itself
-    retries for minutes), or that Ray refuses, ConnectionError.
-    """
-    if not ray_available():
-        raise ModuleNotFoundError('Ray is not installed; pip install -e ".[ray]"')
-    import ray
-
-    import torchgc
-
-    if address is not None:
-        check_reachable(address)
-    if ray.is_initialized():
-        return
-    # Ray lowers its workers' priority (nice 15), which starves them on a machine that runs other work; the
-    # tasks are the work, so a local instance gives them the caller's priority (RAY_worker_niceness overrides).
-    os.environ.setdefault("RAY_worker_niceness", "0")
-    ray.init(
-        address=address,
-        num_cpus=num_cpus if address is None else None,
-        include_dashboard=False,
-        runtime_env={"py_modules": [str(Path(torchgc.__file__).parent)]},
-    )
-
-
-def check_reachable(address: str, timeout: float = 5.0) -> None:
-    """ValueError unless ``address`` is a Ray address (HOST:PORT, ray://HOST:PORT, auto, local);
-    ConnectionError unless something accepts a TCP connection at its HOST:PORT within ``timeout`` seconds."""
-    if address in ("auto", "local"):
-        return
-    host, sep, port = address.removeprefix("ray://").rpartition(":")
-    if not sep or not host or not port.isdigit():
-        raise ValueError(f"{address!r} is not HOST:PORT (what `ray start --head` prints), ray://HOST:PORT or auto")
-    try:
-        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
-    except OSError as e:
-        raise ConnectionError(
-            f"nothing answers at {host}:{port} ({e.strerror or e}); start Ray there (`ray start --head`) and pass "
-            "the address it prints"
-        ) from None
-
-
-def _call(fn: Callable[[Item], Result], item: Item, threads: int) -> Result:
-    torch.set_num_threads(threads)
-    return fn(item)
-
-
-def map_runs(
-    fn: Callable[[Item], Result],
-    items: Iterable[Item],
-    use_ray: bool | None = None,
-    cpus: int | Sequence[int] = 1,
-    address: str | None = None,
-) -> list[Result]:
-    """``[fn(item) for item in items]``, each call a Ray task or, without Ray, one after another here.
-
-    Args:
-        fn: a picklable function (module level, or a ``functools.partial`` of one) of one item.
-        items: its arguments; picklable.
-        use_ray: True requires Ray, False runs in this process, None uses Ray when it is installed. A single
-            item always runs in this process: a task would only add Ray's start-up.
-        cpus: CPUs each call declares to Ray and the torch threads it runs with (one number, or one per item).
-        address: a Ray cluster to join (``ray start --head`` prints it); None starts a local instance.
-
-    Returns the results in the order of ``items``. An exception in ``fn`` propagates as its own type.
-    """
-    items = list(items)
-    threads = [cpus] * len(items) if isinstance(cpus, int) else list(cpus)
-    if len(threads) != len(items) or min(threads, default=1) < 1:
-        raise ValueError(f"map_runs: cpus must be one positive number or one per item, got {cpus!r}")
-    if use_ray and not ray_available():
-        raise ModuleNotFoundError('map_runs: use_ray=True but Ray is not installed; pip install -e ".[ray]"')
-    if len(items) <= 1 or use_ray is False or not ray_available():
-        before = torch.get_num_threads()
-        try:
-            return [_call(fn, item, n) for item, n in zip(items, threads)]
-        finally:
-            torch.set_num_threads(before)
-    import ray
-
-    init_ray(address)
-    task = ray.remote(_call)
-    refs = [task.options(num_cpus=n).remote(fn, item, n) for item, n in zip(items, threads)]
-    try:
-        return ray.get(refs)
-    except ray.exceptions.RayTaskError as e:
-        raise e.as_instanceof_cause() from None
 
 
 def split_values(text: str) -> list[str]:
@@ -281,7 +170,7 @@ def sweep(
         "status": "finished",
     }
     try:
-        summary["rows"] = map_runs(_run_one, jobs, use_ray, [int(j["config"].threads) for j in jobs], address)
+        summary["rows"] = map_runs(_run_one, jobs, engine == "ray", [int(j["config"].threads) for j in jobs], address)
     except KeyboardInterrupt as e:  # what each run's directory says, then the interrupt goes on
         summary.update(status="interrupted", rows=[_row_on_disk(job) for job in jobs])
         write_summary(sweep_dir, summary)

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from ...baselines.potential_field import check_kinematic, search, weight_grid
 from ..config import ConfigError
 from ..context import MethodResult, RunContext
-from ..sweep import map_runs, ray_available
+from ..tasks import map_runs, ray_available
 
 
 @dataclass
@@ -45,7 +45,7 @@ class Config:
     evaluations as there are weight pairs); `null`: `evaluation.samples`, with which the winner is always
     reported"""
     ray: bool = False
-    """`true`: each chunk is a Ray task (experiment.sweep.map_runs), on a local instance or the cluster of
+    """`true`: each chunk is a Ray task (experiment.tasks.map_runs), on a local instance or the cluster of
     `train.py --ray-address`, with the same numbers; in this process when Ray is not installed. Ray's start-up
     takes seconds: it pays for searches that take minutes (the arm's full search)"""
 
