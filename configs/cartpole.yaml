@@ -46,7 +46,7 @@ solver:
   # Stabilisers: the library defaults. With q = 0.1 the closed loop is stiff (M = b q^-1 b' is large), so the
   # pass sub-steps where dt max rho(J_f) exceeds solver.cfl (README, the cart-pole paragraph).
   # That pass diverges on this problem (docs/history.md), so it is skipped: the refinement runs alone, from zero
-  # controls, over the centres' box. Set backward_pass: true to try it.
+  # controls, over the collocation box. Set backward_pass: true to try it.
   backward_pass: false
   refine:
     # Data starts: a cell-centred 4 x 17 x 3 x 3 grid over the box (spacings 1, 4 pi/17, 2, 6.7). The odd

@@ -139,7 +139,7 @@ class SolverConfig:
     """refinement by optimal characteristics after the backward pass (`solver.refine` below); `null`: off"""
     backward_pass: bool = True
     """`false`: no backward pass, where it diverges or costs too much (needs solver.refine, which then starts from
-    zero controls over the centres' box)"""
+    zero controls over the collocation box)"""
 
 
 @functools.cache
