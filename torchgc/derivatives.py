@@ -5,6 +5,10 @@ all rows at once is one jvp with the tangent e_j in every row. Nesting gives hig
 vmap, so it also works through code that vmap rejects (pytorch-kinematics writes in place).
 
     jet(f, x, 2) -> [f(x): (B, *S), Df: (B, *S, d), D2f: (B, *S, d, d)]
+
+Where a first derivative is all that is needed and d is small (iLQR's dynamics and Hessians of a gradient),
+central differences of all 2d shifted copies in one call are several times faster (``jacobian_of``,
+``hessian_of``).
 """
 
 from __future__ import annotations
