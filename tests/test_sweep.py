@@ -188,3 +188,10 @@ def test_a_run_with_refine_ray_tasks_reports_the_serial_reward(ray_instance, tmp
         metrics = json.loads((run_dir / "metrics.json").read_text())["methods"]["gradient_collocation"]
         rewards.append([metrics["avg_reward"], *(r["data_avg_reward"] for r in metrics["rounds"])])
     assert rewards[1] == pytest.approx(rewards[0], rel=1e-12)
+
+
+def test_config_map_without_ray_warns_with_the_key_and_runs_here(monkeypatch):
+    monkeypatch.setattr(tasks_module, "ray_available", lambda: False)
+    with pytest.warns(UserWarning, match=r"solver\.refine\.ray_tasks: Ray is not installed"):
+        parallel = tasks_module.config_map("solver.refine.ray_tasks", 1)
+    assert parallel(abs, [-1, 2, -3]) == [1, 2, 3]

@@ -202,13 +202,13 @@ def _optimise(
     at the regularisation's cap). With ``parallel``, the starts go in ``tasks`` parts, one call each."""
     B = starts.shape[0]
     if parallel is None or min(tasks, B) < 2:
-        parts = [_ilqr_rows(problem, settings, (starts, initial))]
+        states, controls, gains, cost, converged, mu = _ilqr_rows(problem, settings, (starts, initial))
     else:
         chunks = torch.arange(B, device=starts.device).tensor_split(min(tasks, B))
         items = [(starts[c], initial[:, c]) for c in chunks]
         parts = parallel(functools.partial(_ilqr_rows, problem, settings), items)
-    # states, controls, gains carry the starts on dimension 1, the rest on dimension 0
-    states, controls, gains, cost, converged, mu = (torch.cat(v, dim=int(k < 3)) for k, v in enumerate(zip(*parts)))
+        # states, controls, gains carry the starts on dimension 1, the rest on dimension 0
+        states, controls, gains, cost, converged, mu = (torch.cat(v, dim=int(k < 3)) for k, v in enumerate(zip(*parts)))
     # The gains of the last backward pass belong to the trajectory before the last step: a final derivative
     # pass would cost as much as an iteration, and the difference is below the convergence tolerance.
     running = ~converged & (mu <= settings.mu_max)

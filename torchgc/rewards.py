@@ -254,21 +254,22 @@ class BoundaryPenalty:
         self.low, self.high = low, high
         self.offset, self.width, self.weight = offset, width, weight
 
+    def _scaled(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """x about the low and the high bumps' centres, in widths: (B, d) each."""
+        return (x - self.low + self.offset) / self.width, (x - self.high - self.offset) / self.width
+
     def __call__(self, x: Tensor) -> Tensor:
-        lo = torch.exp(-(((x - self.low + self.offset) / self.width) ** 2))
-        hi = torch.exp(-(((x - self.high - self.offset) / self.width) ** 2))
-        return -self.weight * (lo + hi).sum(-1)
+        a, b = self._scaled(x)
+        return -self.weight * (torch.exp(-(a**2)) + torch.exp(-(b**2))).sum(-1)
 
     def gradient(self, x: Tensor) -> Tensor:
         """d penalty / dx: (B, d)."""
-        a = (x - self.low + self.offset) / self.width
-        b = (x - self.high - self.offset) / self.width
+        a, b = self._scaled(x)
         return 2.0 * self.weight / self.width * (a * torch.exp(-(a**2)) + b * torch.exp(-(b**2)))
 
     def hessian(self, x: Tensor) -> Tensor:
         """d^2 penalty / dx^2: (B, d, d), diagonal."""
-        a = (x - self.low + self.offset) / self.width
-        b = (x - self.high - self.offset) / self.width
+        a, b = self._scaled(x)
         curvature = (1 - 2 * a**2) * torch.exp(-(a**2)) + (1 - 2 * b**2) * torch.exp(-(b**2))
         return torch.diag_embed(2.0 * self.weight / self.width**2 * curvature)
 

@@ -19,7 +19,7 @@ from torch import Tensor
 
 from .derivatives import by_rows
 from .policy import FeedbackPolicy
-from .problem import Problem
+from .problem import Problem, time_grid
 
 __all__ = ["Trajectories", "Evaluation", "rollout", "evaluate"]
 
@@ -109,9 +109,11 @@ def rollout(
     x = states[0] = starts
     sqrt_dt = math.sqrt(dt)
     for n in range(N):
-        t = starts.new_full((B,), n * dt)
         # A FeedbackPolicy computes the same control on the time grid without a per-row weight gather.
-        u = controller.control_at_step(n, x) if isinstance(controller, FeedbackPolicy) else controller(t, x)
+        if isinstance(controller, FeedbackPolicy):
+            u = controller.control_at_step(n, x)
+        else:
+            u = controller(starts.new_full((B,), n * dt), x)
         if u.shape != (B, problem.control_dim):
             raise ValueError(
                 f"rollout: the controller returned shape {tuple(u.shape)}, expected ({B}, {problem.control_dim})"
@@ -126,7 +128,7 @@ def rollout(
         controls[n] = u
     # The running rewards of all steps in one batched call, after the loop (the controller never sees them): a
     # reward with a fixed cost per call (an arm's forward kinematics) pays it per chunk instead of per step.
-    times = starts.new_tensor([n * dt for n in range(N)]).repeat_interleave(B)
+    times = time_grid(problem)[:-1].repeat_interleave(B)
     rates = by_rows(problem.reward_rate, times, states[:N].reshape(N * B, -1), controls.reshape(N * B, -1))
     running = (problem.discount_factor(times) * dt * rates).reshape(N, B).sum(0)
     tT = starts.new_full((B,), problem.horizon)

@@ -46,7 +46,7 @@ from torch import Tensor
 
 from ..derivatives import by_rows, hessian_of, jacobian_of
 from ..policy import FeedbackPolicy
-from ..problem import Problem
+from ..problem import Problem, time_grid
 from ..rollout import rollout
 
 __all__ = ["ILQRSettings", "ILQRResult", "TrackingController", "ilqr", "step_jacobian"]
@@ -216,7 +216,7 @@ def _derivatives(problem: Problem, X: Tensor, U: Tensor) -> _Derivatives:
     dt = problem.dt
     x = X[:-1].reshape(N * B, d)
     u = U.reshape(N * B, m)
-    t = (torch.arange(N, dtype=X.dtype, device=X.device) * dt).repeat_interleave(B)
+    t = time_grid(problem)[:-1].repeat_interleave(B)
     w = problem.discount_factor(t)[:, None]
     fx, fu, g, H = by_rows(functools.partial(_running_terms, problem), t, x, u)
     wT = problem.discount_factor(X.new_full((B,), problem.horizon))[:, None]

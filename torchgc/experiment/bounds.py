@@ -32,7 +32,11 @@ def default_memory_gb() -> float:
 
 def _counts(block: Any) -> list[int] | None:
     """A grid block's counts when they are whole numbers >= 1 (else None: config_grid reports them)."""
-    grid = block.get("grid") if isinstance(block, dict) else None
+    return _whole_counts(block.get("grid") if isinstance(block, dict) else None)
+
+
+def _whole_counts(grid: Any) -> list[int] | None:
+    """``grid`` when it is a list of whole numbers >= 1, else None."""
     if not isinstance(grid, list) or not grid or not all(type(n) is int and n >= 1 for n in grid):
         return None
     return grid
@@ -162,7 +166,7 @@ def check_bounds(cfg: DictConfig) -> None:
         )
     refine = s.get("refine")
     per_feature = refine.get("data_per_feature", 1.5) if isinstance(refine, dict) else None
-    data_grid = _counts({"grid": refine.get("data_grid")}) if isinstance(refine, dict) else None
+    data_grid = _whole_counts(refine.get("data_grid")) if isinstance(refine, dict) else None
     if centres is not None and steps is not None and isinstance(per_feature, (int, float)) and per_feature > 0:
         # iLQR's expansion along every data start's trajectory: states, controls, gains and the stacked
         # derivatives of dynamics and cost, (d + m)^2 numbers a step (m <= d here), a few copies of each

@@ -12,14 +12,12 @@ policy file. metrics.json is strict JSON (a non-finite number is null).
 from __future__ import annotations
 
 import datetime
-import functools
 import io
 import json
 import math
 import signal
 import struct
 import time
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,7 +40,7 @@ from .config import ConfigError, load_config, own_method, refine_settings
 from .context import MethodResult, RunContext
 from .figures import run_figures
 from .methods import run_method
-from .tasks import map_runs, ray_available
+from .tasks import config_map
 from .validate import validate
 
 __all__ = [
@@ -295,15 +293,7 @@ def refine_stage(state: RunState) -> None:
         desc="refine: iLQR from data starts, exchange sweeps", unit="round", disable=not state.progress, leave=False
     )
 
-    parallel = None
-    if settings.characteristics.tasks > 1:  # solver.refine.ray_tasks
-        if not ray_available():
-            warnings.warn(
-                'solver.refine.ray_tasks: Ray is not installed (pip install -e ".[ray]"); the tasks run one after '
-                "another in this process",
-                stacklevel=2,
-            )
-        parallel = functools.partial(map_runs, use_ray=None, cpus=cfg.threads)
+    parallel = config_map("solver.refine.ray_tasks", cfg.threads) if settings.characteristics.tasks > 1 else None
     # Each round's policy is scored on the problem iLQR plans on (the arm's has its points thinned, so that a
     # round's evaluation costs little beside the round); the refined policy is then evaluated on the problem.
     plan = planning_problem(cfg, ctx.system_config, problem)

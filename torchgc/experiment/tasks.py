@@ -10,16 +10,18 @@ torchgc package to its workers.
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import os
 import socket
+import warnings
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import TypeVar
 
 import torch
 
-__all__ = ["ray_available", "check_reachable", "init_ray", "map_runs"]
+__all__ = ["ray_available", "check_reachable", "init_ray", "map_runs", "config_map"]
 
 Item = TypeVar("Item")
 Result = TypeVar("Result")
@@ -122,3 +124,14 @@ def map_runs(
         return ray.get(refs)
     except ray.exceptions.RayTaskError as e:
         raise e.as_instanceof_cause() from None
+
+
+def config_map(key: str, cpus: int) -> Callable:
+    """``map_runs`` as a config key asks for it (``key``: e.g. methods.potential_field.ray): Ray tasks of ``cpus``
+    CPUs each, or, with a warning naming the key, one call after another here when Ray is not installed."""
+    if not ray_available():
+        warnings.warn(
+            f'{key}: Ray is not installed (pip install -e ".[ray]"); its tasks run one after another in this process',
+            stacklevel=3,
+        )
+    return functools.partial(map_runs, use_ray=None, cpus=cpus)

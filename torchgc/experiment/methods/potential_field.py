@@ -6,14 +6,12 @@ Defaults are scenario A's grids (docs/scenarios.md): w_o in {0} U {10^(k/4): k =
 
 from __future__ import annotations
 
-import functools
-import warnings
 from dataclasses import dataclass, field
 
 from ...baselines.potential_field import check_kinematic, search, weight_grid
 from ..config import ConfigError
 from ..context import MethodResult, RunContext
-from ..tasks import map_runs, ray_available
+from ..tasks import config_map
 
 
 @dataclass
@@ -78,13 +76,7 @@ def run(ctx: RunContext, config: Config) -> MethodResult:
     grids = _grids(ctx, config)
     try:
         samples = config.search_samples or ctx.samples
-        if config.ray and not ray_available():
-            warnings.warn(
-                'methods.potential_field.ray: Ray is not installed (pip install -e ".[ray]"); the search runs its '
-                "chunks one after another in this process",
-                stacklevel=2,
-            )
-        parallel = functools.partial(map_runs, use_ray=None, cpus=ctx.cfg.threads) if config.ray else None
+        parallel = config_map("methods.potential_field.ray", ctx.cfg.threads) if config.ray else None
         result = search(ctx.problem, ctx.starts, *grids, samples, ctx.seed, config.max_rows, ctx.samples, parallel)
     except ValueError as e:
         raise ConfigError(f"config block 'methods.potential_field': {e}") from None
