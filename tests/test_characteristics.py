@@ -2,6 +2,7 @@
 against the discrete-time Riccati solution, the exchange placing a moving decision boundary (closed form), the
 trajectory-library policy against its export, and data starts apart from the evaluation starts."""
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -10,7 +11,13 @@ import torch
 
 from torchgc import MixtureBasis, grid, load_policy
 from torchgc.baselines.ilqr import ILQRSettings, TrackingController, ilqr
-from torchgc.characteristics import CharacteristicsSettings, costates, data_starts, optimal_characteristics
+from torchgc.characteristics import (
+    CharacteristicsSettings,
+    costates,
+    data_starts,
+    optimal_characteristics,
+    returns_to_go,
+)
 from torchgc.experiment.config import ConfigError, load_config
 from torchgc.experiment.runner import reevaluate
 from torchgc.experiment.validate import validate
@@ -40,6 +47,12 @@ def test_costates_match_finite_differences_of_the_return(case):
     controls = 0.5 * torch.randn(problem.n_steps, starts.shape[0], problem.control_dim, **F64)
     X = rollout(problem, TrackingController(problem, controls), starts).states
     lam = costates(problem, X, controls)[0]
+    # the returns-to-go from step 0 are the returns, and from step n those of the trajectories' tails
+    v = returns_to_go(problem, X, controls)
+    torch.testing.assert_close(v[0], _returns(problem, controls, starts), rtol=1e-12, atol=1e-12)
+    n = problem.n_steps // 2
+    tail = dataclasses.replace(problem, horizon=problem.horizon - n * problem.dt)
+    torch.testing.assert_close(v[n], _returns(tail, controls[n:], X[n]), rtol=1e-10, atol=1e-10)
     h = 1e-5
     for j in range(problem.state_dim):
         e = torch.zeros_like(starts)
@@ -119,11 +132,13 @@ def test_library_policy_export_and_file_equal_the_live_one(tmp_path):
     starts = c.starts[::5]
     r = ilqr(problem, starts, ILQRSettings(max_iterations=3))
     spacing = torch.tensor([0.5, 0.5], **F64)
+    values, lam = returns_to_go(problem, r.states, r.controls), costates(problem, r.states, r.controls)
     policy = TrajectoryLibraryPolicy(
-        r.states, r.controls, r.gains, spacing, problem.control_matrix, problem.control_cost, problem.dt
+        r.states, r.controls, r.gains, values, lam, spacing, problem.control_matrix, problem.control_cost, problem.dt
     )
     x = starts[:4] + 0.3 * torch.randn(4, 2, **F64)
-    x = torch.cat([x, x + 1.0, r.states[10, :3]])
+    middle = 0.5 * (r.states[7, :3] + r.states[7, 3:6])  # equally near two trajectories at step 7: ties
+    x = torch.cat([x, x + 1.0, r.states[10, :3], middle])
     t = torch.rand(x.shape[0], **F64) * problem.horizon
     u = policy(t, x)
     # the per-step path (rollout's) agrees with the per-row one
@@ -137,6 +152,31 @@ def test_library_policy_export_and_file_equal_the_live_one(tmp_path):
     torch.testing.assert_close(loaded(t, x), u, rtol=0, atol=0)
     # on its own trajectory, at its own states, the library replays the planned controls
     torch.testing.assert_close(policy.control_at_step(5, r.states[5]), r.controls[5], rtol=0, atol=1e-12)
+
+
+def test_library_policy_breaks_distance_ties_by_the_value_model():
+    """Between two trajectories equally near x, the one whose v + lambda' (x - X) is higher, whichever is listed
+    first; otherwise the nearest, whatever its value."""
+    d, N = 2, 4
+    X = torch.zeros(N + 1, 2, d, **F64)
+    X[:, 0, 0], X[:, 1, 0] = -1.0, 1.0  # x = 0 is halfway
+    U, K = torch.tensor([1.0, -1.0], **F64).expand(N, d, 2).mT.clone(), torch.zeros(N, 2, d, d, **F64)
+    lam = torch.zeros(N + 1, 2, d, **F64)
+    lam[..., 0] = torch.tensor([2.0, 0.0], **F64)  # the first's model rises towards x = 0 by 2 per unit
+    q, b = torch.eye(d, **F64), lambda x: torch.eye(d, **F64).expand(x.shape[0], d, d)
+    x = torch.tensor([[0.0, 0.3], [0.0, -0.2], [0.5, 0.0]], **F64)
+    for v1, chosen in ((-1.5, [0, 0, 1]), (0.5, [1, 1, 1])):  # v_0 = -2 + 2 = 0 at x = 0 against v_1 = v1
+        values = torch.tensor([-2.0, v1], **F64).expand(N + 1, 2).clone()
+        policy = TrajectoryLibraryPolicy(X, U, K, values, lam, torch.ones(d, **F64), b, q, 0.1)
+        expected = U[0, chosen]
+        torch.testing.assert_close(policy.control_at_step(1, x), expected, rtol=0, atol=0)
+        torch.testing.assert_close(policy(torch.full((3,), 0.1, **F64), x), expected, rtol=0, atol=0)
+
+
+def test_an_older_library_file_names_its_format(tmp_path):
+    torch.save({"format": "torchgc.trajectory_library/1"}, tmp_path / "old.pt")
+    with pytest.raises(ValueError, match="trajectory_library/1.*run train.py"):
+        load_policy(tmp_path / "old.pt", lambda x: x)
 
 
 def test_train_refines_and_exports_the_refined_policy(tmp_path, monkeypatch):

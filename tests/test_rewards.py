@@ -6,6 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from torchgc import rewards
 from torchgc.derivatives import jet
 from torchgc.rewards import BoundaryPenalty, GaussianObstacles, QuadraticGoal, bump_line
 from torchgc.systems import build_problem
@@ -48,9 +49,11 @@ def test_obstacle_values_match_the_direct_formula(moving):
     assert obs.moving == moving
 
 
+# 5 obstacles take the coefficient products, 2 the sum obstacle by obstacle (rewards._FEW)
+@pytest.mark.parametrize("n", [5, 2])
 @pytest.mark.parametrize("moving", [False, True])
-def test_closed_form_gradients_match_reverse_mode(moving):
-    obs, _ = random_obstacles(moving)
+def test_closed_form_gradients_match_reverse_mode(moving, n):
+    obs, _ = random_obstacles(moving, n=n)
     g = torch.Generator().manual_seed(5)
     points = (3 * torch.randn(40, 7, 2, generator=g, dtype=f64)).requires_grad_(True)
     t = torch.rand(40, generator=g, dtype=f64) * 5
@@ -64,10 +67,11 @@ def test_closed_form_gradients_match_reverse_mode(moving):
     torch.testing.assert_close(goal.gradient(ends.detach()), reference, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize("n", [5, 2])
 @pytest.mark.parametrize("moving", [False, True])
 @pytest.mark.parametrize("w", [2, 3])
-def test_closed_form_hessian_matches_forward_over_reverse_mode(moving, w):
-    obs, _ = random_obstacles(moving, w=w)
+def test_closed_form_hessian_matches_forward_over_reverse_mode(moving, w, n):
+    obs, _ = random_obstacles(moving, n=n, w=w)
     g = torch.Generator().manual_seed(6)
     points = 3 * torch.randn(30, 2, w, generator=g, dtype=f64)
     t = torch.rand(30, generator=g, dtype=f64) * 5
@@ -84,6 +88,22 @@ def test_closed_form_hessian_matches_forward_over_reverse_mode(moving, w):
     gradient, hessian = obs.derivatives(t, points)  # both from one evaluation of the bumps
     torch.testing.assert_close(hessian, reference, rtol=1e-10, atol=1e-11)
     torch.testing.assert_close(gradient, obs.gradient(t, points), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("moving", [False, True])
+def test_obstacle_by_obstacle_derivatives_equal_the_coefficient_products(moving, monkeypatch):
+    """Both ways of summing the derivatives over the obstacles (rewards._FEW picks one by the count)."""
+    obs, _ = random_obstacles(moving, n=3, w=3)
+    g = torch.Generator().manual_seed(7)
+    near = obs.centres[torch.randint(3, (20, 4), generator=g)]  # (20, 4, 3): beside the centres
+    points, t = near + 0.5 * torch.randn(20, 4, 3, generator=g, dtype=f64), torch.rand(20, generator=g, dtype=f64)
+    results = []
+    for few in (0, 3):
+        monkeypatch.setattr(rewards, "_FEW", few)
+        results.append((obs.gradient(t, points), *obs.derivatives(t, points)))
+    assert results[0][1].abs().max() > 0.1
+    for a, b in zip(*results):
+        torch.testing.assert_close(a, b, rtol=1e-11, atol=1e-11)
 
 
 def central_differences(f, x: torch.Tensor, h: float) -> tuple[torch.Tensor, torch.Tensor]:

@@ -18,7 +18,9 @@ controls held fixed, in the current-value convention (the value at step n counte
 
 At an optimal trajectory u_n = q^-1 b(x_n)' gamma_n lambda_{n+1} (stationarity of the Euler step), so a
 policy whose p_n(x_n) equals gamma_n lambda_{n+1} reproduces the discrete optimal control there
-(``gradient_targets``).
+(``gradient_targets``). The returns-to-go v_n (``returns_to_go``, same convention) and lambda_n give each kept
+trajectory a first-order model of the value near its state, v_n + lambda_n' (x - x_n), by which the library
+policy decides between equally near trajectories.
 """
 
 from __future__ import annotations
@@ -38,7 +40,14 @@ from .derivatives import by_rows
 from .problem import Problem, time_grid
 from .rollout import rollout
 
-__all__ = ["CharacteristicsSettings", "Characteristics", "data_starts", "optimal_characteristics", "costates"]
+__all__ = [
+    "CharacteristicsSettings",
+    "Characteristics",
+    "data_starts",
+    "optimal_characteristics",
+    "costates",
+    "returns_to_go",
+]
 
 
 @dataclass(frozen=True)
@@ -94,14 +103,17 @@ class CharacteristicsSettings:
 
 @dataclass
 class Characteristics:
-    """Kept trajectories from B data starts: states (N+1, B, d), controls (N, B, m), TV-LQR gains (N, B, m, d)
-    and returns (B,); ``spacing`` (d,) is the data grid's spacing (the unit of nearness); ``rounds`` one record
-    per initialisation and exchange sweep (mean return, starts improved, seconds)."""
+    """Kept trajectories from B data starts: states (N+1, B, d), controls (N, B, m), TV-LQR gains (N, B, m, d),
+    returns (B,), returns-to-go ``values`` (N+1, B) and ``costates`` (N+1, B, d) (the module's docstring);
+    ``spacing`` (d,) is the data grid's spacing (the unit of nearness); ``rounds`` one record per initialisation
+    and exchange sweep (mean return, starts improved, seconds)."""
 
     states: Tensor
     controls: Tensor
     gains: Tensor
     returns: Tensor
+    values: Tensor
+    costates: Tensor
     spacing: Tensor
     rounds: list[dict[str, float]] = field(default_factory=list)
 
@@ -167,10 +179,24 @@ def costates(problem: Problem, states: Tensor, controls: Tensor) -> Tensor:
     return lam
 
 
+def returns_to_go(problem: Problem, states: Tensor, controls: Tensor) -> Tensor:
+    """v (N+1, B): each trajectory's return from step n on, in the current-value convention (counted from t_n:
+    v_n = dt r_n + gamma_n v_{n+1}, v_N = g_T(x_N)); v_0 is its return."""
+    N, B = controls.shape[0], controls.shape[1]
+    t = time_grid(problem)[:-1].repeat_interleave(B)
+    rates = by_rows(problem.reward_rate, t, states[:-1].reshape(N * B, -1), controls.reshape(N * B, -1))
+    running, gamma = problem.dt * rates.reshape(N, B), _discount_ratios(problem)
+    v = states.new_empty(N + 1, B)
+    v[N] = problem.terminal_reward(states[N])
+    for n in range(N - 1, -1, -1):
+        v[n] = running[n] + gamma[n] * v[n + 1]
+    return v
+
+
 def gradient_targets(problem: Problem, chars: Characteristics) -> Tensor:
     """(N+1, B, d): what p_n should be at x_n so that u = q^-1 b' p reproduces the trajectory's optimal control:
     gamma_n lambda_{n+1} for n < N, lambda_N at the end (the module's docstring)."""
-    lam = costates(problem, chars.states, chars.controls)
+    lam = chars.costates
     target = torch.empty_like(lam)
     target[:-1] = _discount_ratios(problem)[:, None, None] * lam[1:]
     target[-1] = lam[-1]
@@ -182,11 +208,12 @@ Map = Callable[[Callable[[Any], Any], list[Any]], list[Any]]
 
 
 def _ilqr_rows(problem: Problem, settings: ILQRSettings, item: tuple[Tensor, Tensor]) -> tuple[Tensor, ...]:
-    """iLQR from the starts and initial controls of ``item``: what ``_optimise`` keeps of its result (a module
-    function, so that a Ray task can run it)."""
+    """iLQR from the starts and initial controls of ``item``: what ``_optimise`` keeps of its result, with the
+    trajectories' returns-to-go and costates (a module function, so that a Ray task can run it)."""
     starts, initial = item
     r = ilqr(problem, starts, settings, initial)
-    return r.states, r.controls, r.gains, r.cost, r.converged, r.regularisation
+    values, lam = returns_to_go(problem, r.states, r.controls), costates(problem, r.states, r.controls)
+    return r.states, r.controls, r.gains, values, lam, r.cost, r.converged, r.regularisation
 
 
 def _optimise(
@@ -202,17 +229,18 @@ def _optimise(
     at the regularisation's cap). With ``parallel``, the starts go in ``tasks`` parts, one call each."""
     B = starts.shape[0]
     if parallel is None or min(tasks, B) < 2:
-        states, controls, gains, cost, converged, mu = _ilqr_rows(problem, settings, (starts, initial))
+        rows = _ilqr_rows(problem, settings, (starts, initial))
     else:
         chunks = torch.arange(B, device=starts.device).tensor_split(min(tasks, B))
         items = [(starts[c], initial[:, c]) for c in chunks]
         parts = parallel(functools.partial(_ilqr_rows, problem, settings), items)
-        # states, controls, gains carry the starts on dimension 1, the rest on dimension 0
-        states, controls, gains, cost, converged, mu = (torch.cat(v, dim=int(k < 3)) for k, v in enumerate(zip(*parts)))
+        # the per-step tensors (the first five) carry the starts on dimension 1, the rest on dimension 0
+        rows = tuple(torch.cat(v, dim=int(k < 5)) for k, v in enumerate(zip(*parts)))
+    states, controls, gains, values, lam, cost, converged, mu = rows
     # The gains of the last backward pass belong to the trajectory before the last step: a final derivative
     # pass would cost as much as an iteration, and the difference is below the convergence tolerance.
     running = ~converged & (mu <= settings.mu_max)
-    return Characteristics(states, controls, gains, -cost, spacing), running
+    return Characteristics(states, controls, gains, -cost, values, lam, spacing), running
 
 
 def _keep_better(chars: Characteristics, other: Characteristics, idx: Tensor, margin: Tensor) -> Tensor:
@@ -224,6 +252,8 @@ def _keep_better(chars: Characteristics, other: Characteristics, idx: Tensor, ma
     chars.controls[:, hit] = other.controls[:, src]
     chars.gains[:, hit] = other.gains[:, src]
     chars.returns[hit] = other.returns[src]
+    chars.values[:, hit] = other.values[:, src]
+    chars.costates[:, hit] = other.costates[:, src]
     return src
 
 

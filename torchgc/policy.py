@@ -23,7 +23,7 @@ from .basis import MixtureBasis
 __all__ = ["FeedbackPolicy", "MixturePolicy", "GradientPolicy", "ValuePolicy", "TrajectoryLibraryPolicy", "load_policy"]
 
 _FORMAT = "torchgc.policy/1"
-_LIBRARY_FORMAT = "torchgc.trajectory_library/1"
+_LIBRARY_FORMAT = "torchgc.trajectory_library/2"
 
 
 class FeedbackPolicy(nn.Module):
@@ -277,10 +277,15 @@ class TrajectoryLibraryPolicy(FeedbackPolicy):
     spacing), tracked with its TV-LQR gains, u = U_j(n) + K_j(n) (x - X_j(n)). Near a decision boundary the
     nearest trajectory is the one of x's own side (the exchange of torchgc.characteristics made neighbouring
     trajectories agree wherever they should), so the law switches families where the optimal control does.
-    The lookup is tensor arithmetic, so it exports with torch.export.
+
+    Where several trajectories are equally near (to rounding: an evaluation grid whose points fall on the data
+    grid's cell boundaries puts starts exactly between two), distance cannot decide and value does: of those,
+    the one whose first-order value model v_j(n) + lambda_j(n)' (x - X_j(n)) (return-to-go and costate,
+    torchgc.characteristics) is highest. The lookup is tensor arithmetic, so it exports with torch.export.
 
     Args:
     states (N+1, J, d), controls (N, J, m), gains (N, J, m, d): the kept trajectories;
+    values (N+1, J), costates (N+1, J, d): their returns-to-go and costates;
     spacing (d,): the unit of distance per axis;
     control_matrix, control_cost, dt: as for FeedbackPolicy (b(x) is not used by the law, but kept so
     that the policy is rebuilt like the others); system: as for MixturePolicy.
@@ -291,6 +296,8 @@ class TrajectoryLibraryPolicy(FeedbackPolicy):
         states: Tensor,
         controls: Tensor,
         gains: Tensor,
+        values: Tensor,
+        costates: Tensor,
         spacing: Tensor,
         control_matrix: Callable[[Tensor], Tensor],
         control_cost: Tensor,
@@ -299,22 +306,40 @@ class TrajectoryLibraryPolicy(FeedbackPolicy):
     ):
         N, J, d = controls.shape[0], states.shape[1], states.shape[2]
         m = controls.shape[-1]
-        if states.shape != (N + 1, J, d) or controls.shape != (N, J, m) or gains.shape != (N, J, m, d):
+        if (
+            states.shape != (N + 1, J, d)
+            or controls.shape != (N, J, m)
+            or gains.shape != (N, J, m, d)
+            or values.shape != (N + 1, J)
+            or costates.shape != (N + 1, J, d)
+        ):
             raise ValueError(
-                "TrajectoryLibraryPolicy: need states (N+1, J, d), controls (N, J, m) and gains (N, J, m, d), got "
-                f"{tuple(states.shape)}, {tuple(controls.shape)}, {tuple(gains.shape)}"
+                "TrajectoryLibraryPolicy: need states (N+1, J, d), controls (N, J, m), gains (N, J, m, d), values "
+                f"(N+1, J) and costates (N+1, J, d), got {tuple(states.shape)}, {tuple(controls.shape)}, "
+                f"{tuple(gains.shape)}, {tuple(values.shape)}, {tuple(costates.shape)}"
             )
         if spacing.shape != (d,) or not bool((spacing > 0).all()):
             raise ValueError(f"TrajectoryLibraryPolicy: spacing must be ({d},) and positive, got {spacing.tolist()}")
-        for name, v in (("states", states), ("controls", controls), ("gains", gains)):
+        for name, v in (("states", states), ("controls", controls), ("gains", gains), ("values", values)):
             if not bool(torch.isfinite(v).all()):
                 raise ValueError(f"TrajectoryLibraryPolicy: {name} has non-finite entries")
+        if not bool(torch.isfinite(costates).all()):
+            raise ValueError("TrajectoryLibraryPolicy: costates has non-finite entries")
         super().__init__(control_matrix, control_cost, dt, N)
         self.system = system
         self.register_buffer("states", states)
         self.register_buffer("controls", controls)
         self.register_buffer("gains", gains)
+        self.register_buffer("values", values)
+        self.register_buffer("costates", costates)
         self.register_buffer("scale", 1.0 / spacing)
+        # The lookup's squared distance |y|^2 - 2 x.y (+ |x|^2, the same for every j) is one matrix product per
+        # step, several times faster than differences; in spacing units rounding moves it by ~1e-16 |y|^2.
+        scaled = states * self.scale
+        self.register_buffer("_scaled", scaled, persistent=False)
+        self.register_buffer("_norms", (scaled * scaled).sum(-1), persistent=False)
+        # the value model's constant, v_j - lambda_j' X_j: the model at x is this plus lambda_j' x
+        self.register_buffer("_offsets", values - (costates * states).sum(-1), persistent=False)
 
     @property
     def state_dim(self) -> int:
@@ -324,21 +349,40 @@ class TrajectoryLibraryPolicy(FeedbackPolicy):
     def n_trajectories(self) -> int:
         return self.states.shape[1]
 
+    @staticmethod
+    def _ties(d2: Tensor, xs: Tensor) -> Tensor:
+        """(B, J): the trajectories as near as the nearest to rounding, from d2 = |y|^2 - 2 x.y in spacing units
+        and the scaled states xs (B, d) (the rounding of d2 grows with |x|^2)."""
+        band = torch.finfo(d2.dtype).eps ** 0.5 * (1.0 + (xs * xs).sum(-1, keepdim=True))
+        return d2 <= d2.amin(1, keepdim=True) + band
+
+    def _control(self, n: Tensor | int, j: Tensor, x: Tensor) -> Tensor:
+        dx = x - self.states[n, j]
+        return self.controls[n, j] + (self.gains[n, j] @ dx.unsqueeze(-1)).squeeze(-1)
+
     def forward(self, t: Tensor, x: Tensor) -> Tensor:
         """u (B, m) for t (B,) and x (B, d)."""
         self._check_inputs(t, x)
         n = self.step_index(t).clamp_max(self.n_steps - 1)  # t = T has no control step; hold the last one
-        dist = (((self.states[n] - x[:, None, :]) * self.scale) ** 2).sum(-1)  # (B, J), in spacing units
-        j = dist.argmin(1)
-        dx = x - self.states[n, j]
-        return self.controls[n, j] + (self.gains[n, j] @ dx.unsqueeze(-1)).squeeze(-1)
+        xs = x * self.scale
+        d2 = self._norms[n] - 2.0 * (self._scaled[n] @ xs.unsqueeze(-1)).squeeze(-1)  # (B, J)
+        model = self._offsets[n] + (self.costates[n] @ x.unsqueeze(-1)).squeeze(-1)
+        j = torch.where(self._ties(d2, xs), model, -torch.inf).argmax(1)
+        return self._control(n, j, x)
 
     def control_at_step(self, n: int, x: Tensor) -> Tensor:
-        """``forward`` at t = n dt: one step's library for the whole batch (rollout's hot path)."""
+        """``forward`` at t = n dt: one step's library for the whole batch (rollout's hot path); the value models
+        are computed for the rows with a tie only."""
         n = min(max(n, 0), self.n_steps - 1)
-        j = torch.cdist(x * self.scale, self.states[n] * self.scale).argmin(1)
-        dx = x - self.states[n, j]
-        return self.controls[n, j] + (self.gains[n, j] @ dx.unsqueeze(-1)).squeeze(-1)
+        xs = x * self.scale
+        d2 = torch.addmm(self._norms[n], xs, self._scaled[n].T, alpha=-2.0)
+        j = d2.argmin(1)
+        ties = self._ties(d2, xs)
+        rows = torch.nonzero(ties.sum(1) > 1).squeeze(1)
+        if rows.numel():
+            model = torch.addmm(self._offsets[n], x[rows], self.costates[n].T)
+            j[rows] = torch.where(ties[rows], model, -torch.inf).argmax(1)
+        return self._control(n, j, x)
 
     def save(self, path: str | Path) -> None:
         """Write the library; reload with ``torchgc.load_policy``."""
@@ -348,6 +392,8 @@ class TrajectoryLibraryPolicy(FeedbackPolicy):
                 "states": self.states,
                 "controls": self.controls,
                 "gains": self.gains,
+                "values": self.values,
+                "costates": self.costates,
                 "spacing": 1.0 / self.scale,
                 "control_cost": self.control_cost,
                 "dt": self.dt,
@@ -359,9 +405,8 @@ class TrajectoryLibraryPolicy(FeedbackPolicy):
     @classmethod
     def from_state(cls, state: dict[str, Any], control_matrix: Callable[[Tensor], Tensor]) -> TrajectoryLibraryPolicy:
         """The policy ``save`` wrote, from its loaded dictionary (``torchgc.load_policy`` reads the file)."""
-        keys = ("states", "controls", "gains", "spacing", "control_cost", "dt", "system")
-        states, controls, gains, spacing, q, dt, system = (state[k] for k in keys)
-        return cls(states, controls, gains, spacing, control_matrix, q, dt, system)
+        keys = ("states", "controls", "gains", "values", "costates", "spacing", "control_cost", "dt", "system")
+        return cls(*(state[k] for k in keys[:6]), control_matrix, *(state[k] for k in keys[6:]))
 
 
 def load_policy(
@@ -376,6 +421,11 @@ def load_policy(
         raise ValueError(f"load_policy: cannot read {path} (missing, truncated or not a torch file: {e})") from None
     if isinstance(state, dict) and state.get("format") == _LIBRARY_FORMAT:
         return TrajectoryLibraryPolicy.from_state(state, control_matrix)
+    if isinstance(state, dict) and str(state.get("format", "")).startswith(_LIBRARY_FORMAT.rsplit("/", 1)[0]):
+        raise ValueError(
+            f"load_policy: {path} is a trajectory library of format {state['format']!r}, written before the "
+            f"libraries held their trajectories' values ({_LIBRARY_FORMAT!r}); run train.py on its config again"
+        )
     if not isinstance(state, dict) or state.get("format") != _FORMAT:
         raise ValueError(f"load_policy: {path} is not a torchgc policy file (expected format {_FORMAT!r})")
     basis = MixtureBasis(state["centres"], state["precision"], state["degree"], state.get("truncation", 0.0))

@@ -152,6 +152,8 @@ def refine(
                 chars.states,
                 chars.controls,
                 chars.gains,
+                chars.values,
+                chars.costates,
                 spacing,
                 problem.control_matrix,
                 problem.control_cost,

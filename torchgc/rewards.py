@@ -32,6 +32,10 @@ from .problem import Problem, ProblemShapeError
 
 # GaussianObstacles evaluates at most this many (row, point, obstacle) bumps at once (``_in_chunks``).
 _BUMPS = 2**18
+# Up to this many obstacles the gradient and Hessian are summed obstacle by obstacle (``_one_by_one``), a few
+# whole-array operations each; above it the coefficient products cost less. For an arm's two obstacles the sum
+# took half the time of the products; from four on it took longer.
+_FEW = 2
 
 __all__ = [
     "GaussianObstacles",
@@ -154,6 +158,8 @@ class GaussianObstacles:
         Controllers that need the gradient at every step (the potential field) avoid a reverse-mode pass,
         which cost more than the reward itself.
         """
+        if self.alphas.shape[0] <= _FEW:
+            return self._in_chunks(lambda t, x: self._one_by_one(t, x, hessian=False)[0], t, points)
         return self._in_chunks(lambda t, x: self._gradient(t, x.shape, *self._weighted(t, x)), t, points)
 
     def derivatives(self, t: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
@@ -168,8 +174,31 @@ class GaussianObstacles:
         return self._in_chunks(self._derivatives, t, points)
 
     def _derivatives(self, t: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
+        if self.alphas.shape[0] <= _FEW:
+            return self._one_by_one(t, points, hessian=True)
         p, weighted = self._weighted(t, points)
         return self._gradient(t, points.shape, p, weighted), self._hessian(t, points.shape, p, weighted)
+
+    def _one_by_one(self, t: Tensor, points: Tensor, hessian: bool) -> tuple[Tensor, Tensor | None]:
+        """The gradient (B, z, w) and, with ``hessian``, the Hessian (B, z, w, w) summed over the obstacles one
+        at a time: with r_i = P_i (p - c_i(t)) and e_i = alpha_i bump_i / z, sum_i 2 e_i r_i and
+        sum_i e_i (2 P_i - 4 r_i r_i') (``derivatives``)."""
+        z, w = points.shape[-2], points.shape[-1]
+        p = points.reshape(-1, w).T  # (w, M), component-major as in ``_bumps``
+        tz = t.repeat_interleave(z) if self.moving else None
+        grad = torch.zeros_like(p)
+        H = p.new_zeros(w, w, p.shape[1]) if hessian else None
+        for i in range(self.alphas.shape[0]):
+            diff = p - self.centres[i][:, None]
+            if tz is not None:
+                diff = diff - self.velocities[i][:, None] * tz
+            r = self.precisions[i] @ diff
+            e = torch.exp(-(diff * r).sum(0)) * (self.alphas[i] / z)
+            grad += (2.0 * e) * r
+            if H is not None:
+                H += e * (2.0 * self.precisions[i][:, :, None] - 4.0 * r[:, None] * r[None])
+        hess = None if H is None else H.permute(2, 0, 1).reshape(*points.shape, w)
+        return grad.T.reshape(points.shape), hess
 
     def _gradient(self, t: Tensor, shape: torch.Size, p: Tensor, weighted: Tensor) -> Tensor:
         """The gradient (B, z, w) from p (w, M) and the weighted bumps (n, M)."""
