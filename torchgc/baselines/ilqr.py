@@ -236,6 +236,7 @@ def _derivatives(problem: Problem, X: Tensor, U: Tensor) -> _Derivatives:
 # controls the "factor" is the inverse itself, in closed form, and a solve is one product.
 _SMALL = 4
 _INVERSE = 2
+_ADJUGATE_SIGNS = torch.tensor([1.0, -1.0, -1.0, 1.0])
 
 
 def _factor(A: Tensor) -> tuple[Tensor, Tensor]:
@@ -248,11 +249,12 @@ def _factor(A: Tensor) -> tuple[Tensor, Tensor]:
         ok = a > 0  # NaN fails
         return (1 / torch.where(ok, a, torch.ones_like(a)))[:, None, None], ~ok
     if m == 2:
-        a, b, d = A[:, 0, 0], A[:, 1, 0], A[:, 1, 1]
-        det = a * d - b * b
-        ok = (a > 0) & (det > 0)
-        inverse = torch.stack([d, -b, -b, a], -1).view(-1, 2, 2)
-        return inverse / torch.where(ok, det, torch.ones_like(det))[:, None, None], ~ok
+        # [a, b, b, d] reversed and signed is the adjugate [d, -b, -b, a]; det = a d - b^2 from both
+        flat = A.reshape(-1, 4)
+        adjugate = flat.flip(-1) * _ADJUGATE_SIGNS.to(A)
+        det = (flat[:, :2] * adjugate[:, ::2]).sum(-1)
+        ok = (flat[:, 0] > 0) & (det > 0)
+        return (adjugate / torch.where(ok, det, 1.0)[:, None]).view(-1, 2, 2), ~ok
     if m > _SMALL:
         L, info = torch.linalg.cholesky_ex(A)
         return L, info != 0
@@ -322,7 +324,7 @@ def _backward(
     raised = torch.zeros_like(stalled)
     V = torch.cat([VxT.unsqueeze(-1), VxxT], dim=-1)  # [Vx | Vxx], (B, d, 1+d)
     for n in range(N - 1, -1, -1):
-        Z = l[n] + fzT[n] @ torch.cat([V[..., :1], V[..., 1:] @ fz[n]], dim=-1)  # [Qz | Qzz]
+        Z = torch.baddbmm(l[n], fzT[n], torch.cat([V[..., :1], V[..., 1:] @ fz[n]], dim=-1))  # [Qz | Qzz]
         R, Quu = Z[:, d:, : 1 + d], Z[:, d:, 1 + d :]  # R = [Qu | Qux]
         L, bad = _factor(Quu + reg)
         if bad.any():  # raise mu where this step's Quu + mu s I is not positive definite
@@ -342,9 +344,9 @@ def _backward(
         QuuS = Quu @ S
         # V = Q(x, u(x)) with u = k + K dx, quadratic in dx (Tassa et al.'s form, valid for regularised k, K):
         # [Vx | Vxx] = [Qx | Qxx] + K' (Quu [k | K] + [Qu | Qux]) + Qux' [k | K]
-        V = Z[:, :d, : 1 + d] + S[..., 1:].mT @ (QuuS + R) + R[..., 1:].mT @ S
+        V = torch.baddbmm(torch.baddbmm(Z[:, :d, : 1 + d], S[..., 1:].mT, QuuS + R), R[..., 1:].mT, S)
         V = torch.cat([V[..., :1], 0.5 * (V[..., 1:] + V[..., 1:].mT)], dim=-1)
-        dV = dV + S[..., :1].mT @ torch.cat([R[..., :1], QuuS[..., :1]], dim=-1)  # (k'Qu, k'Quu k)
+        dV = torch.baddbmm(dV, S[..., :1].mT, torch.cat([R[..., :1], QuuS[..., :1]], dim=-1))  # (k'Qu, k'Quu k)
     return sol[..., 0], sol[..., 1:], dV[:, 0, 0], 0.5 * dV[:, 0, 1], mu, stalled, raised
 
 
