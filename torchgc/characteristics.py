@@ -77,10 +77,10 @@ class CharacteristicsSettings:
     data_per_feature: float = 1.5
     data_grid: tuple[int, ...] | None = None
     neighbours: int | None = None
-    max_sweeps: int = 30
+    max_sweeps: int = 50
     improvement: float = 1e-6
     max_rows: int = 8192
-    round_iterations: int = 20
+    round_iterations: int = 8
     tasks: int = 1
     ilqr: ILQRSettings = field(default_factory=lambda: ILQRSettings(max_iterations=100, tolerance=1e-6))
 

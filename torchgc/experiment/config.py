@@ -82,13 +82,13 @@ class RefineConfig:
     proportions of solver.centres.grid"""
     neighbours: Optional[int] = None  # noqa: UP045
     """the exchange's neighbours of a data start, its this many nearest; `null`: 3^d - 1"""
-    max_sweeps: int = 30
+    max_sweeps: int = 50
     """the most exchange sweeps (it stops earlier when no start improves)"""
     improvement: float = 1.0e-6
     """an exchange counts when it raises a start's return by more than this times 1 + |return|"""
     max_iterations: int = 100
     """iLQR's most iterations per optimisation"""
-    round_iterations: int = 20
+    round_iterations: int = 8
     """the most iLQR iterations per start in one round; a start still running goes on in the next round's batch"""
     tolerance: float = 1.0e-6
     """iLQR's convergence tolerance, relative to 1 + |cost|"""
