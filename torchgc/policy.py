@@ -320,11 +320,10 @@ class TrajectoryLibraryPolicy(FeedbackPolicy):
             )
         if spacing.shape != (d,) or not bool((spacing > 0).all()):
             raise ValueError(f"TrajectoryLibraryPolicy: spacing must be ({d},) and positive, got {spacing.tolist()}")
-        for name, v in (("states", states), ("controls", controls), ("gains", gains), ("values", values)):
+        arrays = dict(states=states, controls=controls, gains=gains, values=values, costates=costates)
+        for name, v in arrays.items():
             if not bool(torch.isfinite(v).all()):
                 raise ValueError(f"TrajectoryLibraryPolicy: {name} has non-finite entries")
-        if not bool(torch.isfinite(costates).all()):
-            raise ValueError("TrajectoryLibraryPolicy: costates has non-finite entries")
         super().__init__(control_matrix, control_cost, dt, N)
         self.system = system
         self.register_buffer("states", states)

@@ -236,7 +236,6 @@ def _derivatives(problem: Problem, X: Tensor, U: Tensor) -> _Derivatives:
 # controls the "factor" is the inverse itself, in closed form, and a solve is one product.
 _SMALL = 4
 _INVERSE = 2
-_ADJUGATE_SIGNS = torch.tensor([1.0, -1.0, -1.0, 1.0])
 
 
 def _factor(A: Tensor) -> tuple[Tensor, Tensor]:
@@ -251,7 +250,8 @@ def _factor(A: Tensor) -> tuple[Tensor, Tensor]:
     if m == 2:
         # [a, b, b, d] reversed and signed is the adjugate [d, -b, -b, a]; det = a d - b^2 from both
         flat = A.reshape(-1, 4)
-        adjugate = flat.flip(-1) * _ADJUGATE_SIGNS.to(A)
+        adjugate = flat.flip(-1)  # a copy
+        adjugate[:, 1:3] *= -1.0
         det = (flat[:, :2] * adjugate[:, ::2]).sum(-1)
         ok = (flat[:, 0] > 0) & (det > 0)
         return (adjugate / torch.where(ok, det, 1.0)[:, None]).view(-1, 2, 2), ~ok
