@@ -104,18 +104,22 @@ class CharacteristicsSettings:
 @dataclass
 class Characteristics:
     """Kept trajectories from B data starts: states (N+1, B, d), controls (N, B, m), TV-LQR gains (N, B, m, d),
-    returns (B,), returns-to-go ``values`` (N+1, B) and ``costates`` (N+1, B, d) (the module's docstring);
+    returns-to-go ``values`` (N+1, B) and ``costates`` (N+1, B, d) (the module's docstring), ``returns`` (B,)
+    being ``values[0]``;
     ``spacing`` (d,) is the data grid's spacing (the unit of nearness); ``rounds`` one record per initialisation
     and exchange sweep (mean return, starts improved, seconds)."""
 
     states: Tensor
     controls: Tensor
     gains: Tensor
-    returns: Tensor
     values: Tensor
     costates: Tensor
     spacing: Tensor
     rounds: list[dict[str, float]] = field(default_factory=list)
+
+    @property
+    def returns(self) -> Tensor:
+        return self.values[0]
 
     @property
     def starts(self) -> Tensor:
@@ -213,7 +217,7 @@ def _ilqr_rows(problem: Problem, settings: ILQRSettings, item: tuple[Tensor, Ten
     starts, initial = item
     r = ilqr(problem, starts, settings, initial)
     values, lam = returns_to_go(problem, r.states, r.controls), costates(problem, r.states, r.controls)
-    return r.states, r.controls, r.gains, values, lam, r.cost, r.converged, r.regularisation
+    return r.states, r.controls, r.gains, values, lam, r.converged, r.regularisation
 
 
 def _optimise(
@@ -236,11 +240,11 @@ def _optimise(
         parts = parallel(functools.partial(_ilqr_rows, problem, settings), items)
         # the per-step tensors (the first five) carry the starts on dimension 1, the rest on dimension 0
         rows = tuple(torch.cat(v, dim=int(k < 5)) for k, v in enumerate(zip(*parts)))
-    states, controls, gains, values, lam, cost, converged, mu = rows
+    states, controls, gains, values, lam, converged, mu = rows
     # The gains of the last backward pass belong to the trajectory before the last step: a final derivative
     # pass would cost as much as an iteration, and the difference is below the convergence tolerance.
     running = ~converged & (mu <= settings.mu_max)
-    return Characteristics(states, controls, gains, -cost, values, lam, spacing), running
+    return Characteristics(states, controls, gains, values, lam, spacing), running
 
 
 def _keep_better(chars: Characteristics, other: Characteristics, idx: Tensor, margin: Tensor) -> Tensor:
@@ -251,7 +255,6 @@ def _keep_better(chars: Characteristics, other: Characteristics, idx: Tensor, ma
     chars.states[:, hit] = other.states[:, src]
     chars.controls[:, hit] = other.controls[:, src]
     chars.gains[:, hit] = other.gains[:, src]
-    chars.returns[hit] = other.returns[src]
     chars.values[:, hit] = other.values[:, src]
     chars.costates[:, hit] = other.costates[:, src]
     return src

@@ -33,8 +33,8 @@ from .problem import Problem, ProblemShapeError
 # GaussianObstacles evaluates at most this many (row, point, obstacle) bumps at once (``_in_chunks``).
 _BUMPS = 2**18
 # Up to this many obstacles the gradient and Hessian are summed obstacle by obstacle (``_one_by_one``), a few
-# whole-array operations each; above it the coefficient products cost less. For an arm's two obstacles the sum
-# took half the time of the products; from four on it took longer.
+# whole-array operations each; above it the coefficient products cost less (benchmarks of the arm's two
+# obstacles against four and more put the crossover between two and four).
 _FEW = 2
 
 __all__ = [
